@@ -1,0 +1,128 @@
+"""Shared pytree types: the contract between data loaders, the tracker and the writers.
+
+All arrays are padded to static sizes and carry a boolean ``valid`` mask (True = real).
+Functions are written for ONE scene; a batch of scenes adds a leading axis S (``jax.vmap``).
+
+Letters: T frames, N detections per frame, M track capacity, C classes.
+State order (11): x, y, z, yaw, l, w, h, dx, dy, dz, dyaw.
+Observation order (9): x, y, z, yaw, l, w, h, dx, dy   (dx, dy = detector velocity * frame interval).
+Box order (7): x, y, z, yaw, l, w, h  (centre of the box, tracking frame, per-scene origin subtracted).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np  # noqa: F401  (host records)
+import jax.numpy as jnp
+from flax import struct
+
+STATE_DIM = 11
+OBS_DIM = 9
+BOX_DIM = 7
+
+NO_ID = -1  # track_id of an empty slot
+NO_DET = -1  # det_index of a track that matched no detection this frame
+
+
+@struct.dataclass
+class Detections:
+    """Padded detections of one scene.
+
+    ``vel`` holds dx, dy already multiplied by the frame interval (metres per frame).
+    Datasets without detector velocity (KITTI PointRCNN) put zeros there and switch the two
+    velocity rows off through ``TrackerParams.obs_mask``.
+    """
+
+    box: jax.Array  # [T, N, 7] float32
+    vel: jax.Array  # [T, N, 2] float32, metres per frame
+    score: jax.Array  # [T, N] float32
+    label: jax.Array  # [T, N] int32 class index into the dataset's class list
+    valid: jax.Array  # [T, N] bool
+    frame_valid: jax.Array  # [T] bool; False for padding frames after the scene's end
+
+    @property
+    def num_frames(self) -> int:
+        return self.box.shape[-3]
+
+    @property
+    def capacity(self) -> int:
+        return self.box.shape[-2]
+
+    def observation(self) -> jax.Array:
+        """[T, N, 9] observation vectors o = (x, y, z, yaw, l, w, h, dx, dy)."""
+        return jnp.concatenate([self.box, self.vel], axis=-1)
+
+
+@struct.dataclass
+class TrackerParams:
+    """Numeric tracker parameters: traced leaves, so one compiled tracker can vmap over a grid.
+
+    Covariances are full matrices per class (presets are diagonal).
+    """
+
+    P0: jax.Array  # [C, 11, 11] initial state covariance
+    Q: jax.Array  # [C, 11, 11] process noise
+    R: jax.Array  # [C, 9, 9] observation noise
+    obs_mask: jax.Array  # [9] float32 1 = observed, 0 = row switched off (e.g. no detector velocity)
+    threshold: jax.Array  # [] match threshold: Mahalanobis T (11), or cost gate of the chosen distance
+    centre_gate: jax.Array  # [C] per-class centre-distance gates (CenterPoint-style), metres
+    max_age: jax.Array  # [] int32 delete after this many consecutive misses
+    min_hits: jax.Array  # [] int32 hits before a track is reported
+    min_score: jax.Array  # [] detections below this score are ignored (0 keeps all; traced for sweeps)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    """Structural (static) tracker settings: changing one recompiles."""
+
+    capacity: int = 128  # M, static track-table size
+    num_classes: int = 7  # C
+    distance: str = "mahalanobis"  # mahalanobis | centre | iou | giou
+    matcher: str = "greedy"  # greedy | hungarian
+
+
+@struct.dataclass
+class TrackOutputs:
+    """Per-frame tracker outputs of one scene (the track table after each step)."""
+
+    box: jax.Array  # [T, M, 7] posterior box, or the predicted box of a coasting track
+    vel: jax.Array  # [T, M, 2] dx, dy per frame
+    track_id: jax.Array  # [T, M] int32, NO_ID for empty slots; unique per scene, never reused
+    score: jax.Array  # [T, M] score of the last matched detection
+    label: jax.Array  # [T, M] int32
+    reported: jax.Array  # [T, M] bool: the PT reporting rule holds (write this box)
+    det_index: jax.Array  # [T, M] int32 detection matched this frame, NO_DET otherwise
+    overflow: jax.Array  # [T] int32 new tracks that did not fit the capacity this frame
+
+
+# ---------------------------------------------------------------------------------------------
+# Host-side (NumPy) records: what loaders return besides the padded Detections.
+
+
+@dataclasses.dataclass
+class SceneMeta:
+    """Host metadata of one scene, needed to write results back in the dataset's own format."""
+
+    name: str  # scene token (nuScenes) or sequence id "0001" (KITTI)
+    frame_tokens: list[str]  # [T_scene] sample tokens (nuScenes) or frame ids as strings (KITTI)
+    timestamps: list[int]  # [T_scene] microseconds
+    origin: tuple[float, float, float]  # subtracted from x, y, z before tracking; add back on output
+    classes: tuple[str, ...]  # class list that ``label`` indexes
+    extra: dict = dataclasses.field(default_factory=dict)  # dataset-specific (calib, ego poses, ...)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frame_tokens)
+
+
+@dataclasses.dataclass
+class SceneGT:
+    """Padded ground truth of one scene (NumPy), in the same tracking frame as the detections."""
+
+    box: "np.ndarray"  # [T, G, 7] float
+    vel: "np.ndarray"  # [T, G, 2] metres per frame (0 where unknown)
+    track_id: "np.ndarray"  # [T, G] int64 integer id, unique per object within the scene
+    label: "np.ndarray"  # [T, G] int32 class index
+    valid: "np.ndarray"  # [T, G] bool
