@@ -1,0 +1,8 @@
+# python experiments/estimate_covariance.py data=kitti data.category=Car out=cov_car.yaml
+# then: python experiments/track.py covariance=file covariance.path=cov_car.yaml
+defaults:
+  - data: kitti
+  - covariance: estimate
+  - _self_
+
+out: covariance.yaml  # relative paths are taken from the directory the command was started in

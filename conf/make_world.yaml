@@ -1,0 +1,13 @@
+# python experiments/make_world.py preset=tiny|small|medium|nuscenes seed=S hydra.run.dir=OUT
+# writes OUT/<split>/{detections.json, gt.json, features.npz, features.json, world.json}.
+preset: tiny
+seed: 0
+splits: [train, val, test]
+scenes: {}   # optional per-split scene counts, e.g. {val: 10}
+world: {}    # optional world-config overrides, e.g. {detector: {r_scale: 0.5}, density_scale: 0.8}
+progress: true
+hydra:
+  run:
+    dir: outputs/make_world/${preset}-s${seed}
+  job:
+    chdir: false

@@ -1,0 +1,12 @@
+# python experiments/track.py data=kitti data.split=val data.category=Car hydra.run.dir=OUT
+# python experiments/track.py data=nuscenes_json data.detections=DET.json data.gt=GT.json hydra.run.dir=OUT
+defaults:
+  - data: kitti
+  - tracker: mahalanobis
+  - covariance: estimate
+  - _self_
+
+output:
+  dir: null  # null: the Hydra run dir (hydra.run.dir=OUT)
+  summary: summary.json
+  covariance: covariance.yaml  # the covariances used, in the covariance-file layout (null: not written)

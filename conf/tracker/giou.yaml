@@ -1,0 +1,9 @@
+# AB3DMOT (2022) baseline: cost -GIoU_3D, Hungarian matching, admissible iff GIoU_3D > -0.2 (its Car setting).
+distance: giou
+matcher: hungarian
+threshold: 0.2  # cost = -GIoU < 0.2
+centre_gate: null
+max_age: 2
+min_hits: 3
+min_score: null
+capacity: 128

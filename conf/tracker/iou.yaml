@@ -1,0 +1,9 @@
+# AB3DMOT (2020) baseline: cost -IoU_3D, Hungarian matching, a pair admissible iff IoU_3D > 0.1.
+distance: iou
+matcher: hungarian
+threshold: -0.1  # cost = -IoU < -0.1
+centre_gate: null
+max_age: 2
+min_hits: 3
+min_score: null
+capacity: 128

@@ -1,0 +1,24 @@
+"""Estimate PT-2020 covariances on a dataset's train split and write a covariance config file.
+
+    python experiments/estimate_covariance.py data=kitti data.category=Car out=cov_car.yaml
+    python experiments/track.py data=kitti covariance=file covariance.path=cov_car.yaml hydra.run.dir=OUT
+"""
+
+from __future__ import annotations
+
+import hydra
+from hydra.utils import to_absolute_path
+from omegaconf import DictConfig
+
+from mmot_jax.errors import clean_exit
+from mmot_jax.pipeline import run_estimate
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="estimate_covariance")
+@clean_exit
+def main(cfg: DictConfig) -> None:
+    run_estimate(cfg, to_absolute_path(str(cfg.out)))
+
+
+if __name__ == "__main__":
+    main()

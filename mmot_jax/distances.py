@@ -1,0 +1,197 @@
+"""Detection-to-track cost matrices and gating: Mahalanobis (PT-2020), centre-L2 (CenterPoint), 3D IoU/GIoU.
+
+Every cost is "smaller is better" and a pair is admissible iff ``cost < gate`` (Mahalanobis / IoU /
+GIoU: ``TrackerParams.threshold``; centre: ``TrackerParams.centre_gate[label]``), both sides are valid
+and the detection's class equals the track's. Non-admissible entries carry :data:`INF_COST`.
+
+Functions are written for ONE scene: N detections, M track slots.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from mmot_jax.kalman import YAW, symmetrise, wrap_angle
+
+INF_COST = 1.0e10  # cost of a non-admissible pair: above any real cost, exact in float32
+DISTANCES = ("mahalanobis", "centre", "iou", "giou")
+PI = jnp.pi
+XY = slice(0, 2)
+BOX = slice(0, 7)
+VEL_OBS = slice(7, 9)
+
+
+def yaw_residual_mod_pi(det_yaw: jax.Array, trk_yaw: jax.Array) -> jax.Array:
+    """PT-2020 heading residual for the distance: det - trk reduced modulo pi to [-pi/2, pi/2].
+
+    Args:
+      det_yaw: [...] detection headings.
+      trk_yaw: [...] track headings (broadcast against det_yaw).
+    Returns:
+      [...] residual d = wrap(det - trk), replaced by wrap(d + pi) when |d| > pi/2.
+    """
+    d = wrap_angle(det_yaw - trk_yaw)
+    return jnp.where(jnp.abs(d) > 0.5 * PI, wrap_angle(d + PI), d)
+
+
+def observation_residuals(det_obs: jax.Array, o_hat: jax.Array, obs_mask: jax.Array) -> jax.Array:
+    """Pairwise residuals y[n, m] = o_n - o_hat_m with the heading reduced modulo pi and masked rows zero.
+
+    Args:
+      det_obs: [N, 9] detection observations.
+      o_hat: [M, 9] predicted track observations H mean.
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      [N, M, 9] residuals.
+    """
+    y = det_obs[:, None, :] - o_hat[None, :, :]
+    y = y.at[..., YAW].set(yaw_residual_mod_pi(det_obs[:, None, YAW], o_hat[None, :, YAW]))
+    return y * obs_mask.astype(y.dtype)
+
+
+def inverse_cholesky(s: jax.Array) -> jax.Array:
+    """Explicit L^-1 of S = L L^T for a batch of innovation covariances (one triangular solve each).
+
+    Whitening with an explicit L^-1 and a batched matmul is faster on CPU than one triangular solve
+    per (detection, track) pair (FACTS.md), and as accurate: S is well conditioned.
+
+    Args:
+      s: [M, d, d] symmetric positive-definite matrices.
+    Returns:
+      [M, d, d] lower-triangular L^-1.
+    """
+    factor = jnp.linalg.cholesky(symmetrise(s))
+    eye = jnp.broadcast_to(jnp.eye(s.shape[-1], dtype=s.dtype), s.shape)
+    return jsl.solve_triangular(factor, eye, lower=True)
+
+
+def mahalanobis_matrix(det_obs: jax.Array, o_hat: jax.Array, s: jax.Array, obs_mask: jax.Array) -> jax.Array:
+    """Mahalanobis distances D[n, m] = sqrt(y^T S_m^-1 y) computed by whitening, ||L_m^-1 y||.
+
+    The whitened form never expands the quadratic into products of large terms, which in float32 would
+    flip gate decisions away from the origin (STYLE.md). Coordinates are per-scene centred upstream.
+
+    Args:
+      det_obs: [N, 9] detection observations.
+      o_hat: [M, 9] predicted track observations.
+      s: [M, 9, 9] innovation covariances (masked rows identity-padded, see kalman.innovation).
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      [N, M] distances (not gated).
+    """
+    y = observation_residuals(det_obs, o_hat, obs_mask)
+    z = jnp.einsum("mij,nmj->nmi", inverse_cholesky(s), y)
+    return jnp.sqrt(jnp.sum(z * z, axis=-1))
+
+
+def centre_matrix(det_obs: jax.Array, prev_xy: jax.Array, obs_mask: jax.Array) -> jax.Array:
+    """CenterPoint velocity-compensated centre distance || (det_xy - det_vel) - track_prev_xy ||.
+
+    The detection is moved back one frame along its detector velocity and compared with the track's
+    position at the previous frame (its posterior, or its coasted prediction). Switched-off velocity
+    rows (no detector velocity) mean no compensation.
+
+    Args:
+      det_obs: [N, 9] detection observations (x, y, ..., dx, dy per frame).
+      prev_xy: [M, 2] track centres at the previous frame.
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      [N, M] BEV distances in metres.
+    """
+    back = det_obs[:, XY] - det_obs[:, VEL_OBS] * obs_mask[VEL_OBS].astype(det_obs.dtype)
+    diff = back[:, None, :] - prev_xy[None, :, :]
+    return jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+
+
+def iou_cost_matrix(det_box: jax.Array, trk_box: jax.Array, generalised: bool) -> jax.Array:
+    """AB3DMOT-style cost -IoU_3D (or -GIoU_3D) between detections and predicted track boxes.
+
+    Args:
+      det_box: [N, 7] detection boxes.
+      trk_box: [M, 7] predicted track boxes.
+      generalised: static; True for GIoU.
+    Returns:
+      [N, M] costs in [-1, 0] (IoU) or [-1, 1] (GIoU): smaller is better.
+    """
+    from mmot_jax import geometry  # written in parallel by another module owner: import on use
+
+    fn = geometry.giou_3d_matrix if generalised else geometry.iou_3d_matrix
+    return -fn(det_box, trk_box)
+
+
+def raw_cost_matrix(
+    distance: str,
+    det_obs: jax.Array,
+    o_hat: jax.Array,
+    s: jax.Array,
+    prev_xy: jax.Array,
+    obs_mask: jax.Array,
+) -> jax.Array:
+    """The chosen cost between every detection and every track slot, before gating and masking.
+
+    Args:
+      distance: static; one of :data:`DISTANCES`.
+      det_obs: [N, 9] detection observations.
+      o_hat: [M, 9] predicted track observations (box = o_hat[:, :7]).
+      s: [M, 9, 9] innovation covariances (used by "mahalanobis" only).
+      prev_xy: [M, 2] track centres at the previous frame (used by "centre" only).
+      obs_mask: [9] observation mask.
+    Returns:
+      [N, M] costs, smaller is better.
+    """
+    if distance == "mahalanobis":
+        return mahalanobis_matrix(det_obs, o_hat, s, obs_mask)
+    if distance == "centre":
+        return centre_matrix(det_obs, prev_xy, obs_mask)
+    if distance in ("iou", "giou"):
+        return iou_cost_matrix(det_obs[:, BOX], o_hat[:, BOX], generalised=distance == "giou")
+    raise ValueError(f"TrackerConfig.distance must be one of {DISTANCES}, got {distance!r}")
+
+
+def admissible_pairs(
+    cost: jax.Array,
+    gate: jax.Array,
+    det_label: jax.Array,
+    det_valid: jax.Array,
+    trk_label: jax.Array,
+    trk_valid: jax.Array,
+) -> jax.Array:
+    """Admissibility: cost below the gate, both valid, same class.
+
+    Args:
+      cost: [N, M] costs.
+      gate: [] or [M] gate (a per-track gate broadcasts over detections).
+      det_label: [N] int class of each detection.
+      det_valid: [N] bool.
+      trk_label: [M] int class of each track.
+      trk_valid: [M] bool.
+    Returns:
+      [N, M] bool.
+    """
+    same = det_label[:, None] == trk_label[None, :]
+    # NaN costs (degenerate boxes) compare False: never admissible.
+    return (cost < gate) & same & det_valid[:, None] & trk_valid[None, :]
+
+
+def gate_for(distance: str, threshold: jax.Array, centre_gate: jax.Array, trk_label: jax.Array) -> jax.Array:
+    """The gate of each track: the global threshold, or the per-class centre gate for "centre".
+
+    Args:
+      distance: static; one of :data:`DISTANCES`.
+      threshold: [] global threshold.
+      centre_gate: [C] per-class centre gates (metres).
+      trk_label: [M] int class of each track.
+    Returns:
+      [] or [M] gate.
+    """
+    if distance == "centre":
+        num_classes = centre_gate.shape[0]
+        return centre_gate[jnp.clip(trk_label, 0, num_classes - 1)]
+    return threshold
+
+
+def mask_costs(cost: jax.Array, admissible: jax.Array) -> jax.Array:
+    """Fold admissibility into the cost: [N, M] -> [N, M] with INF_COST where not admissible."""
+    return jnp.where(admissible, cost, jnp.asarray(INF_COST, cost.dtype))

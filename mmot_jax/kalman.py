@@ -1,0 +1,202 @@
+"""Linear Kalman filter of the PT-2020 tracker: constant-velocity predict, masked innovation, Joseph update.
+
+State s = (x, y, z, yaw, l, w, h, dx, dy, dz, dyaw) [11]; observation o = (x, y, z, yaw, l, w, h, dx, dy)
+[9]. Datasets without detector velocity switch observation rows off with ``obs_mask`` [9] (1 observed,
+0 off). A switched-off row behaves exactly like an absent one: its residual is zero, its rows/columns of
+the innovation covariance S are replaced by the identity and its column of the gain is zero, so a 9-D
+filter with rows 7, 8 masked is the 7-D filter of the KITTI setting. One code path for both.
+
+All functions are written for ONE track (mean [11], cov [11, 11]); ``jax.vmap`` them over tracks.
+All linear algebra goes through :func:`psd_solve` (symmetrise + Cholesky), never an explicit inverse.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from mmot_jax.types import OBS_DIM, STATE_DIM
+
+YAW = 3  # index of the heading in both the state and the observation vector
+POS_DIMS = 3  # x, y, z: the dimensions with a linear velocity in the state (dx, dy, dz)
+VEL = 7  # index of dx in the state; dx, dy, dz, dyaw follow
+OBS_STATE_INDEX = (0, 1, 2, 3, 4, 5, 6, 7, 8)  # state index observed by each observation row (H)
+PI = jnp.pi
+
+
+def wrap_angle(a: jax.Array) -> jax.Array:
+    """Wrap angles to [-pi, pi).
+
+    Args:
+      a: [...] angles in radians.
+    Returns:
+      [...] the same angles in [-pi, pi).
+    """
+    two_pi = jnp.asarray(2.0 * PI, a.dtype)
+    wrapped = jnp.mod(a + PI, two_pi) - PI
+    # mod can round a value just below pi up to exactly pi in float32: keep the half-open interval.
+    return jnp.where(wrapped >= PI, wrapped - two_pi, wrapped)
+
+
+def transition_matrix(dtype=jnp.float32) -> jax.Array:
+    """Constant-velocity transition A [11, 11]: x += dx, y += dy, z += dz, yaw += dyaw (per frame)."""
+    a = jnp.eye(STATE_DIM, dtype=dtype)
+    a = a.at[jnp.arange(POS_DIMS), VEL + jnp.arange(POS_DIMS)].set(1.0)
+    return a.at[YAW, VEL + POS_DIMS].set(1.0)
+
+
+def observation_matrix(dtype=jnp.float32) -> jax.Array:
+    """Observation matrix H [9, 11] selecting state indices 0..6 (the box) and 7, 8 (dx, dy)."""
+    return jnp.zeros((OBS_DIM, STATE_DIM), dtype).at[jnp.arange(OBS_DIM), jnp.array(OBS_STATE_INDEX)].set(1.0)
+
+
+def symmetrise(a: jax.Array) -> jax.Array:
+    """(A + A^T) / 2 over the last two axes: [..., d, d] -> [..., d, d]."""
+    return 0.5 * (a + jnp.swapaxes(a, -1, -2))
+
+
+def psd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Solve A X = B for a symmetric positive-definite A via symmetrisation + Cholesky.
+
+    Args:
+      a: [d, d] symmetric positive-definite matrix.
+      b: [d, k] or [d] right-hand side.
+    Returns:
+      X with the shape of b.
+    """
+    factor = jnp.linalg.cholesky(symmetrise(a))
+    return jsl.cho_solve((factor, True), b)
+
+
+def mask_observation_cov(s: jax.Array, obs_mask: jax.Array) -> jax.Array:
+    """Replace switched-off rows/columns of an observation-space covariance by the identity.
+
+    Args:
+      s: [..., 9, 9] covariance in observation space.
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      [..., 9, 9] (m m^T) * s + diag(1 - m): block-diagonal between observed and switched-off rows.
+    """
+    m = obs_mask.astype(s.dtype)
+    return s * (m[:, None] * m[None, :]) + jnp.diag(1.0 - m)
+
+
+def predict(mean: jax.Array, cov: jax.Array, A: jax.Array, Q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Kalman predict s' = A s, P' = A P A^T + Q; the heading is wrapped to [-pi, pi).
+
+    Args:
+      mean: [11] state mean.
+      cov: [11, 11] state covariance.
+      A: [11, 11] transition matrix.
+      Q: [11, 11] process noise.
+    Returns:
+      (mean [11], cov [11, 11]) predicted.
+    """
+    mean = A @ mean
+    mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
+    return mean, symmetrise(A @ cov @ A.T + Q)
+
+
+def innovation(
+    mean: jax.Array, cov: jax.Array, H: jax.Array, R: jax.Array, obs_mask: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Predicted observation and innovation covariance S = H P H^T + R, masked rows identity-padded.
+
+    Args:
+      mean: [11] state mean.
+      cov: [11, 11] state covariance.
+      H: [9, 11] observation matrix.
+      R: [9, 9] observation noise.
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      (o_hat [9], S [9, 9]); S is symmetric positive-definite and block-diagonal between observed and
+      switched-off rows (identity on the latter).
+    """
+    s = H @ cov @ H.T + R
+    return H @ mean, mask_observation_cov(symmetrise(s), obs_mask)
+
+
+def align_yaw(trk_yaw: jax.Array, det_yaw: jax.Array) -> jax.Array:
+    """PT-2020 orientation correction of the track heading before an update.
+
+    Both angles are wrapped; if they differ by more than pi/2 (and less than 3pi/2) the track heading
+    is flipped by pi (the detector confused front and back), then the +-2pi seam is fixed so the plain
+    residual det - trk is the short way round.
+
+    Args:
+      trk_yaw: [...] predicted track heading.
+      det_yaw: [...] detection heading.
+    Returns:
+      [...] the corrected track heading (not wrapped: it may leave [-pi, pi) to straddle the seam).
+    """
+    trk = wrap_angle(trk_yaw)
+    det = wrap_angle(det_yaw)
+    diff = jnp.abs(det - trk)
+    flip = (diff > 0.5 * PI) & (diff < 1.5 * PI)
+    trk = jnp.where(flip, wrap_angle(trk + PI), trk)
+    seam = jnp.abs(det - trk) >= 1.5 * PI
+    return jnp.where(seam, jnp.where(det > 0, trk + 2.0 * PI, trk - 2.0 * PI), trk)
+
+
+def update(
+    mean: jax.Array,
+    cov: jax.Array,
+    obs: jax.Array,
+    H: jax.Array,
+    R: jax.Array,
+    obs_mask: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Kalman update in Joseph form with switched-off observation rows; heading wrapped afterwards.
+
+    The residual is the plain difference obs - H mean (the PT code applies no angle reduction here:
+    call :func:`align_yaw` on the track heading first, as :func:`update_with_yaw_alignment` does).
+    Joseph form (I - K H) P (I - K H)^T + K R K^T keeps the covariance symmetric PSD in float32.
+
+    Args:
+      mean: [11] state mean.
+      cov: [11, 11] state covariance.
+      obs: [9] observation.
+      H: [9, 11] observation matrix.
+      R: [9, 9] observation noise.
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      (mean [11], cov [11, 11]) posterior.
+    """
+    m = obs_mask.astype(mean.dtype)
+    h = H * m[:, None]  # switched-off rows observe nothing
+    r = mask_observation_cov(R, obs_mask)
+    s = h @ cov @ h.T + r
+    gain = psd_solve(s, h @ cov).T  # K = P H^T S^-1 (S, P symmetric); [11, 9], zero masked columns
+    resid = m * (obs - h @ mean)
+    mean = mean + gain @ resid
+    mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
+    i_kh = jnp.eye(mean.shape[-1], dtype=mean.dtype) - gain @ h
+    cov = i_kh @ cov @ i_kh.T + gain @ (r * (m[:, None] * m[None, :])) @ gain.T
+    return mean, symmetrise(cov)
+
+
+def update_with_yaw_alignment(
+    mean: jax.Array,
+    cov: jax.Array,
+    obs: jax.Array,
+    H: jax.Array,
+    R: jax.Array,
+    obs_mask: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """PT-2020 update: wrap the detection heading, :func:`align_yaw` the track heading, then :func:`update`.
+
+    Args:
+      mean: [11] predicted state mean.
+      cov: [11, 11] predicted state covariance.
+      obs: [9] observation (detection box and velocity).
+      H: [9, 11] observation matrix.
+      R: [9, 9] observation noise.
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      (mean [11], cov [11, 11]) posterior, heading in [-pi, pi).
+    """
+    det_yaw = wrap_angle(obs[YAW])
+    obs = obs.at[YAW].set(det_yaw)
+    mean = mean.at[YAW].set(align_yaw(mean[YAW], det_yaw))
+    return update(mean, cov, obs, H, R, obs_mask)

@@ -1,0 +1,237 @@
+"""Track life cycle of the PT-2020 tracker on a static-capacity track table.
+
+Per frame: predict every live track (age + 1, time_since_update + 1), match, update the matched ones
+(hits + 1, time_since_update = 0, score = detection score), delete tracks with
+time_since_update >= max_age, give every unmatched active detection a new track (lowest free slots,
+detections in index order, new ids from a per-scene counter, never reused; births that do not fit are
+counted, never silently lost), and report a track iff time_since_update < max_age and
+(hits >= min_hits or frame_index < min_hits) (frame_index 0-based: PT's 1-based frame_count <= min_hits).
+
+Deletion happens before birth so that the slot of a track that dies this frame can host a newborn: a
+dying track is never reported (its time_since_update >= max_age), so this only differs from PT-2020
+(which has no capacity) in the number of births that fit.
+
+Functions are written for ONE scene (M track slots, N detections).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mmot_jax import kalman
+from mmot_jax.matching import UNMATCHED
+from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, OBS_DIM, STATE_DIM
+
+VEL_OBS = slice(BOX_DIM, OBS_DIM)  # dx, dy in the observation vector
+
+
+@struct.dataclass
+class TrackState:
+    """The track table of one scene (static capacity M; ``valid`` marks live slots)."""
+
+    mean: jax.Array  # [M, 11] state mean
+    cov: jax.Array  # [M, 11, 11] state covariance
+    label: jax.Array  # [M] int32 class index
+    track_id: jax.Array  # [M] int32, NO_ID for empty slots
+    hits: jax.Array  # [M] int32 number of detections assigned (birth counts as 1)
+    time_since_update: jax.Array  # [M] int32 frames since the last assigned detection
+    age: jax.Array  # [M] int32 frames since birth
+    score: jax.Array  # [M] score of the last assigned detection
+    valid: jax.Array  # [M] bool live slot
+    next_id: jax.Array  # [] int32 next unused track id of this scene
+    frame_index: jax.Array  # [] int32 0-based index of the next valid frame
+    feature: Any  # pytree of [M, ...] per-track features for the learned hooks (None when unused)
+
+
+def empty_state(capacity: int, dtype, feature: Any = None) -> TrackState:
+    """An empty track table.
+
+    Args:
+      capacity: static M.
+      dtype: float dtype of means, covariances and scores.
+      feature: optional pytree of [M, ...] initial per-track features (zeros of the right shape).
+    Returns:
+      TrackState with no live track.
+    """
+    zeros_i = jnp.zeros((capacity,), jnp.int32)
+    return TrackState(
+        mean=jnp.zeros((capacity, STATE_DIM), dtype),
+        cov=jnp.zeros((capacity, STATE_DIM, STATE_DIM), dtype),
+        label=zeros_i,
+        track_id=jnp.full((capacity,), NO_ID, jnp.int32),
+        hits=zeros_i,
+        time_since_update=zeros_i,
+        age=zeros_i,
+        score=jnp.zeros((capacity,), dtype),
+        valid=jnp.zeros((capacity,), bool),
+        next_id=jnp.zeros((), jnp.int32),
+        frame_index=jnp.zeros((), jnp.int32),
+        feature=feature,
+    )
+
+
+def _where_rows(mask: jax.Array, new: Any, old: Any) -> Any:
+    """Row-wise select of two pytrees with leaves [M, ...] by mask [M]."""
+
+    def sel(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(sel, new, old)
+
+
+def predict_tracks(state: TrackState, A: jax.Array, Q: jax.Array) -> TrackState:
+    """Kalman-predict every live track; age and time_since_update + 1.
+
+    Args:
+      state: track table.
+      A: [11, 11] transition matrix.
+      Q: [C, 11, 11] per-class process noise (indexed by the track label).
+    Returns:
+      The predicted track table (empty slots unchanged).
+    """
+    mean, cov = jax.vmap(kalman.predict, in_axes=(0, 0, None, 0))(state.mean, state.cov, A, Q[state.label])
+    live = state.valid
+    step = live.astype(jnp.int32)
+    return state.replace(
+        mean=_where_rows(live, mean, state.mean),
+        cov=_where_rows(live, cov, state.cov),
+        age=state.age + step,
+        time_since_update=state.time_since_update + step,
+    )
+
+
+def update_matched(
+    state: TrackState,
+    trk_to_det: jax.Array,
+    det_obs: jax.Array,
+    det_score: jax.Array,
+    H: jax.Array,
+    R: jax.Array,
+    obs_mask: jax.Array,
+) -> TrackState:
+    """PT-2020 update of the matched tracks (heading alignment + Joseph update); hits, score, tsu.
+
+    Args:
+      state: predicted track table.
+      trk_to_det: [M] int32 detection matched to each slot, UNMATCHED otherwise.
+      det_obs: [N, 9] detection observations.
+      det_score: [N] detection scores.
+      H: [9, 11] observation matrix.
+      R: [C, 9, 9] per-class observation noise.
+      obs_mask: [9] observation mask.
+    Returns:
+      Track table with matched rows updated (features are handled by the caller).
+    """
+    matched = trk_to_det != UNMATCHED
+    safe = jnp.where(matched, trk_to_det, 0)
+    obs = det_obs[safe] if det_obs.shape[0] else jnp.zeros((trk_to_det.shape[0], OBS_DIM), det_obs.dtype)
+    score = det_score[safe] if det_score.shape[0] else jnp.zeros(trk_to_det.shape, det_score.dtype)
+    mean, cov = jax.vmap(kalman.update_with_yaw_alignment, in_axes=(0, 0, 0, None, 0, None))(
+        state.mean, state.cov, obs, H, R[state.label], obs_mask
+    )
+    return state.replace(
+        mean=_where_rows(matched, mean, state.mean),
+        cov=_where_rows(matched, cov, state.cov),
+        hits=state.hits + matched.astype(jnp.int32),
+        time_since_update=jnp.where(matched, 0, state.time_since_update),
+        score=jnp.where(matched, score, state.score),
+    )
+
+
+def delete_dead(state: TrackState, max_age: jax.Array) -> TrackState:
+    """Free the slots of tracks with time_since_update >= max_age (they are not reported this frame)."""
+    alive = state.valid & (state.time_since_update < max_age)
+    return state.replace(valid=alive, track_id=jnp.where(alive, state.track_id, NO_ID))
+
+
+def allocate_slots(free: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Deterministic slot allocation: the r-th requesting detection gets the r-th lowest free slot.
+
+    Args:
+      free: [M] bool free slots.
+      want: [N] bool detections that request a new track.
+    Returns:
+      (slot [N] int32 assigned slot or M where none, rank [N] int32 0-based rank among requesters,
+       overflow [] int32 number of requests that did not fit).
+    """
+    m = free.shape[0]
+    # Stable argsort of "not free" lists the free slots first, in increasing slot order.
+    free_slots = jnp.argsort(~free, stable=True).astype(jnp.int32)
+    n_free = jnp.sum(free, dtype=jnp.int32)
+    rank = jnp.cumsum(want, dtype=jnp.int32) - 1
+    fits = want & (rank < n_free)
+    slot = jnp.where(fits, free_slots[jnp.clip(rank, 0, m - 1)], m) if m else jnp.full(want.shape, m)
+    overflow = jnp.sum(want, dtype=jnp.int32) - jnp.sum(fits, dtype=jnp.int32)
+    return slot.astype(jnp.int32), rank, overflow
+
+
+def birth(
+    state: TrackState,
+    want: jax.Array,
+    det_obs: jax.Array,
+    det_score: jax.Array,
+    det_label: jax.Array,
+    P0: jax.Array,
+    obs_mask: jax.Array,
+) -> tuple[TrackState, jax.Array, jax.Array]:
+    """New tracks for the requesting detections: mean (box, dx, dy, 0, 0), cov P0[label], hits 1.
+
+    The initial velocity is the detector velocity on observed rows and zero on switched-off ones, so a
+    masked dataset starts from rest exactly like the 7-D PT filter.
+
+    Args:
+      state: track table after deletion.
+      want: [N] bool detections that get a new track.
+      det_obs: [N, 9] detection observations.
+      det_score: [N] scores.
+      det_label: [N] int32 classes.
+      P0: [C, 11, 11] per-class initial covariance.
+      obs_mask: [9] observation mask.
+    Returns:
+      (state, slot [N] int32 slot of each newborn or M, overflow [] int32).
+    """
+    m = state.valid.shape[0]
+    n = det_obs.shape[0]
+    slot, rank, overflow = allocate_slots(~state.valid, want)
+    if n == 0 or m == 0:
+        return state, slot, overflow
+    dtype = state.mean.dtype
+    vel = det_obs[:, VEL_OBS] * obs_mask[VEL_OBS].astype(dtype)
+    box = det_obs[:, :BOX_DIM].at[:, kalman.YAW].set(kalman.wrap_angle(det_obs[:, kalman.YAW]))
+    mean = jnp.concatenate([box, vel, jnp.zeros((n, STATE_DIM - OBS_DIM), dtype)], axis=-1)
+    fits = slot < m
+    new_id = state.next_id + rank
+
+    def put(table, rows):
+        return table.at[slot].set(rows.astype(table.dtype), mode="drop")
+
+    state = state.replace(
+        mean=put(state.mean, mean),
+        cov=put(state.cov, P0[det_label]),
+        label=put(state.label, det_label),
+        track_id=put(state.track_id, new_id),
+        hits=put(state.hits, jnp.ones((n,), jnp.int32)),
+        time_since_update=put(state.time_since_update, jnp.zeros((n,), jnp.int32)),
+        age=put(state.age, jnp.zeros((n,), jnp.int32)),
+        score=put(state.score, det_score),
+        valid=put(state.valid, jnp.ones((n,), bool)),
+        next_id=state.next_id + jnp.sum(fits, dtype=jnp.int32),
+    )
+    return state, slot, overflow
+
+
+def reported(state: TrackState, max_age: jax.Array, min_hits: jax.Array) -> jax.Array:
+    """PT-2020 reporting rule: [M] bool, tsu < max_age and (hits >= min_hits or frame_index < min_hits)."""
+    confirmed = (state.hits >= min_hits) | (state.frame_index < min_hits)
+    return state.valid & (state.time_since_update < max_age) & confirmed
+
+
+def born_from(slot: jax.Array, capacity: int) -> jax.Array:
+    """Inverse of the birth slot map: [N] slot per detection -> [M] int32 detection per slot or NO_DET."""
+    n = slot.shape[0]
+    out = jnp.full((capacity,), NO_DET, jnp.int32)
+    return out.at[slot].set(jnp.arange(n, dtype=jnp.int32), mode="drop")

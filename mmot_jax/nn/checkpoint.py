@@ -1,0 +1,108 @@
+"""Orbax checkpoints of the learned modules: params + optimizer state + config, resumable.
+
+Layout (orbax ``CheckpointManager``): ``<dir>/<step>/state`` (StandardSave of
+``{"params", "opt_state"}``) and ``<dir>/<step>/meta`` (JSON: format tag, model and training config,
+stage, epochs done, metrics so far). ``step`` counts the training epochs done over both stages.
+
+Restoring needs the exact target structure (without one, optax NamedTuples come back as lists —
+FACTS.md), so :func:`restore` first reads the JSON meta, lets the caller build the abstract state from
+it, then restores into that target. Every failure (no checkpoint, a partial or corrupt folder, a
+config or shape mismatch) surfaces as one :class:`mmot_jax.errors.InputError` naming the folder.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from mmot_jax.errors import InputError
+
+FORMAT = "mmot_jax.nn.checkpoint/1"
+
+
+def manager(directory: str | Path, max_to_keep: int | None = None, read_only: bool = False) -> ocp.CheckpointManager:
+    """A CheckpointManager over ``directory`` (created unless read-only)."""
+    directory = Path(directory).absolute()
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=not read_only, read_only=read_only)
+    return ocp.CheckpointManager(directory, options=options)
+
+
+def save(mgr: ocp.CheckpointManager, step: int, state: Any, meta: dict) -> None:
+    """Save ``state`` (a pytree) and ``meta`` (JSON-able) as ``step``; waits until written."""
+    meta = {"format": FORMAT, **meta}
+    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
+    mgr.wait_until_finished()
+
+
+def latest_step(directory: str | Path) -> int | None:
+    """The newest complete step in ``directory``, None if there is none (or no folder)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return None
+    mgr = manager(directory, read_only=True)
+    try:
+        return mgr.latest_step()
+    finally:
+        mgr.close()
+
+
+def _check_tree(restored: Any, abstract: Any, where: str) -> None:
+    flat_r, tree_r = jax.tree_util.tree_flatten(restored)
+    flat_a, tree_a = jax.tree_util.tree_flatten(abstract)
+    if tree_r != tree_a:
+        raise InputError(f"{where}: checkpoint structure does not match the model config")
+    for path_a, (r, a) in zip(jax.tree_util.tree_flatten_with_path(abstract)[0], zip(flat_r, flat_a, strict=True),
+                              strict=True):
+        if tuple(np.shape(r)) != tuple(a.shape):
+            name = jax.tree_util.keystr(path_a[0])
+            raise InputError(f"{where}: array {name} has shape {np.shape(r)}, the config expects {a.shape}")
+
+
+def restore(
+    directory: str | Path, abstract_from_meta: Callable[[dict], Any], step: int | None = None
+) -> tuple[Any, dict, int]:
+    """Restore a checkpoint written by :func:`save`.
+
+    Args:
+      directory: the checkpoint folder (``OUT/checkpoints``).
+      abstract_from_meta: builds the abstract target state (``jax.ShapeDtypeStruct`` leaves) from the
+        checkpoint's meta dict; may raise InputError on an incompatible config.
+      step: which step (default: the latest).
+    Returns:
+      (state, meta, step).
+    Raises:
+      InputError: no checkpoint, unreadable/partial/corrupt files, or a structure/shape mismatch.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise InputError(f"{directory}: no checkpoint folder")
+    mgr = manager(directory, read_only=True)
+    try:
+        step = mgr.latest_step() if step is None else step
+        if step is None:
+            raise InputError(f"{directory}: no complete checkpoint step found")
+        where = f"{directory}/{step}"
+        try:
+            meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        except InputError:
+            raise
+        except Exception as err:  # orbax raises many types for a damaged folder: name the folder once
+            raise InputError(f"{where}: cannot read checkpoint meta ({type(err).__name__}: {err})") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise InputError(f"{where}: not a mmot_jax learned-module checkpoint (format {FORMAT!r} expected)")
+        abstract = abstract_from_meta(meta)
+        try:
+            restored = mgr.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+            )["state"]
+        except Exception as err:
+            raise InputError(f"{where}: cannot restore checkpoint arrays ({type(err).__name__}: {err})") from None
+        _check_tree(restored, abstract, where)
+        return restored, meta, step
+    finally:
+        mgr.close()

@@ -1,0 +1,186 @@
+"""The learned path inside the core tracker (its hooks): G2 + G3 combine the cost, G4 gates births.
+
+Per frame, inside the same ``lax.scan`` as the baseline: the frame's per-detection latents are
+expanded to (F3D, F2D) by the feature function, fused by G1 and projected once per detection
+(:func:`mmot_jax.nn.modules.encode_detections`). The core tracker stores each track's copy of the
+:class:`~mmot_jax.nn.modules.DetectionEncoding` row of its last matched detection (set at birth,
+replaced on a match); the cost hook reads the track-side projections of that row, so a frame costs
+N encodings + one [N, M, K] broadcast-add and the small MLP, never N x M raw feature pairs.
+
+Switches (the paper's Table IV rows): ``use_dc`` — D = D_mah + alpha (D_feat - (0.5 + beta)) replaces
+the Mahalanobis cost and is gated with the same threshold T; ``use_ti`` — an unmatched detection
+starts a track iff G4's P > 0.5. Mode "3d" / "2d3d" is the model's (whether G1 fuses F2D).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mmot_jax import tracker
+from mmot_jax.errors import InputError
+from mmot_jax.nn import checkpoint
+from mmot_jax.nn import modules as mod
+from mmot_jax.types import Detections, TrackerConfig, TrackerParams, TrackOutputs
+
+
+@dataclasses.dataclass(frozen=True)
+class CombineCost:
+    """Cost hook: D [N, M] -> D + alpha (D_feat - (0.5 + beta)) with the stored track projections."""
+
+    cfg: mod.ModelConfig
+
+    def __call__(self, cost, det_feat, trk_feat, ctx):
+        return mod.combine(ctx.hook_params, self.cfg, cost, det_feat, mod.track_encoding(trk_feat))
+
+
+@dataclasses.dataclass(frozen=True)
+class BirthProb:
+    """Birth hook: P [N] = sigmoid(G4 logit) of each detection."""
+
+    def __call__(self, det_feat, ctx):
+        return jax.nn.sigmoid(det_feat.init_logit)
+
+
+def make_hooks(cfg: mod.ModelConfig) -> tracker.Hooks:
+    """Static tracker hooks of a model config (``use_dc`` -> cost hook, ``use_ti`` -> birth hook)."""
+    return tracker.Hooks(
+        combine_cost=CombineCost(cfg) if cfg.use_dc else None,
+        birth_prob=BirthProb() if cfg.use_ti else None,
+    )
+
+
+@dataclasses.dataclass
+class LearnedModel:
+    """A trained model ready for tracking (what :func:`load_for_tracking` returns)."""
+
+    params: dict  # {"g1"?, "g2"?, "g3"?, "g4"?} flax params
+    cfg: mod.ModelConfig  # static; use_dc / use_ti may be switched off with :meth:`with_switches`
+    meta: dict  # the checkpoint's meta (training config, data stats, history)
+
+    @property
+    def hooks(self) -> tracker.Hooks:
+        return make_hooks(self.cfg)
+
+    def with_switches(self, use_dc: bool | None = None, use_ti: bool | None = None) -> LearnedModel:
+        """The same weights with distance combination / track initialisation switched (ablation rows).
+
+        Raises InputError when a switch asks for a module the checkpoint was not trained with.
+        """
+        dc = self.cfg.use_dc if use_dc is None else bool(use_dc)
+        ti = self.cfg.use_ti if use_ti is None else bool(use_ti)
+        if (dc and not self.cfg.use_dc) or (ti and not self.cfg.use_ti):
+            raise InputError(
+                f"model: switches use_dc={dc}, use_ti={ti} need modules the checkpoint lacks "
+                f"(trained with use_dc={self.cfg.use_dc}, use_ti={self.cfg.use_ti})"
+            )
+        cfg = dataclasses.replace(self.cfg, use_dc=dc, use_ti=ti)
+        keep = set(mod.build_modules(cfg))
+        return LearnedModel({k: v for k, v in self.params.items() if k in keep}, cfg, self.meta)
+
+
+def load_for_tracking(checkpoint_dir: str | Path, step: int | None = None) -> LearnedModel:
+    """Load the trained modules of ``OUT/checkpoints`` (the latest step by default) for tracking.
+
+    Usage (e.g. in experiments/track.py with ``model.checkpoint=OUT/checkpoints``)::
+
+        model = load_for_tracking(cfg.model.checkpoint)
+        out = track_batch(params, dets, config, model, latents, feature_fn)
+
+    Raises:
+      InputError: missing, partial, corrupt or incompatible checkpoint (the folder is named).
+    """
+    from mmot_jax.nn import train as train_lib  # train imports this module's siblings only
+
+    where = str(checkpoint_dir)
+
+    def abstract(meta):
+        m_cfg, t_cfg = train_lib.configs_from_meta(meta, where)
+        stages = train_lib.schedule(m_cfg, t_cfg)
+        return train_lib.abstract_state(m_cfg, t_cfg, stages[meta["epochs_done"] - 1])
+
+    state, meta, _ = checkpoint.restore(checkpoint_dir, abstract, step)
+    m_cfg, _ = train_lib.configs_from_meta(meta, where)
+    return LearnedModel(params=state["params"], cfg=m_cfg, meta=meta)
+
+
+def _encoding_template(cfg: mod.ModelConfig, n: int) -> mod.DetectionEncoding:
+    k_dc = cfg.conv_channels if cfg.use_dc else 0
+    z = jnp.zeros((n, k_dc), jnp.float32)
+    return mod.DetectionEncoding(g2_det=z, g2_trk=z, g3_det=z, g3_trk=z, init_logit=jnp.zeros((n,), jnp.float32))
+
+
+def track_scene(
+    params: TrackerParams,
+    dets: Detections,
+    config: TrackerConfig,
+    cfg: mod.ModelConfig,
+    model_params: dict,
+    latents: Any,
+    feature_fn: Callable,
+) -> TrackOutputs:
+    """Track one scene with the learned hooks: scan over frames, encoding each frame's detections.
+
+    Args:
+      params: tracker parameters (traced).
+      dets: Detections [T, N, ...] of one scene.
+      config: static tracker config.
+      cfg: static model config (switches included).
+      model_params: trained module parameters (traced).
+      latents: pytree of [T, N, ...] per-detection latents.
+      feature_fn: static rows [N, ...] -> (F3D [N, C, S, S], F2D [N, F]).
+    Returns:
+      TrackOutputs [T, M, ...].
+    """
+    hooks = make_hooks(cfg)
+    state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]))
+
+    def body(state, xs):
+        frame, lat = xs
+        f3d, f2d = feature_fn(lat)
+        enc = mod.encode_detections(model_params, cfg, f3d, f2d)
+        return tracker.step(params, state, frame, config, hooks, enc, model_params)
+
+    _, outs = jax.lax.scan(body, state, (dets, latents))
+    return outs
+
+
+@functools.partial(jax.jit, static_argnames=("config", "cfg", "feature_fn"))
+def _track_batch(params, dets, config, cfg, model_params, latents, feature_fn):
+    fn = functools.partial(track_scene, config=config, cfg=cfg, feature_fn=feature_fn)
+    return jax.vmap(lambda d, lat: fn(params, d, model_params=model_params, latents=lat))(dets, latents)
+
+
+def track_batch(
+    params: TrackerParams,
+    dets: Detections,
+    config: TrackerConfig,
+    model: LearnedModel,
+    latents: Any,
+    feature_fn: Callable,
+) -> TrackOutputs:
+    """Track a padded batch of scenes with the learned modules in one compiled call.
+
+    Args:
+      params: tracker parameters shared by all scenes (Mahalanobis distance: D_mah is what G3 combines).
+      dets: Detections [S, T, N, ...].
+      config: static tracker config.
+      model: :func:`load_for_tracking` result (optionally ``.with_switches(...)``).
+      latents: pytree of [S, T, N, ...] per-detection latents aligned with ``dets``.
+      feature_fn: static hashable rows -> (F3D, F2D).
+    Returns:
+      TrackOutputs [S, T, M, ...].
+    """
+    if model.cfg.use_dc and config.distance != "mahalanobis":
+        raise InputError(f"tracker.distance: the learned distance combination needs mahalanobis, got {config.distance!r}")
+    if not isinstance(dets.box, jax.core.Tracer):
+        tracker.validate_detections(dets, config)
+    dets = jax.tree.map(jnp.asarray, dets)
+    latents = jax.tree.map(jnp.asarray, latents)
+    return _track_batch(params, dets, config, model.cfg, model.params, latents, feature_fn)

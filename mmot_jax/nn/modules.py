@@ -1,0 +1,320 @@
+"""The learned modules of Chiu et al. (ICRA 2021): G1 feature fusion, G2 feature distance,
+G3 distance-combination coefficients and G4 track initialisation (Flax linen).
+
+Feature layout (channel first, as the paper's PyTorch code): F3D [..., C, S, S] with C = 512 and
+S = 3 at paper sizes; F2D [..., F] with F = 1024 + 6 (image feature + camera one-hot).
+
+A 3x3 convolution without padding over a 3x3 map has a 1x1 output: it is one contraction over
+(C, S, S). Over the channel-wise concatenation [F_det ; F_trk] its kernel splits into a detection half
+and a track half, so  conv([F_det ; F_trk]) = W_det * F_det + W_trk * F_trk + b.  The pairwise modules
+(G2, G3) therefore compute per-detection projections [N, K] (bias included) and per-track projections
+[M, K] once and add them by broadcasting to [N, M, K]; the N x M x 2C x S x S pair tensor is never
+materialised. ``tests/test_nn_modules.py`` checks this against a naive ``nn.Conv`` over the pairs.
+
+Tracks store the track-side projections of their last matched detection (:class:`TrackEncoding`),
+never the raw [C, S, S] feature, so a frame costs one [N, M, K] add + the small MLP.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+MODES = ("3d", "2d3d")
+# Channel order of the concatenated pair feature: detection channels first, then track channels.
+DET_HALF, TRK_HALF = 0, 1
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Structural (static) settings of the learned modules. Defaults are the paper's sizes.
+
+    ``use_dc`` (distance combination, G2 + G3) and ``use_ti`` (track initialisation, G4) are the
+    switches of the paper's Table IV ablation rows; ``mode`` "3d" drops G1 (F_fused = F3D).
+    """
+
+    mode: str = "2d3d"  # 3d | 2d3d
+    use_dc: bool = True
+    use_ti: bool = True
+    f3d_channels: int = 512  # C of F3D [C, S, S]
+    f3d_size: int = 3  # S of F3D [C, S, S]
+    f2d_dim: int = 1030  # F of F2D [F] = image feature + camera one-hot
+    g1_hidden: int = 1536  # hidden width of the G1 MLP
+    conv_channels: int = 256  # K: output channels of the 3x3 conv in G2/G3/G4
+    mlp_hidden: int = 128  # hidden width of the MLP after the conv
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"ModelConfig.mode must be one of {MODES}, got {self.mode!r}")
+
+    @property
+    def f3d_shape(self) -> tuple[int, int, int]:
+        return (self.f3d_channels, self.f3d_size, self.f3d_size)
+
+
+def _conv_kernel_init() -> nn.initializers.Initializer:
+    # Same as flax nn.Conv's default (LeCun normal with fan-in = S * S * C_in), so the factorised
+    # modules start from the distribution a conv layer would.
+    return nn.initializers.lecun_normal()
+
+
+class FeatureFusion(nn.Module):
+    """G1: F_fused = reshape(MLP(F2D)) + F3D, MLP = F -> hidden (ReLU) -> C * S * S.
+
+    Shapes: f2d [..., F], f3d [..., C, S, S] -> [..., C, S, S].
+    """
+
+    f3d_shape: tuple[int, int, int]
+    hidden: int
+
+    @nn.compact
+    def __call__(self, f2d: jax.Array, f3d: jax.Array) -> jax.Array:
+        c, s1, s2 = self.f3d_shape
+        h = nn.relu(nn.Dense(self.hidden, name="hidden")(f2d))
+        out = nn.Dense(c * s1 * s2, name="out")(h)
+        return out.reshape(*out.shape[:-1], c, s1, s2) + f3d
+
+
+class PairwiseTrunk(nn.Module):
+    """The pairwise trunk of G2 and G3: 3x3 conv (no padding) over [F_det ; F_trk] -> K, ReLU,
+    Dense hidden (ReLU), Dense out_dim — factorised into detection and track projections.
+
+    Parameters: ``conv_kernel`` [S, S, 2C, K] (HWIO, detection channels first), ``conv_bias`` [K],
+    ``hidden`` Dense K -> H, ``out`` Dense H -> out_dim.
+    Shapes: project_det [..., C, S, S] -> [..., K] (bias included); project_trk [..., C, S, S] ->
+    [..., K]; head(det [N, K], trk [M, K]) -> [N, M, out_dim]; __call__(f_det [N, C, S, S],
+    f_trk [M, C, S, S]) -> [N, M, out_dim].
+    """
+
+    f3d_shape: tuple[int, int, int]
+    conv_channels: int
+    mlp_hidden: int
+    out_dim: int
+
+    def setup(self) -> None:
+        c, s1, s2 = self.f3d_shape
+        self.conv_kernel = self.param("conv_kernel", _conv_kernel_init(), (s1, s2, 2 * c, self.conv_channels))
+        self.conv_bias = self.param("conv_bias", nn.initializers.zeros_init(), (self.conv_channels,))
+        self.hidden = nn.Dense(self.mlp_hidden)
+        self.out = nn.Dense(self.out_dim)
+
+    def _half(self, which: int) -> jax.Array:
+        c = self.f3d_shape[0]
+        return self.conv_kernel[:, :, which * c : (which + 1) * c, :]
+
+    def project_det(self, f: jax.Array) -> jax.Array:
+        return jnp.einsum("...chw,hwck->...k", f, self._half(DET_HALF)) + self.conv_bias
+
+    def project_trk(self, f: jax.Array) -> jax.Array:
+        return jnp.einsum("...chw,hwck->...k", f, self._half(TRK_HALF))
+
+    def head(self, det_proj: jax.Array, trk_proj: jax.Array) -> jax.Array:
+        pre = det_proj[..., :, None, :] + trk_proj[..., None, :, :]
+        return self.out(nn.relu(self.hidden(nn.relu(pre))))
+
+    def __call__(self, f_det: jax.Array, f_trk: jax.Array) -> jax.Array:
+        return self.head(self.project_det(f_det), self.project_trk(f_trk))
+
+
+class FeatureDistance(nn.Module):
+    """G2: deep feature distance D_feat = sigmoid(trunk([F_det ; F_trk])) in (0, 1), one logit per pair.
+
+    Shapes: __call__(f_det [N, C, S, S], f_trk [M, C, S, S]) -> logits [N, M]; the projection
+    methods as :class:`PairwiseTrunk`; logits(det [..., N, K], trk [..., M, K]) -> [..., N, M].
+    """
+
+    f3d_shape: tuple[int, int, int]
+    conv_channels: int
+    mlp_hidden: int
+
+    def setup(self) -> None:
+        self.trunk = PairwiseTrunk(self.f3d_shape, self.conv_channels, self.mlp_hidden, out_dim=1)
+
+    def project_det(self, f: jax.Array) -> jax.Array:
+        return self.trunk.project_det(f)
+
+    def project_trk(self, f: jax.Array) -> jax.Array:
+        return self.trunk.project_trk(f)
+
+    def logits(self, det_proj: jax.Array, trk_proj: jax.Array) -> jax.Array:
+        return self.trunk.head(det_proj, trk_proj)[..., 0]
+
+    def __call__(self, f_det: jax.Array, f_trk: jax.Array) -> jax.Array:
+        return self.logits(self.project_det(f_det), self.project_trk(f_trk))
+
+
+class DistanceCoefficients(nn.Module):
+    """G3: per-pair coefficients (alpha, beta) of D = D_mah + alpha * (D_feat - (0.5 + beta)).
+
+    Same trunk design as G2 with its own weights and two outputs per pair, left unconstrained (the
+    paper applies no output activation; alpha, beta start near 0, i.e. near the Mahalanobis baseline).
+    Shapes: coefficients(det [..., N, K], trk [..., M, K]) -> (alpha [..., N, M], beta [..., N, M]).
+    """
+
+    f3d_shape: tuple[int, int, int]
+    conv_channels: int
+    mlp_hidden: int
+
+    def setup(self) -> None:
+        self.trunk = PairwiseTrunk(self.f3d_shape, self.conv_channels, self.mlp_hidden, out_dim=2)
+
+    def project_det(self, f: jax.Array) -> jax.Array:
+        return self.trunk.project_det(f)
+
+    def project_trk(self, f: jax.Array) -> jax.Array:
+        return self.trunk.project_trk(f)
+
+    def coefficients(self, det_proj: jax.Array, trk_proj: jax.Array) -> tuple[jax.Array, jax.Array]:
+        out = self.trunk.head(det_proj, trk_proj)
+        return out[..., 0], out[..., 1]
+
+    def __call__(self, f_det: jax.Array, f_trk: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return self.coefficients(self.project_det(f_det), self.project_trk(f_trk))
+
+
+class TrackInitialization(nn.Module):
+    """G4: birth probability P = sigmoid(MLP(ReLU(conv3x3(F_fused)))) of one detection.
+
+    Shapes: __call__(f [..., C, S, S]) -> logits [...]; a new track starts iff sigmoid(logit) > 0.5.
+    """
+
+    f3d_shape: tuple[int, int, int]
+    conv_channels: int
+    mlp_hidden: int
+
+    @nn.compact
+    def __call__(self, f: jax.Array) -> jax.Array:
+        c, s1, s2 = self.f3d_shape
+        kernel = self.param("conv_kernel", _conv_kernel_init(), (s1, s2, c, self.conv_channels))
+        bias = self.param("conv_bias", nn.initializers.zeros_init(), (self.conv_channels,))
+        h = nn.relu(jnp.einsum("...chw,hwck->...k", f, kernel) + bias)
+        h = nn.relu(nn.Dense(self.mlp_hidden, name="hidden")(h))
+        return nn.Dense(1, name="out")(h)[..., 0]
+
+
+# ---------------------------------------------------------------------------------------------
+# The four modules together, as pure functions of a params dict {"g1", "g2", "g3", "g4"}.
+
+
+@struct.dataclass
+class DetectionEncoding:
+    """What the learned path computes once per detection (any leading axes, e.g. [T, N] or [N]).
+
+    Disabled parts (``use_dc`` / ``use_ti`` off) are zero-width ([..., 0]) so the pytree structure
+    only depends on the static config.
+    """
+
+    g2_det: jax.Array  # [..., K] G2 detection-side projection (bias included)
+    g2_trk: jax.Array  # [..., K] G2 track-side projection: what a track stores when it takes this det
+    g3_det: jax.Array  # [..., K] G3 detection-side projection
+    g3_trk: jax.Array  # [..., K] G3 track-side projection
+    init_logit: jax.Array  # [...] G4 logit (0 when use_ti is off)
+
+
+@struct.dataclass
+class TrackEncoding:
+    """What a track stores: the track-side projections of its last matched detection."""
+
+    g2: jax.Array  # [..., K]
+    g3: jax.Array  # [..., K]
+
+
+def build_modules(cfg: ModelConfig) -> dict[str, nn.Module]:
+    """The four module objects at the sizes of ``cfg`` (G1 only in mode "2d3d")."""
+    trunk = dict(f3d_shape=cfg.f3d_shape, conv_channels=cfg.conv_channels, mlp_hidden=cfg.mlp_hidden)
+    modules: dict[str, nn.Module] = {}
+    if cfg.mode == "2d3d":
+        modules["g1"] = FeatureFusion(cfg.f3d_shape, cfg.g1_hidden)
+    if cfg.use_dc:
+        modules["g2"] = FeatureDistance(**trunk)
+        modules["g3"] = DistanceCoefficients(**trunk)
+    if cfg.use_ti:
+        modules["g4"] = TrackInitialization(**trunk)
+    return modules
+
+
+def init_params(key: jax.Array, cfg: ModelConfig) -> dict:
+    """Initial parameters {"g1"?, "g2"?, "g3"?, "g4"?} of the enabled modules (deterministic in key)."""
+    modules = build_modules(cfg)
+    f3d = jnp.zeros((1, *cfg.f3d_shape), jnp.float32)
+    f2d = jnp.zeros((1, cfg.f2d_dim), jnp.float32)
+    params = {}
+    for name, key_i in zip(("g1", "g2", "g3", "g4"), jax.random.split(key, 4), strict=True):
+        if name not in modules:
+            continue
+        args = {"g1": (f2d, f3d), "g2": (f3d, f3d), "g3": (f3d, f3d), "g4": (f3d,)}[name]
+        params[name] = modules[name].init(key_i, *args)["params"]
+    return params
+
+
+def count_params(tree) -> int:
+    """Number of scalars in a parameter pytree."""
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))
+
+
+def fuse(params: dict, cfg: ModelConfig, f3d: jax.Array, f2d: jax.Array) -> jax.Array:
+    """F_fused [..., C, S, S] = G1(F2D) + F3D in mode "2d3d", F3D in mode "3d"."""
+    if cfg.mode == "3d":
+        return f3d
+    return build_modules(cfg)["g1"].apply({"params": params["g1"]}, f2d, f3d)
+
+
+def encode_detections(params: dict, cfg: ModelConfig, f3d: jax.Array, f2d: jax.Array) -> DetectionEncoding:
+    """Per-detection encoding (projections + birth logit) from raw features.
+
+    Args:
+      params: module parameters (see :func:`init_params`).
+      cfg: static model config.
+      f3d: [..., C, S, S] LiDAR feature.
+      f2d: [..., F] image feature (ignored in mode "3d").
+    Returns:
+      :class:`DetectionEncoding` with the same leading axes.
+    """
+    modules = build_modules(cfg)
+    fused = fuse(params, cfg, f3d, f2d)
+    lead = fused.shape[:-3]
+    empty = jnp.zeros((*lead, 0), fused.dtype)
+    enc = dict(g2_det=empty, g2_trk=empty, g3_det=empty, g3_trk=empty, init_logit=jnp.zeros(lead, fused.dtype))
+    if cfg.use_dc:
+        for name in ("g2", "g3"):
+            var = {"params": params[name]}
+            enc[f"{name}_det"] = modules[name].apply(var, fused, method="project_det")
+            enc[f"{name}_trk"] = modules[name].apply(var, fused, method="project_trk")
+    if cfg.use_ti:
+        enc["init_logit"] = modules["g4"].apply({"params": params["g4"]}, fused)
+    return DetectionEncoding(**enc)
+
+
+def track_encoding(det: DetectionEncoding) -> TrackEncoding:
+    """The part of a detection's encoding that a track keeps when it takes (or is born from) it."""
+    return TrackEncoding(g2=det.g2_trk, g3=det.g3_trk)
+
+
+def feature_distance_logits(params: dict, cfg: ModelConfig, det: DetectionEncoding, trk: TrackEncoding) -> jax.Array:
+    """G2 logits [..., N, M] from det [..., N] and track [..., M] encodings; D_feat = sigmoid(logits)."""
+    return build_modules(cfg)["g2"].apply({"params": params["g2"]}, det.g2_det, trk.g2, method="logits")
+
+
+def coefficients(
+    params: dict, cfg: ModelConfig, det: DetectionEncoding, trk: TrackEncoding
+) -> tuple[jax.Array, jax.Array]:
+    """G3 (alpha, beta), each [..., N, M]."""
+    return build_modules(cfg)["g3"].apply({"params": params["g3"]}, det.g3_det, trk.g3, method="coefficients")
+
+
+def combined_distance(d_mah: jax.Array, d_feat: jax.Array, alpha: jax.Array, beta: jax.Array) -> jax.Array:
+    """The paper's Eq. (3): D = D_mah + alpha * (D_feat - (0.5 + beta)); all [..., N, M]."""
+    return d_mah + alpha * (d_feat - (0.5 + beta))
+
+
+def combine(
+    params: dict, cfg: ModelConfig, d_mah: jax.Array, det: DetectionEncoding, trk: TrackEncoding
+) -> jax.Array:
+    """Combined distance [..., N, M] from the Mahalanobis distances and the two encodings."""
+    d_feat = jax.nn.sigmoid(feature_distance_logits(params, cfg, det, trk))
+    alpha, beta = coefficients(params, cfg, det, trk)
+    return combined_distance(d_mah, d_feat, alpha, beta)

@@ -1,0 +1,233 @@
+"""Training examples for G2-G4 (paper §III-D): run the baseline tracker on the train split and record,
+at every frame, the predicted tracks and the detections of that frame.
+
+Per frame (scene s, frame t) one padded example holds:
+- every recorded track-detection pair (same class, active detection, live track, Mahalanobis distance
+  below ``PairConfig.record_gate``) with its label: positive iff the track's closest same-class GT box
+  in the previous frame (its posterior at t-1) and the detection's closest same-class GT box at t have
+  the same identity and both centre distances are < ``match_radius``;
+- the Mahalanobis distance D_mah of each pair (the prediction of the baseline tracker at t);
+- where each track's stored feature comes from: (frame, detection index) of its last matched detection
+  (the tracker's feature hook records it, so this is exactly what the learned tracker stores);
+- for G4: the active detections the baseline left unmatched, target 1 iff a GT box of the class lies
+  within ``match_radius``.
+
+Pairs beyond the record gate are never candidates of the tracker's gated matching, so training on them
+would only add easy negatives. The arrays are NumPy on the host; :func:`take` forms device batches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mmot_jax import distances, kalman, lifecycle, tracker
+from mmot_jax.types import Detections, SceneGT, TrackerConfig, TrackerParams
+
+NO_GT = -1  # identity of "no GT box of the class in this frame"
+
+
+@dataclasses.dataclass(frozen=True)
+class PairConfig:
+    """How training pairs are recorded (defaults: the paper's 2 m association radius)."""
+
+    match_radius: float = 2.0  # metres, GT association radius for K and for the G4 target
+    record_gate: float = 22.0  # record a pair iff D_mah < this (the tracker gates at T = 11)
+
+
+@dataclasses.dataclass
+class PairDataset:
+    """Padded per-frame training examples (NumPy). E examples, N detections, M track slots."""
+
+    scene: np.ndarray  # [E] int32 scene index into the latents
+    frame: np.ndarray  # [E] int32 frame index
+    trk_frame: np.ndarray  # [E, M] int32 frame of each track's last matched detection
+    trk_det: np.ndarray  # [E, M] int32 its detection index
+    positive: np.ndarray  # [E, N, M] bool
+    pair_mask: np.ndarray  # [E, N, M] bool recorded pairs
+    d_mah: np.ndarray  # [E, N, M] float32
+    init_target: np.ndarray  # [E, N] float32 G4 target
+    init_mask: np.ndarray  # [E, N] bool unmatched active detections
+
+    def __len__(self) -> int:
+        return int(self.scene.shape[0])
+
+    def stats(self) -> dict:
+        """Counts and ratios of the classes (for class balancing and the report)."""
+        pos = int(np.sum(self.positive & self.pair_mask))
+        neg = int(np.sum(~self.positive & self.pair_mask))
+        i_pos = int(np.sum((self.init_target > 0.5) & self.init_mask))
+        i_neg = int(np.sum((self.init_target <= 0.5) & self.init_mask))
+        return {
+            "examples": len(self),
+            "pairs_pos": pos,
+            "pairs_neg": neg,
+            "pairs_pos_fraction": pos / max(pos + neg, 1),
+            "init_pos": i_pos,
+            "init_neg": i_neg,
+            "init_pos_fraction": i_pos / max(i_pos + i_neg, 1),
+        }
+
+    def subset(self, index: np.ndarray) -> PairDataset:
+        return PairDataset(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)})
+
+
+def take(ds: PairDataset, index: np.ndarray) -> dict:
+    """Device batch (dict of jnp arrays, leading B) of the examples ``index``."""
+    return {f.name: jnp.asarray(getattr(ds, f.name)[index]) for f in dataclasses.fields(ds)}
+
+
+def pad_gt(gts: Sequence[SceneGT], num_frames: int) -> dict:
+    """Stack per-scene GT into [S, T, G] arrays (G = the largest per-frame GT count, at least 1)."""
+    g = max([1] + [gt.box.shape[1] for gt in gts])
+    s = len(gts)
+    out = {
+        "xy": np.zeros((s, num_frames, g, 2), np.float32),
+        "track_id": np.full((s, num_frames, g), NO_GT, np.int64),
+        "label": np.zeros((s, num_frames, g), np.int32),
+        "valid": np.zeros((s, num_frames, g), bool),
+    }
+    for i, gt in enumerate(gts):
+        t, gi = gt.box.shape[:2]
+        t = min(t, num_frames)
+        out["xy"][i, :t, :gi] = gt.box[:t, :, :2]
+        out["track_id"][i, :t, :gi] = gt.track_id[:t]
+        out["label"][i, :t, :gi] = gt.label[:t]
+        out["valid"][i, :t, :gi] = gt.valid[:t]
+    # Identities as dense int32 per scene (JAX default ints), NO_GT for padding.
+    ids = out["track_id"]
+    dense = np.full(ids.shape, NO_GT, np.int32)
+    for i in range(s):
+        real = out["valid"][i]
+        _, inv = np.unique(ids[i][real], return_inverse=True)
+        dense[i][real] = inv.astype(np.int32)
+    out["track_id"] = dense
+    return out
+
+
+def closest_gt(xy: jax.Array, label: jax.Array, gt: dict) -> tuple[jax.Array, jax.Array]:
+    """Closest same-class GT box of each query in BEV.
+
+    Args:
+      xy: [Q, 2] query centres; label: [Q] int classes.
+      gt: one frame's GT: xy [G, 2], track_id [G], label [G], valid [G].
+    Returns:
+      (identity [Q] int32, NO_GT if none; distance [Q], inf if none).
+    """
+    diff = xy[:, None, :] - gt["xy"][None, :, :]
+    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+    ok = gt["valid"][None, :] & (gt["label"][None, :] == label[:, None])
+    dist = jnp.where(ok, dist, jnp.inf)
+    best = jnp.argmin(dist, axis=-1) if dist.shape[-1] else jnp.zeros(xy.shape[:1], jnp.int32)
+    best_d = jnp.take_along_axis(dist, best[:, None], axis=-1)[:, 0]
+    ident = jnp.where(jnp.isfinite(best_d), gt["track_id"][best], NO_GT)
+    return ident, best_d
+
+
+def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: TrackerConfig, pcfg: PairConfig):
+    """Records of one scene: a dict of [T, ...] arrays (see :class:`PairDataset`)."""
+    num_t, n = dets.valid.shape
+    dtype = params.P0.dtype
+    A = kalman.transition_matrix(dtype)
+    H = kalman.observation_matrix(dtype)
+    obs_mask = params.obs_mask.astype(dtype)
+    src = {
+        "t": jnp.broadcast_to(jnp.arange(num_t, dtype=jnp.int32)[:, None], (num_t, n)),
+        "n": jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], (num_t, n)),
+    }
+    gt_prev = jax.tree.map(lambda x: jnp.concatenate([x[:1], x[:-1]], axis=0), gt)
+    state = tracker.init_state(params, config, jax.tree.map(lambda x: x[0], src))
+
+    def body(state, xs):
+        frame, feat, gt_t, gt_p = xs
+        det_obs = jnp.concatenate([frame.box, frame.vel], axis=-1).astype(dtype)
+        pred = lifecycle.predict_tracks(state, A, params.Q)
+        o_hat, s = jax.vmap(kalman.innovation, in_axes=(0, 0, None, 0, None))(
+            pred.mean, pred.cov, H, params.R[pred.label], obs_mask
+        )
+        d_mah = distances.mahalanobis_matrix(det_obs, o_hat, s, obs_mask)
+        trk_id, trk_d = closest_gt(state.mean[:, :2], state.label, gt_p)
+        det_id, det_d = closest_gt(frame.box[:, :2], frame.label, gt_t)
+        det_active = frame.valid & (frame.score >= params.min_score) & frame.frame_valid
+        same = frame.label[:, None] == state.label[None, :]
+        pair_mask = det_active[:, None] & state.valid[None, :] & same & (d_mah < pcfg.record_gate)
+        near_det = det_d < pcfg.match_radius
+        near_trk = trk_d < pcfg.match_radius
+        positive = (
+            (det_id[:, None] == trk_id[None, :]) & (det_id != NO_GT)[:, None] & near_det[:, None] & near_trk[None, :]
+        )
+        new_state, out = tracker.step(params, state, frame, config, tracker.NO_HOOKS, feat)
+        # A detection is "matched" iff an already-live track (same id after the step) took it.
+        kept = state.valid & (out.track_id == state.track_id)
+        took = (out.det_index[None, :] == jnp.arange(n)[:, None]) & kept[None, :]
+        init_mask = det_active & ~jnp.any(took, axis=-1)
+        rec = {
+            "trk_frame": state.feature["t"],
+            "trk_det": state.feature["n"],
+            "positive": positive & pair_mask,
+            "pair_mask": pair_mask,
+            "d_mah": jnp.where(pair_mask, d_mah, 0.0).astype(jnp.float32),
+            "init_target": near_det.astype(jnp.float32),
+            "init_mask": init_mask,
+        }
+        return new_state, rec
+
+    _, recs = jax.lax.scan(body, state, (dets, src, gt, gt_prev))
+    return recs
+
+
+@functools.partial(jax.jit, static_argnames=("config", "pcfg"))
+def _record_batch(params, dets, gt, config, pcfg):
+    return jax.vmap(lambda d, g: _record_scene(params, d, g, config, pcfg))(dets, gt)
+
+
+def record_pairs(
+    params: TrackerParams,
+    dets: Detections,
+    gts: Sequence[SceneGT],
+    config: TrackerConfig,
+    pcfg: PairConfig = PairConfig(),
+    scene_chunk: int = 32,
+) -> PairDataset:
+    """Run the baseline tracker over a padded batch of scenes and record the training examples.
+
+    Args:
+      params: baseline tracker parameters (Mahalanobis distance expected: D_mah is what G3 combines).
+      dets: Detections [S, T, N, ...] (NumPy or jnp).
+      gts: S SceneGT records in the same tracking frame.
+      config: static tracker config.
+      pcfg: recording settings.
+      scene_chunk: scenes per compiled call (bounds memory; the last chunk is padded).
+    Returns:
+      PairDataset of the frames that hold at least one recorded pair or G4 target.
+    """
+    num_s, num_t = np.asarray(dets.frame_valid).shape
+    gt = pad_gt(gts, num_t)
+    chunks = []
+    for lo in range(0, num_s, scene_chunk):
+        idx = np.arange(lo, lo + scene_chunk) % num_s  # pad the last chunk by wrapping: one compile
+        sub = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[idx]), dets)
+        gsub = {k: jnp.asarray(v[idx]) for k, v in gt.items()}
+        rec = jax.device_get(_record_batch(params, sub, gsub, config, pcfg))
+        keep = min(scene_chunk, num_s - lo)
+        chunks.append({k: v[:keep] for k, v in rec.items()})
+    rec = {k: np.concatenate([c[k] for c in chunks], axis=0) for k in chunks[0]}
+    scene, frame = np.meshgrid(np.arange(num_s, dtype=np.int32), np.arange(num_t, dtype=np.int32), indexing="ij")
+    flat = {k: v.reshape(num_s * num_t, *v.shape[2:]) for k, v in rec.items()}
+    useful = flat["pair_mask"].any(axis=(1, 2)) | flat["init_mask"].any(axis=1)
+    return PairDataset(
+        scene=scene.reshape(-1)[useful],
+        frame=frame.reshape(-1)[useful],
+        trk_frame=np.maximum(flat["trk_frame"][useful], 0).astype(np.int32),
+        trk_det=np.maximum(flat["trk_det"][useful], 0).astype(np.int32),
+        positive=flat["positive"][useful],
+        pair_mask=flat["pair_mask"][useful],
+        d_mah=flat["d_mah"][useful],
+        init_target=flat["init_target"][useful],
+        init_mask=flat["init_mask"][useful],
+    )

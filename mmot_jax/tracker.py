@@ -1,0 +1,335 @@
+"""The PT-2020 probabilistic 3D tracker as pure JAX functions: ``init_state``, ``step``, ``track_scene``
+(``lax.scan`` over frames) and ``track_batch`` (``vmap`` over scenes, one compiled call).
+
+Usage::
+
+    out = track_batch(params, dets, config)          # dets: Detections with a leading S axis
+    # out: TrackOutputs [S, T, M, ...]; write out.box[s, t, out.reported[s, t]] with out.track_id.
+
+``params`` (TrackerParams) are traced: a sweep over thresholds is ``jax.vmap`` over a params axis, e.g.
+``jax.vmap(lambda p: track_batch(p, dets, config))(stacked_params)``. ``config`` (TrackerConfig) and
+``hooks`` are static: changing them recompiles.
+
+Hooks for learned modules (all optional; identity and zero cost when unused)
+--------------------------------------------------------------------------
+Pass ``det_feat``, a pytree aligned with the detections (leaves [T, N, ...] per scene, [S, T, N, ...]
+for ``track_batch``), and a static :class:`Hooks`. Each track stores a feature pytree (leaves [M, ...],
+``TrackState.feature``): set to the detection's feature at birth and, on a match, replaced by the
+matched detection's feature (or ``hooks.update_feature(trk_row, det_row)`` per slot, vmapped). Network
+weights go in ``hook_params`` (a traced pytree, e.g. flax params), reachable as ``ctx.hook_params``.
+
+- ``hooks.combine_cost(D, det_feat, trk_feat, ctx) -> D``: D [N, M] raw cost of ``config.distance``
+  (before gating), det_feat leaves [N, ...], trk_feat leaves [M, ...], ctx a :class:`CostContext`.
+  The returned cost is gated with the same rule (cost < threshold) and masked by validity and class.
+- ``hooks.birth_prob(det_feat, ctx) -> [N]``: probability that an unmatched active detection starts a
+  track; a track is born iff P > :data:`BIRTH_PROB_THRESHOLD`. (ctx is passed so that traced network
+  weights reach the hook; ctx.det_to_trk tells which detections were matched.)
+- ``hooks.update_feature(trk_row, det_row) -> trk_row``: per-slot feature update on a match.
+
+Hooks must be hashable (plain functions or frozen dataclasses) because they are static arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mmot_jax import distances, kalman, lifecycle, matching
+from mmot_jax.errors import InputError
+from mmot_jax.lifecycle import TrackState
+from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, Detections, TrackerConfig, TrackerParams, TrackOutputs
+
+BIRTH_PROB_THRESHOLD = 0.5  # hooks.birth_prob > this starts a track
+
+__all__ = [
+    "BIRTH_PROB_THRESHOLD",
+    "CostContext",
+    "Hooks",
+    "NO_HOOKS",
+    "TrackState",
+    "init_state",
+    "step",
+    "track_batch",
+    "track_scene",
+    "validate_detections",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class Hooks:
+    """Static callables through which the learned modules plug in (see the module docstring)."""
+
+    combine_cost: Callable | None = None  # (D[N,M], det_feat, trk_feat, ctx) -> D[N,M]
+    birth_prob: Callable | None = None  # (det_feat, ctx) -> [N] probability
+    update_feature: Callable | None = None  # (trk_row, det_row) -> trk_row; default: replace
+
+
+NO_HOOKS = Hooks()
+
+
+@struct.dataclass
+class CostContext:
+    """What a cost / birth hook may look at in one frame (one scene)."""
+
+    det_obs: jax.Array  # [N, 9] detection observations
+    det_score: jax.Array  # [N]
+    det_label: jax.Array  # [N] int32
+    det_active: jax.Array  # [N] bool valid and score >= min_score
+    trk_mean: jax.Array  # [M, 11] predicted track means
+    trk_cov: jax.Array  # [M, 11, 11] predicted track covariances
+    o_hat: jax.Array  # [M, 9] predicted observations
+    innovation_cov: jax.Array  # [M, 9, 9] S per track (masked rows identity-padded)
+    trk_label: jax.Array  # [M] int32
+    trk_valid: jax.Array  # [M] bool
+    det_to_trk: jax.Array  # [N] int32 matches (UNMATCHED before matching)
+    hook_params: Any  # traced weights of the learned modules
+
+
+def _feature_rows(det_feat: Any, capacity: int) -> Any:
+    """Zero track-feature table [M, ...] from a per-frame detection feature pytree [N, ...]."""
+    if det_feat is None:
+        return None
+    return jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape[1:], x.dtype), det_feat)
+
+
+def init_state(params: TrackerParams, config: TrackerConfig, feature_template: Any = None) -> TrackState:
+    """Empty track table of one scene.
+
+    Args:
+      params: tracker parameters (the float dtype of P0 sets the state dtype).
+      config: static tracker config (capacity M).
+      feature_template: optional per-frame detection feature pytree (leaves [N, ...]); tracks then
+        store zero-initialised features of shape [M, ...].
+    Returns:
+      TrackState with capacity M and no live track.
+    """
+    return lifecycle.empty_state(
+        config.capacity, params.P0.dtype, _feature_rows(feature_template, config.capacity)
+    )
+
+
+def _gather_rows(tree: Any, index: jax.Array) -> Any:
+    """Rows of a pytree of [N, ...] leaves at index [M] (clipped; callers mask invalid rows)."""
+    return jax.tree.map(lambda x: x[jnp.clip(index, 0, max(x.shape[0] - 1, 0))], tree)
+
+
+def _frame_outputs(state: TrackState, report: jax.Array, det_index: jax.Array, overflow) -> TrackOutputs:
+    live = state.valid
+    box = jnp.where(live[:, None], state.mean[:, :BOX_DIM], 0.0)
+    vel = jnp.where(live[:, None], state.mean[:, kalman.VEL : kalman.VEL + 2], 0.0)
+    return TrackOutputs(
+        box=box,
+        vel=vel,
+        track_id=jnp.where(live, state.track_id, NO_ID),
+        score=jnp.where(live, state.score, 0.0),
+        label=state.label,
+        reported=report,
+        det_index=det_index,
+        overflow=overflow,
+    )
+
+
+def _step_valid(params, state, frame, config, hooks, det_feat, hook_params):
+    """One frame of a real (not padded) frame; see :func:`step`."""
+    dtype = state.mean.dtype
+    m = config.capacity
+    A = kalman.transition_matrix(dtype)
+    H = kalman.observation_matrix(dtype)
+    obs_mask = params.obs_mask.astype(dtype)
+    det_obs = jnp.concatenate([frame.box, frame.vel], axis=-1).astype(dtype)
+    det_active = frame.valid & (frame.score >= params.min_score)
+
+    prev_xy = state.mean[:, :2]
+    state = lifecycle.predict_tracks(state, A, params.Q)
+    o_hat, s = jax.vmap(kalman.innovation, in_axes=(0, 0, None, 0, None))(
+        state.mean, state.cov, H, params.R[state.label], obs_mask
+    )
+    cost = distances.raw_cost_matrix(config.distance, det_obs, o_hat, s, prev_xy, obs_mask)
+    ctx = CostContext(
+        det_obs=det_obs,
+        det_score=frame.score,
+        det_label=frame.label,
+        det_active=det_active,
+        trk_mean=state.mean,
+        trk_cov=state.cov,
+        o_hat=o_hat,
+        innovation_cov=s,
+        trk_label=state.label,
+        trk_valid=state.valid,
+        det_to_trk=jnp.full(frame.valid.shape, matching.UNMATCHED, jnp.int32),
+        hook_params=hook_params,
+    )
+    if hooks.combine_cost is not None:
+        cost = hooks.combine_cost(cost, det_feat, state.feature, ctx)
+    gate = distances.gate_for(config.distance, params.threshold, params.centre_gate, state.label)
+    admissible = distances.admissible_pairs(cost, gate, frame.label, det_active, state.label, state.valid)
+    masked = distances.mask_costs(cost, admissible)
+    det_to_trk, trk_to_det = matching.match(config.matcher, masked, admissible)
+
+    state = lifecycle.update_matched(state, trk_to_det, det_obs, frame.score, H, params.R, obs_mask)
+    matched = trk_to_det != matching.UNMATCHED
+    if state.feature is not None:
+        det_rows = _gather_rows(det_feat, trk_to_det)
+        upd = hooks.update_feature
+        new_rows = det_rows if upd is None else jax.vmap(upd)(state.feature, det_rows)
+        state = state.replace(feature=lifecycle._where_rows(matched, new_rows, state.feature))
+
+    state = lifecycle.delete_dead(state, params.max_age)
+    want = det_active & (det_to_trk == matching.UNMATCHED)
+    if hooks.birth_prob is not None:
+        want = want & (hooks.birth_prob(det_feat, ctx.replace(det_to_trk=det_to_trk)) > BIRTH_PROB_THRESHOLD)
+    state, slot, overflow = lifecycle.birth(
+        state, want, det_obs, frame.score, frame.label, params.P0, obs_mask
+    )
+    born = lifecycle.born_from(slot, m)
+    if state.feature is not None:
+        state = state.replace(
+            feature=lifecycle._where_rows(born != NO_DET, _gather_rows(det_feat, born), state.feature)
+        )
+    report = lifecycle.reported(state, params.max_age, params.min_hits)
+    det_index = jnp.where(matched, trk_to_det, born)
+    out = _frame_outputs(state, report, det_index, overflow)
+    return state.replace(frame_index=state.frame_index + 1), out
+
+
+def step(
+    params: TrackerParams,
+    state: TrackState,
+    frame: Detections,
+    config: TrackerConfig,
+    hooks: Hooks = NO_HOOKS,
+    det_feat: Any = None,
+    hook_params: Any = None,
+) -> tuple[TrackState, TrackOutputs]:
+    """Track one frame of one scene (streaming use; ``track_scene`` scans it).
+
+    A padded frame (``frame.frame_valid`` False) leaves the state unchanged and reports nothing.
+
+    Args:
+      params: tracker parameters (traced).
+      state: track table before the frame.
+      frame: Detections of one frame, no T axis: box [N, 7], vel [N, 2], score [N], label [N],
+        valid [N], frame_valid [].
+      config: static tracker config.
+      hooks: static learned-module hooks.
+      det_feat: optional pytree of [N, ...] detection features.
+      hook_params: optional traced weights for the hooks.
+    Returns:
+      (state after the frame, TrackOutputs of this frame without the T axis: box [M, 7], vel [M, 2],
+       track_id [M], score [M], label [M], reported [M], det_index [M] (the detection that updated or
+       created the track, NO_DET otherwise), overflow [] births that did not fit).
+    """
+    new_state, out = _step_valid(params, state, frame, config, hooks, det_feat, hook_params)
+    keep = frame.frame_valid
+    new_state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_state, state)
+    out = out.replace(
+        reported=out.reported & keep,
+        det_index=jnp.where(keep, out.det_index, NO_DET),
+        overflow=jnp.where(keep, out.overflow, 0),
+    )
+    return new_state, out
+
+
+def track_scene(
+    params: TrackerParams,
+    dets: Detections,
+    config: TrackerConfig,
+    hooks: Hooks = NO_HOOKS,
+    det_feat: Any = None,
+    hook_params: Any = None,
+) -> TrackOutputs:
+    """Track one padded scene: ``lax.scan`` of :func:`step` over its T frames.
+
+    Args:
+      params: tracker parameters.
+      dets: Detections of one scene (box [T, N, 7], ...).
+      config: static tracker config.
+      hooks: static learned-module hooks.
+      det_feat: optional pytree of [T, N, ...] detection features.
+      hook_params: optional traced weights for the hooks.
+    Returns:
+      TrackOutputs [T, M, ...] (overflow [T]).
+    """
+    template = None if det_feat is None else jax.tree.map(lambda x: x[0], det_feat)
+    state = init_state(params, config, template)
+
+    def body(state, xs):
+        frame, feat = xs
+        return step(params, state, frame, config, hooks, feat, hook_params)
+
+    _, outs = jax.lax.scan(body, state, (dets, det_feat))
+    return outs
+
+
+@functools.partial(jax.jit, static_argnames=("config", "hooks"))
+def _track_batch(params, dets, config, hooks, det_feat, hook_params):
+    fn = functools.partial(track_scene, config=config, hooks=hooks, hook_params=hook_params)
+    return jax.vmap(lambda d, f: fn(params, d, det_feat=f))(dets, det_feat)
+
+
+def track_batch(
+    params: TrackerParams,
+    dets: Detections,
+    config: TrackerConfig,
+    hooks: Hooks = NO_HOOKS,
+    det_feat: Any = None,
+    hook_params: Any = None,
+) -> TrackOutputs:
+    """Track a padded batch of scenes in one compiled call (jit over vmap of :func:`track_scene`).
+
+    Concrete (host or device) inputs are validated first (:func:`validate_detections`).
+
+    Args:
+      params: tracker parameters shared by all scenes.
+      dets: Detections with a leading scene axis (box [S, T, N, 7], ..., frame_valid [S, T]).
+      config: static tracker config.
+      hooks: static learned-module hooks.
+      det_feat: optional pytree of [S, T, N, ...] detection features.
+      hook_params: optional traced weights for the hooks.
+    Returns:
+      TrackOutputs [S, T, M, ...] (overflow [S, T]).
+    """
+    if not isinstance(dets.box, jax.core.Tracer):
+        validate_detections(dets, config)
+    return _track_batch(params, dets, config, hooks, det_feat, hook_params)
+
+
+def validate_detections(dets: Detections, config: TrackerConfig, source: str = "detections") -> None:
+    """Host-side checks of padded detections before they enter jit (errors there would be silent).
+
+    Args:
+      dets: Detections of one scene or a batch (any leading axes).
+      config: tracker config (num_classes).
+      source: name of the input (file) for the message.
+    Raises:
+      InputError naming the field and the first offending index.
+    """
+    valid = np.asarray(dets.valid, bool)
+    fields = {"box": dets.box, "vel": dets.vel, "score": dets.score}
+    for name, arr in fields.items():
+        arr = np.asarray(arr)
+        bad = ~np.isfinite(arr)
+        if arr.ndim > valid.ndim:
+            bad = bad.reshape(valid.shape + (-1,)).any(-1)
+        bad &= valid
+        if bad.any():
+            raise InputError(f"{source}: field {name!r} is not finite at index {tuple(np.argwhere(bad)[0])}")
+    label = np.asarray(dets.label)
+    bad = valid & ((label < 0) | (label >= config.num_classes))
+    if bad.any():
+        idx = tuple(np.argwhere(bad)[0])
+        raise InputError(
+            f"{source}: field 'label' = {label[idx]} at index {idx} is outside [0, {config.num_classes})"
+        )
+    size = np.asarray(dets.box)[..., 4:7]
+    bad = valid & (size <= 0).any(-1)
+    if bad.any():
+        idx = tuple(np.argwhere(bad)[0])
+        raise InputError(f"{source}: field 'box' has a non-positive size (l, w, h) at index {idx}")

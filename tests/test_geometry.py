@@ -1,0 +1,217 @@
+"""Rotated-box geometry against shapely polygons and hand-computed cases."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from mmot_jax import geometry
+
+NUM_RANDOM_PAIRS = 3000
+ATOL_F32 = 1e-5
+ATOL_F64 = 1e-9
+
+
+def _corners_np(box: np.ndarray) -> np.ndarray:
+    """Independent float64 BEV corners of one box (x, y, z, yaw, l, w, h) -> [4, 2]."""
+    c, s = math.cos(box[3]), math.sin(box[3])
+    hl, hw = box[4] / 2, box[5] / 2
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    return local @ np.array([[c, s], [-s, c]]) + box[:2]
+
+
+def _reference(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
+    """(BEV IoU, 3D IoU, AB3DMOT 3D GIoU) of one pair from shapely polygons."""
+    pa, pb = Polygon(_corners_np(a)), Polygon(_corners_np(b))
+    inter = pa.intersection(pb).area
+    lo_a, hi_a = a[2] - a[6] / 2, a[2] + a[6] / 2
+    lo_b, hi_b = b[2] - b[6] / 2, b[2] + b[6] / 2
+    overlap = max(0.0, min(hi_a, hi_b) - max(lo_a, lo_b))
+    enclosing = max(hi_a, hi_b) - min(lo_a, lo_b)
+    i3 = inter * overlap
+    u3 = a[4] * a[5] * a[6] + b[4] * b[5] * b[6] - i3
+    c3 = pa.union(pb).convex_hull.area * enclosing
+    return inter / (pa.area + pb.area - inter), i3 / u3, i3 / u3 - (c3 - u3) / c3
+
+
+def _random_pairs(seed: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Random overlapping-ish pairs, with identical, parallel and perpendicular subsets."""
+    rng = np.random.default_rng(seed)
+
+    def boxes() -> np.ndarray:
+        b = np.zeros((n, 7))
+        b[:, 0:2] = rng.uniform(-3, 3, (n, 2))
+        b[:, 2] = rng.uniform(-1, 1, n)
+        b[:, 3] = rng.uniform(-4, 4, n)
+        b[:, 4:7] = rng.uniform(0.3, 5, (n, 3))
+        return b
+
+    a, b = boxes(), boxes()
+    k = n // 10
+    b[:k] = a[:k]  # identical
+    b[k : 2 * k, 3] = a[k : 2 * k, 3]  # parallel
+    b[2 * k : 3 * k, 3] = a[2 * k : 3 * k, 3] + np.pi / 2  # perpendicular
+    b[3 * k : 4 * k, :2] = a[3 * k : 4 * k, :2]  # same centre, other yaw/size
+    return a, b
+
+
+@pytest.fixture(scope="module")
+def random_case() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    a, b = _random_pairs(0, NUM_RANDOM_PAIRS)
+    ref = np.array([_reference(x, y) for x, y in zip(a, b, strict=True)])
+    return a, b, ref
+
+
+PAIR_FUNCS = (geometry.iou_bev_pairs, geometry.iou_3d_pairs, geometry.giou_3d_pairs)
+
+
+@pytest.mark.parametrize("which", [0, 1, 2], ids=["bev", "iou3d", "giou3d"])
+def test_random_pairs_float32_match_shapely(random_case, which):
+    a, b, ref = random_case
+    got = np.asarray(jax.jit(PAIR_FUNCS[which])(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)))
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, ref[:, which], atol=ATOL_F32)
+
+
+@pytest.mark.parametrize("which", [0, 1, 2], ids=["bev", "iou3d", "giou3d"])
+def test_random_pairs_float64_match_shapely(random_case, which):
+    a, b, ref = random_case
+    with jax.enable_x64(True):
+        got = np.asarray(PAIR_FUNCS[which](jnp.asarray(a), jnp.asarray(b)))
+        assert got.dtype == np.float64
+    np.testing.assert_allclose(got, ref[:, which], atol=ATOL_F64)
+
+
+def test_matrices_equal_pairs_and_shapely():
+    rng = np.random.default_rng(1)
+
+    def boxes(n: int) -> np.ndarray:
+        parts = [rng.uniform(-2, 2, (n, 3)), rng.uniform(-4, 4, (n, 1)), rng.uniform(0.5, 4, (n, 3))]
+        return np.concatenate(parts, axis=1)
+
+    a, b = boxes(7), boxes(5)
+    ref = np.array([[_reference(x, y) for y in b] for x in a])  # [7, 5, 3]
+    mats = (geometry.iou_bev_matrix, geometry.iou_3d_matrix, geometry.giou_3d_matrix)
+    for k, fn in enumerate(mats):
+        got = np.asarray(fn(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)))
+        assert got.shape == (7, 5)
+        np.testing.assert_allclose(got, ref[..., k], atol=ATOL_F32)
+
+
+@pytest.mark.parametrize("n,m", [(0, 0), (0, 3), (3, 0), (1, 1), (1, 4)])
+def test_matrix_shapes_including_empty(n, m):
+    a = jnp.ones((n, 7))
+    b = jnp.ones((m, 7))
+    for fn in (geometry.iou_bev_matrix, geometry.iou_3d_matrix, geometry.giou_3d_matrix):
+        assert fn(a, b).shape == (n, m)
+
+
+def _box(x=0.0, y=0.0, z=0.0, yaw=0.0, l=2.0, w=2.0, h=2.0):  # noqa: E741
+    return np.array([x, y, z, yaw, l, w, h], np.float32)
+
+
+# Hand-computed cases: (box a, box b, BEV IoU, 3D IoU, GIoU).
+HAND_CASES = {
+    "identical": (_box(), _box(), 1.0, 1.0, 1.0),
+    # Unit overlap of two 2x2 squares shifted by 1 in x: I = 2, U = 6, hull = 3 x 2 = 6.
+    "half_shift": (_box(), _box(x=1.0), 2 / 6, 2 / 6, 2 / 6),
+    # Touching along an edge: I = 0, hull = 4 x 2 = 8 = union.
+    "touching": (_box(), _box(x=2.0), 0.0, 0.0, 0.0),
+    # Disjoint by a gap of 2: hull 6 x 2 = 12, union 8 -> GIoU = -4/12.
+    "disjoint": (_box(), _box(x=4.0), 0.0, 0.0, -4 / 12),
+    # Square rotated by 45 deg on a square of the same centre: octagon area 8(sqrt2 - 1).
+    "rot45": (
+        _box(),
+        _box(yaw=math.pi / 4),
+        8 * (math.sqrt(2) - 1) / (8 - 8 * (math.sqrt(2) - 1)),
+        8 * (math.sqrt(2) - 1) / (8 - 8 * (math.sqrt(2) - 1)),
+        None,
+    ),
+    # Contained: 1x1 inside 2x2, heights equal: I = 1*2, U = 8.
+    "contained": (_box(), _box(l=1.0, w=1.0), 0.25, 0.25, 0.25),
+    # Same BEV box, vertical shift of half the height: overlap 1 of 2 -> 3D IoU = 4 / (16 - 4).
+    "vertical_shift": (_box(), _box(z=1.0), 1.0, 4 / 12, 4 / 12 - (12 - 12) / 12),
+    # Yaw by pi is the same rectangle.
+    "yaw_pi": (_box(l=4.0, w=1.0), _box(l=4.0, w=1.0, yaw=math.pi), 1.0, 1.0, 1.0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(HAND_CASES))
+def test_hand_cases(name):
+    a, b, bev, iou3d, giou = HAND_CASES[name]
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    np.testing.assert_allclose(geometry.iou_bev_pairs(a, b), bev, atol=ATOL_F32)
+    np.testing.assert_allclose(geometry.iou_3d_pairs(a, b), iou3d, atol=ATOL_F32)
+    if giou is not None:
+        np.testing.assert_allclose(geometry.giou_3d_pairs(a, b), giou, atol=ATOL_F32)
+    # Symmetry.
+    np.testing.assert_allclose(geometry.iou_3d_pairs(b, a), iou3d, atol=ATOL_F32)
+
+
+def test_zero_size_padding_boxes_are_finite_zero():
+    pad = jnp.zeros((3, 7))
+    real = jnp.asarray(np.stack([_box(), _box(x=0.5), _box(yaw=1.0)]))
+    for fn in (geometry.iou_bev_matrix, geometry.iou_3d_matrix):
+        for x, y in ((pad, pad), (pad, real), (real, pad)):
+            out = np.asarray(fn(x, y))
+            assert np.all(np.isfinite(out)) and np.all(out == 0.0)
+    out = np.asarray(geometry.giou_3d_matrix(pad, real))
+    assert np.all(np.isfinite(out))
+    # A zero-size box inside another box: intersection 0, enclosing = union = the real box -> 0.
+    np.testing.assert_allclose(out, 0.0, atol=ATOL_F32)
+
+
+def test_far_from_origin_float32():
+    # Pair-centred arithmetic keeps float32 exact enough at kilometre offsets.
+    a = _box(x=2000.0, y=-1500.0, yaw=0.3, l=4.5, w=1.9, h=1.6)
+    b = _box(x=2000.7, y=-1500.2, yaw=0.35, l=4.4, w=1.8, h=1.5)
+    ref = _reference(a.astype(np.float64), b.astype(np.float64))
+    got = [float(f(jnp.asarray(a), jnp.asarray(b))) for f in PAIR_FUNCS]
+    np.testing.assert_allclose(got, ref, atol=1e-4)
+
+
+def test_jit_vmap_consistent():
+    a, b = _random_pairs(2, 40)
+    a = jnp.asarray(a.reshape(4, 10, 7), jnp.float32)
+    b = jnp.asarray(b.reshape(4, 10, 7), jnp.float32)
+    batched = jax.vmap(geometry.iou_3d_matrix)(a, b)  # [4, 10, 10]
+    for s in range(4):
+        np.testing.assert_allclose(batched[s], geometry.iou_3d_matrix(a[s], b[s]), atol=1e-6)
+
+
+def test_box_corners_bev():
+    box = jnp.asarray(_box(x=1.0, y=2.0, yaw=math.pi / 2, l=4.0, w=2.0))
+    corners = np.asarray(geometry.box_corners_bev(box))
+    # Length axis along +y after a quarter turn: front-left corner at (x - w/2, y + l/2).
+    np.testing.assert_allclose(corners, [[0.0, 4.0], [0.0, 0.0], [2.0, 0.0], [2.0, 4.0]], atol=1e-6)
+    # Counter-clockwise: positive shoelace area.
+    x, y = corners[:, 0], corners[:, 1]
+    assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0
+
+
+def test_box_corners_batched_shape():
+    assert geometry.box_corners_bev(jnp.zeros((2, 3, 7))).shape == (2, 3, 4, 2)
+
+
+@pytest.mark.parametrize(
+    "angle,expected",
+    [(0.0, 0.0), (math.pi, -math.pi), (-math.pi, -math.pi), (3 * math.pi, -math.pi), (7.0, 7.0 - 2 * math.pi),
+     (-3.9, -3.9 + 2 * math.pi), (1.0, 1.0)],
+)
+def test_wrap_angle(angle, expected):
+    with jax.enable_x64(True):
+        got = float(geometry.wrap_angle(jnp.asarray(angle)))
+    assert -math.pi <= got < math.pi
+    assert got == pytest.approx(expected, abs=1e-12)
+
+
+def test_wrap_angle_range_float32():
+    a = jnp.linspace(-50.0, 50.0, 10001, dtype=jnp.float32)
+    w = np.asarray(geometry.wrap_angle(a))
+    assert np.all(w >= -np.float32(math.pi)) and np.all(w < np.float32(math.pi))
+    np.testing.assert_allclose(np.cos(w), np.cos(np.asarray(a)), atol=1e-4)

@@ -1,0 +1,317 @@
+"""nuScenes tracking metrics: equivalence with nuscenes-devkit 1.2.0 on randomised cases, bad input.
+
+The reference is the devkit's own code (tests/devkit_scripts/nusc_tracking_reference.py, run in the
+devkit venv through a subprocess, all cases in ONE call to pay its import once).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mmot_jax.classes import NUSCENES_CLASSES
+from mmot_jax.errors import InputError
+from mmot_jax.metrics.nuscenes import METRIC_NAMES, TrackingMetricsConfig, evaluate
+
+REFERENCE_SCRIPT = Path(__file__).parent / "devkit_scripts" / "nusc_tracking_reference.py"
+TOLERANCE = 1e-4
+COUNT_METRICS = frozenset({"gt", "tp", "fp", "fn", "ids", "frag", "mt", "ml"})
+FRAME_PERIOD_US = 500_000
+FRAME_JITTER_US = 20_000  # uneven sample spacing makes the interpolation weights non-trivial
+CLASS_WEIGHTS = {"car": 0.4, "pedestrian": 0.3, "truck": 0.1, "bicycle": 0.05, "motorcycle": 0.05,
+                 "trailer": 0.1, "bus": 0.0}
+NO_PRED_CLASS = "trailer"  # GT but no predictions
+NO_GT_CLASS = "bus"  # predictions but no GT
+
+
+def _quat(yaw: float) -> list[float]:
+    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+def make_case(seed: int, n_scenes: int = 3, n_frames: int = 15, n_objects: int = 8,
+              noise: float = 0.5, origin_scale: float = 1500.0) -> tuple[dict, dict]:
+    """A random GT JSON and a noisy tracking submission derived from it.
+
+    The submission has misses, position noise (some beyond the 2 m gate), id switches, fragments
+    (gaps inside predicted tracks, which the devkit interpolates), low-score false-positive tracks,
+    boxes beyond the class ranges, a class with GT and no predictions, a class with predictions and no
+    GT, and GT boxes with num_pts == 0. Pedestrians come in tight groups so that the Hungarian step
+    meets real multi-object components.
+
+    Args:
+      seed: RNG seed.
+      n_scenes, n_frames: scenes and frames per scene.
+      n_objects: GT objects per scene (groups add a few).
+      noise: prediction position noise (metres, std).
+      origin_scale: global coordinates are offset by up to this (metres), like nuScenes maps.
+
+    Returns:
+      (pred submission dict, GT JSON dict).
+    """
+    rng = np.random.default_rng(seed)
+    names = list(CLASS_WEIGHTS)
+    weights = np.array([CLASS_WEIGHTS[n] for n in names])
+    gt = {"scenes": {}, "frames": {}, "ego_poses": {}}
+    results: dict[str, list] = {}
+    for s in range(n_scenes):
+        scene = f"scene-{seed}-{s}"
+        n_f = int(rng.integers(max(2, n_frames - 3), n_frames + 1))
+        t0 = int(rng.integers(1_000_000, 9_000_000)) * 1000
+        times = t0 + np.arange(n_f) * FRAME_PERIOD_US + rng.integers(-FRAME_JITTER_US, FRAME_JITTER_US, n_f)
+        tokens = [f"{scene}-t{i}" for i in range(n_f)]
+        origin = rng.uniform(-origin_scale, origin_scale, 2)
+        ego_vel = rng.uniform(-4, 4, 2)
+        ego = origin[None, :] + np.arange(n_f)[:, None] * ego_vel[None, :]
+        gt["frames"][scene] = [{"sample_token": tok, "timestamp": int(t), "frame_index": i}
+                               for i, (tok, t) in enumerate(zip(tokens, times, strict=True))]
+        for i, tok in enumerate(tokens):
+            gt["ego_poses"][tok] = [float(ego[i, 0]), float(ego[i, 1]), 0.0]
+            results[tok] = []
+        boxes = []
+        objects = []
+        for _ in range(n_objects):
+            name = str(rng.choice(names, p=weights / weights.sum()))
+            objects.append((name, rng.uniform(-55, 55, 2)))
+            if name == "pedestrian" and rng.random() < 0.7:
+                for _ in range(int(rng.integers(1, 4))):
+                    objects.append((name, objects[-1][1] + rng.normal(0, 1.0, 2)))
+        next_pred_id = 0
+        for o, (name, start) in enumerate(objects):
+            first = int(rng.integers(0, n_f - 1))
+            last = int(rng.integers(first + 1, n_f + 1))
+            vel = rng.normal(0, 1.5 if name != "pedestrian" else 0.5, 2)
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            size = [float(v) for v in rng.uniform(0.5, 3.0, 3)]
+            gt_id = f"{scene}-obj{o}"
+            pred_id = f"trk{next_pred_id}"
+            next_pred_id += 1
+            track_score = float(rng.uniform(0.3, 1.0))
+            gap = (-1, -1)
+            if rng.random() < 0.3 and last - first > 4:
+                g0 = int(rng.integers(first + 1, last - 2))
+                gap = (g0, g0 + int(rng.integers(1, 3)))
+            switch_at = int(rng.integers(first + 1, last)) if rng.random() < 0.25 and last - first > 2 else -1
+            for i in range(first, last):
+                pos = ego[first] + start + vel * (i - first)
+                num_pts = 0 if rng.random() < 0.05 else int(rng.integers(1, 200))
+                boxes.append({"sample_token": tokens[i], "timestamp": int(times[i]), "frame_index": i,
+                              "translation": [float(pos[0]), float(pos[1]), 1.0], "size": size,
+                              "rotation": _quat(yaw), "velocity": [float(vel[0]), float(vel[1])],
+                              "tracking_id": gt_id, "tracking_name": name, "num_pts": num_pts})
+                if name == NO_PRED_CLASS or gap[0] <= i <= gap[1] or rng.random() < 0.1:
+                    continue
+                if i == switch_at:
+                    pred_id = f"trk{next_pred_id}"
+                    next_pred_id += 1
+                p = pos + rng.normal(0, noise, 2)
+                results[tokens[i]].append(_pred_box(tokens[i], p, size, yaw, vel, pred_id, name,
+                                                    track_score + rng.normal(0, 0.05)))
+        # Two pedestrians side by side and one track that hops from one to the other and then sits
+        # between them: both objects were last matched to it, motmetrics' carry-forward conflict.
+        if n_f >= 4:
+            first = int(rng.integers(0, n_f - 3))
+            base = ego[first] + rng.uniform(-30, 30, 2)
+            vel = rng.normal(0, 0.5, 2)
+            pred_id = f"trk{next_pred_id}"
+            next_pred_id += 1
+            for i in range(first, n_f):
+                hop = i - first
+                # 3 m apart while the track hops (out of the 2 m gate of the other), then 0.8 m.
+                apart = np.array([3.0 if hop <= 1 else 0.8, 0.0])
+                pair = [base + vel * hop, base + vel * hop + apart]
+                for j, pos in enumerate(pair):
+                    boxes.append({"sample_token": tokens[i], "timestamp": int(times[i]), "frame_index": i,
+                                  "translation": [float(pos[0]), float(pos[1]), 1.0], "size": [0.6, 0.6, 1.7],
+                                  "rotation": _quat(0.0), "velocity": [float(vel[0]), float(vel[1])],
+                                  "tracking_id": f"{scene}-pair{j}", "tracking_name": "pedestrian",
+                                  "num_pts": 5})
+                p = pair[0] if hop == 0 else pair[1] if hop == 1 else (pair[0] + pair[1]) / 2
+                results[tokens[i]].append(_pred_box(tokens[i], p + rng.normal(0, 0.05, 2), [0.6, 0.6, 1.7],
+                                                    0.0, vel, pred_id, "pedestrian", 0.9))
+        # A few prediction boxes change class for one frame or carry num_pts == 0 (dropped).
+        for tok in tokens:
+            for box in results[tok]:
+                u = rng.random()
+                if u < 0.02 and box["tracking_name"] not in (NO_GT_CLASS, NO_PRED_CLASS):
+                    box["tracking_name"] = "car" if box["tracking_name"] != "car" else "truck"
+                elif u < 0.04:
+                    box["num_pts"] = 0
+        # Low-score false-positive tracks, some of a class without GT, some with a gap.
+        for _ in range(max(1, n_objects // 2)):
+            name = NO_GT_CLASS if rng.random() < 0.3 else str(rng.choice(["car", "pedestrian", "truck"]))
+            first = int(rng.integers(0, n_f))
+            length = int(rng.integers(1, 5))
+            pos = ego[first] + rng.uniform(-45, 45, 2)
+            pred_id = f"trk{next_pred_id}"
+            next_pred_id += 1
+            score = float(rng.uniform(0.0, 0.4))
+            for i in range(first, min(n_f, first + length)):
+                if length > 2 and i == first + 1:
+                    continue
+                results[tokens[i]].append(_pred_box(tokens[i], pos + rng.normal(0, 0.3, 2), [2.0, 4.0, 1.5],
+                                                    0.0, np.zeros(2), pred_id, name, score))
+        rng.shuffle(boxes)
+        gt["scenes"][scene] = boxes
+    for tok in results:
+        order = rng.permutation(len(results[tok]))
+        results[tok] = [results[tok][j] for j in order]
+    pred = {"meta": {"use_lidar": True, "use_camera": False, "use_radar": False, "use_map": False,
+                     "use_external": False}, "results": results}
+    return pred, gt
+
+
+def _pred_box(token, pos, size, yaw, vel, track_id, name, score) -> dict:
+    return {"sample_token": token, "translation": [float(pos[0]), float(pos[1]), 1.0], "size": list(size),
+            "rotation": _quat(yaw), "velocity": [float(vel[0]), float(vel[1])], "tracking_id": track_id,
+            "tracking_name": name, "tracking_score": float(np.clip(score, 0.0, 1.0))}
+
+
+def run_devkit(devkit_python: Path, cases: list[dict], tmp_path: Path) -> dict:
+    """Run the devkit reference on [{"name", "pred", "gt"}] in one subprocess."""
+    cases_path, out_path = tmp_path / "cases.json", tmp_path / "devkit_out.json"
+    cases_path.write_text(json.dumps(cases))
+    subprocess.run([str(devkit_python), str(REFERENCE_SCRIPT), str(cases_path), str(out_path)],
+                   check=True, capture_output=True, timeout=600)
+    return json.loads(out_path.read_text())
+
+
+def deviations(ours: dict, ref: dict) -> dict[str, float]:
+    """Max |ours - devkit| per metric over classes and overall (inf where only one side is null)."""
+    rows = [(ours["overall"], ref["overall"])] + [(ours["per_class"][c], ref["per_class"][c])
+                                                  for c in ref["per_class"]]
+    out = {}
+    for m in METRIC_NAMES:
+        worst = 0.0
+        for a, b in rows:
+            if a[m] is None or b[m] is None:
+                worst = max(worst, 0.0 if a[m] is None and b[m] is None else math.inf)
+            else:
+                worst = max(worst, abs(a[m] - b[m]))
+        out[m] = worst
+    return out
+
+
+EQUIVALENCE_CASES = [
+    # (name, seed, scenes, frames, objects, noise)
+    ("small_clean", 0, 2, 10, 5, 0.2),
+    ("noisy", 1, 3, 15, 8, 0.8),
+    ("crowded", 2, 2, 20, 14, 0.6),
+    ("far_origin", 3, 3, 12, 8, 0.5),
+    ("many_scenes", 4, 4, 10, 6, 0.5),
+    ("very_noisy", 5, 2, 18, 10, 1.2),
+    ("short_scenes", 6, 4, 4, 6, 0.4),
+    ("long", 7, 2, 25, 8, 0.6),
+]
+
+
+@pytest.fixture(scope="module")
+def devkit_results(devkit_python, tmp_path_factory) -> tuple[dict, dict]:
+    cases = {}
+    for name, seed, n_s, n_f, n_o, noise in EQUIVALENCE_CASES:
+        cases[name] = make_case(seed, n_s, n_f, n_o, noise)
+    ref = run_devkit(devkit_python, [{"name": k, "pred": p, "gt": g} for k, (p, g) in cases.items()],
+                     tmp_path_factory.mktemp("devkit"))
+    return cases, ref
+
+
+@pytest.mark.parametrize("name", [c[0] for c in EQUIVALENCE_CASES])
+def test_equals_devkit(devkit_results, name):
+    cases, ref = devkit_results
+    assert "error" not in ref[name], ref[name]
+    pred, gt = cases[name]
+    ours = evaluate(pred, gt).to_json()
+    dev = deviations(ours, ref[name])
+    bad = {m: d for m, d in dev.items() if d > (0 if m in COUNT_METRICS else TOLERANCE)}
+    assert not bad, f"{name}: deviations {bad}"
+
+
+def test_cases_cover_the_behaviours():
+    """The generator really produces what the equivalence tests claim to cover."""
+    pred, gt = make_case(1, 3, 15, 8, 0.8)
+    table = evaluate(pred, gt)
+    assert math.isnan(table.per_class[NO_GT_CLASS]["amota"])  # predictions, no GT
+    assert math.isnan(table.per_class[NO_PRED_CLASS]["fp"])  # GT, no predictions
+    assert table.per_class[NO_PRED_CLASS]["amota"] == 0.0
+    assert table.overall["ids"] > 0 and table.overall["frag"] > 0 and table.overall["fp"] > 0
+    num_pts0 = sum(b["num_pts"] == 0 for boxes in gt["scenes"].values() for b in boxes)
+    assert num_pts0 > 0
+
+
+def _small() -> tuple[dict, dict]:
+    return make_case(11, 1, 6, 4, 0.3)
+
+
+def test_unknown_sample_token():
+    pred, gt = _small()
+    pred["results"]["not-a-sample"] = []
+    with pytest.raises(InputError, match="not-a-sample"):
+        evaluate(pred, gt)
+
+
+def test_missing_sample_token():
+    pred, gt = _small()
+    token = next(iter(pred["results"]))
+    del pred["results"][token]
+    with pytest.raises(InputError, match=token):
+        evaluate(pred, gt)
+    # Opt-in: a missing sample means "no predictions there", same numbers as an empty list.
+    relaxed = evaluate(pred, gt, TrackingMetricsConfig(allow_missing_samples=True)).to_json()
+    pred["results"][token] = []
+    assert relaxed == evaluate(pred, gt).to_json()
+
+
+def test_duplicate_tracking_id_in_one_sample():
+    pred, gt = _small()
+    token = next(t for t, boxes in pred["results"].items() if boxes)
+    pred["results"][token].append(copy.deepcopy(pred["results"][token][0]))
+    with pytest.raises(InputError, match="twice"):
+        evaluate(pred, gt)
+
+
+@pytest.mark.parametrize("score", [float("nan"), float("inf"), "high", None])
+def test_bad_score(score):
+    pred, gt = _small()
+    token = next(t for t, boxes in pred["results"].items() if boxes)
+    pred["results"][token][0]["tracking_score"] = score
+    with pytest.raises(InputError, match="tracking_score"):
+        evaluate(pred, gt)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("translation", [1.0, 2.0]), ("translation", [1.0, float("nan"), 0.0]), ("tracking_name", "tram"),
+     ("rotation", [1.0, 0.0, 0.0]), ("sample_token", "elsewhere")],
+)
+def test_bad_box_fields(field, value):
+    pred, gt = _small()
+    token = next(t for t, boxes in pred["results"].items() if boxes)
+    pred["results"][token][0][field] = value
+    with pytest.raises(InputError):
+        evaluate(pred, gt)
+
+
+def test_too_many_boxes():
+    pred, gt = _small()
+    cfg = TrackingMetricsConfig(max_boxes_per_sample=2)
+    with pytest.raises(InputError, match="at most 2"):
+        evaluate(pred, gt, cfg)
+
+
+def test_no_results_field():
+    _, gt = _small()
+    with pytest.raises(InputError, match="results"):
+        evaluate({"meta": {}}, gt)
+
+
+def test_to_json_is_strict_json():
+    pred, gt = _small()
+    out = evaluate(pred, gt).to_json()
+    text = json.dumps(out, allow_nan=False)
+    assert set(json.loads(text)["per_class"]) == set(NUSCENES_CLASSES)
+    assert set(out["overall"]) == set(METRIC_NAMES)

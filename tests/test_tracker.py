@@ -1,0 +1,253 @@
+"""Acceptance: the JAX tracker equals the independent NumPy oracle on >= 200 randomised scenes.
+
+Scenes include empty frames, all-false-positive frames, crossing objects, headings near +-pi and pi
+flips of the detector, capacity overflow, several classes, padded frames and masked velocity rows.
+The comparison runs in float64 (jax.enable_x64) so that discrete decisions (gates, greedy order) are
+those of the float64 oracle; a float32 run is checked separately on its agreement rate.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mmot_jax import tracker
+from mmot_jax.errors import InputError
+from mmot_jax.types import NO_ID, Detections, TrackerConfig, TrackerParams
+from tests.reference import numpy_tracker as ref
+
+T, N, M, C = 14, 10, 8, 3
+
+
+def make_params(rng: np.random.Generator, masked: bool, dtype=np.float64):
+    def spd(diag, off):
+        a = rng.normal(size=(len(diag), len(diag))) * off
+        return np.diag(diag) + a @ a.T
+
+    P0 = np.stack([spd(np.r_[rng.uniform(0.05, 0.5, 7), rng.uniform(1, 20, 4)], 0.05) for _ in range(C)])
+    Q = np.stack([spd(np.r_[rng.uniform(0.01, 0.2, 7), rng.uniform(0.01, 0.2, 4)], 0.02) for _ in range(C)])
+    R = np.stack([spd(rng.uniform(0.05, 0.5, 9), 0.05) for _ in range(C)])
+    obs_mask = np.ones(9)
+    if masked:
+        obs_mask[7:] = 0.0
+    host = ref.Params(
+        P0=P0, Q=Q, R=R, obs_mask=obs_mask, threshold=11.0,
+        centre_gate=np.array([1.0, 2.0, 3.0]), max_age=int(rng.integers(1, 4)),
+        min_hits=int(rng.integers(1, 4)), min_score=0.1,
+    )  # fmt: skip
+    return host, to_jax_params(host, dtype)
+
+
+def to_jax_params(p: ref.Params, dtype) -> TrackerParams:
+    f = lambda a: jnp.asarray(a, dtype)
+    return TrackerParams(
+        P0=f(p.P0), Q=f(p.Q), R=f(p.R), obs_mask=f(p.obs_mask), threshold=f(p.threshold),
+        centre_gate=f(p.centre_gate), max_age=jnp.int32(p.max_age), min_hits=jnp.int32(p.min_hits),
+        min_score=f(p.min_score),
+    )  # fmt: skip
+
+
+def make_scene(rng: np.random.Generator) -> dict:
+    """One padded random scene (NumPy, float64)."""
+    n_obj = int(rng.integers(0, 11))
+    t_valid = int(rng.integers(T // 2, T + 1))
+    start = rng.integers(0, T, n_obj)
+    end = np.minimum(T, start + rng.integers(2, T + 1, n_obj))
+    pos = rng.uniform(-15, 15, (n_obj, 3)) * [1, 1, 0.1]
+    vel = rng.uniform(-1.5, 1.5, (n_obj, 3)) * [1, 1, 0.05]
+    if n_obj >= 2:  # a crossing pair: both reach the same point in the middle of the scene
+        meet, mid = rng.uniform(-5, 5, 3) * [1, 1, 0], T // 2
+        pos[:2] = meet - vel[:2] * mid
+        start[:2], end[:2] = 0, T
+    yaw = np.where(rng.random(n_obj) < 0.4, math.pi - rng.uniform(0, 0.1, n_obj), rng.uniform(-3, 3, n_obj))
+    yaw = yaw * np.where(rng.random(n_obj) < 0.5, 1, -1)
+    dyaw = rng.normal(0, 0.05, n_obj)
+    size = rng.uniform(0.5, 5, (n_obj, 3))
+    label = rng.integers(0, C, n_obj)
+    box = np.zeros((T, N, 7))
+    dvel = np.zeros((T, N, 2))
+    score = rng.uniform(0, 1, (T, N))
+    lab = rng.integers(0, C, (T, N))
+    valid = np.zeros((T, N), bool)
+    for t in range(T):
+        rows = []
+        kind = rng.random()
+        if kind > 0.1:  # else: an empty frame
+            for k in range(n_obj):
+                if start[k] <= t < end[k] and (kind > 0.2 and rng.random() < 0.85):
+                    p = pos[k] + vel[k] * t + rng.normal(0, 0.15, 3)
+                    a = yaw[k] + dyaw[k] * t + rng.normal(0, 0.05)
+                    if rng.random() < 0.1:
+                        a += math.pi  # detector front/back confusion
+                    b = np.r_[p, ref.wrap(a), size[k] + rng.normal(0, 0.05, 3)]
+                    rows.append((b, vel[k, :2] + rng.normal(0, 0.1, 2), label[k]))
+            for _ in range(rng.poisson(1.0)):  # false positives
+                b = np.r_[rng.uniform(-20, 20, 2), 0, rng.uniform(-math.pi, math.pi), rng.uniform(0.5, 5, 3)]
+                rows.append((b, rng.normal(0, 1, 2), rng.integers(0, C)))
+        order = rng.permutation(len(rows))[:N]
+        for i, j in enumerate(order):
+            box[t, i], dvel[t, i], lab[t, i] = rows[j][0], rows[j][1], rows[j][2]
+            valid[t, i] = True
+        box[t, ~valid[t]] = rng.uniform(-1, 1, (int((~valid[t]).sum()), 7))  # garbage in padding
+    frame_valid = np.arange(T) < t_valid
+    return dict(box=box, vel=dvel, score=score, label=lab.astype(np.int32), valid=valid,
+                frame_valid=frame_valid)  # fmt: skip
+
+
+def stack(scenes: list[dict], dtype) -> Detections:
+    g = lambda k, dt=dtype: jnp.asarray(np.stack([s[k] for s in scenes]), dt)
+    return Detections(box=g("box"), vel=g("vel"), score=g("score"), label=g("label", jnp.int32),
+                      valid=g("valid", bool), frame_valid=g("frame_valid", bool))  # fmt: skip
+
+
+def scan_with_states(params, dets, config):
+    """Per-frame outputs plus the full state table (means, covariances) of one scene."""
+    state = tracker.init_state(params, config)
+
+    def body(state, frame):
+        state, out = tracker.step(params, state, frame, config)
+        return state, (out, state.mean, state.cov, state.valid, state.track_id)
+
+    return jax.lax.scan(body, state, dets)[1]
+
+
+def compare(scene, expected, got, tol) -> list[str]:
+    """Differences between the oracle's frames and the JAX outputs of one scene (empty = equal)."""
+    out, mean, cov, valid, tid = got
+    errs = []
+    for t, fr in enumerate(expected):
+        o = jax.tree.map(lambda x, t=t: np.asarray(x[t]), out)
+        if not scene["frame_valid"][t]:  # padding: nothing reported, nothing born
+            if o.reported.any() or int(o.overflow) or (o.det_index != -1).any():
+                errs.append(f"t={t}: padded frame produced output")
+            continue
+        live = {int(tid[t, s]): s for s in range(M) if valid[t, s]}
+        if set(live) != set(fr.tracks):
+            errs.append(f"t={t}: live ids {sorted(live)} != oracle {sorted(fr.tracks)}")
+            continue
+        rep = {int(o.track_id[s]) for s in range(M) if o.reported[s]}
+        rep_ref = {i for i, tr in fr.tracks.items() if tr["reported"]}
+        if rep != rep_ref:
+            errs.append(f"t={t}: reported {sorted(rep)} != oracle {sorted(rep_ref)}")
+        if int(o.overflow) != fr.overflow:
+            errs.append(f"t={t}: overflow {int(o.overflow)} != oracle {fr.overflow}")
+        for i, tr in fr.tracks.items():
+            s = live[i]
+            if s != tr["slot"] or int(o.det_index[s]) != tr["det"] or int(o.label[s]) != tr["label"]:
+                errs.append(f"t={t} id={i}: slot/det/label differ")
+            x = np.asarray(mean[t, s])
+            dx = x - tr["x"]
+            dx[3] = ref.wrap(dx[3])
+            if not np.allclose(dx, 0, atol=tol) or not np.allclose(cov[t, s], tr["P"], atol=tol, rtol=tol):
+                errs.append(f"t={t} id={i}: state differs by {np.abs(dx).max():.2e}")
+            if not np.allclose(o.box[s], x[:7]) or not math.isclose(float(o.score[s]), tr["score"]):
+                errs.append(f"t={t} id={i}: output box/score differ")
+    return errs
+
+
+def run_case(seed: int, n_scenes: int, masked: bool, distance="mahalanobis", matcher="greedy", jit=True):
+    rng = np.random.default_rng(seed)
+    host, params = make_params(rng, masked)
+    scenes = [make_scene(rng) for _ in range(n_scenes)]
+    config = TrackerConfig(capacity=M, num_classes=C, distance=distance, matcher=matcher)
+    dets = stack(scenes, jnp.float64)
+    fn = jax.vmap(lambda d: scan_with_states(params, d, config))
+    got = jax.jit(fn)(dets) if jit else fn(dets)
+    bad = {}
+    for k, scene in enumerate(scenes):
+        expected = ref.track_scene(host, scene, M, distance, matcher)
+        errs = compare(scene, expected, jax.tree.map(lambda x, k=k: np.asarray(x[k]), got), 1e-6)
+        if errs:
+            bad[k] = errs[:3]
+    overflow = int(np.asarray(got[0].overflow).sum())
+    return bad, overflow, scenes, params, config, got
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_oracle_agreement_200_scenes(masked):
+    with jax.enable_x64(True):
+        bad, overflow, scenes, params, config, got = run_case(100 + masked, 100, masked)
+        assert not bad, bad
+        assert overflow > 0, "the randomised scenes should exercise the capacity overflow"
+        # the public batched API gives the same outputs as the explicit scan
+        out = tracker.track_batch(params, stack(scenes, jnp.float64), config)
+        for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(got[0]), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_oracle_agreement_without_jit():
+    with jax.enable_x64(True):
+        bad, *_ = run_case(7, 6, masked=False, jit=False)
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("distance,matcher", [("centre", "greedy"), ("mahalanobis", "hungarian")])
+def test_oracle_agreement_other_distance_and_matcher(distance, matcher):
+    with jax.enable_x64(True):
+        bad, *_ = run_case(11, 30, masked=False, distance=distance, matcher=matcher)
+    assert not bad, bad
+
+
+def test_float32_agreement_rate():
+    """float32 vs the float64 oracle: discrete decisions may flip near a gate, but almost never."""
+    rng = np.random.default_rng(5)
+    host, params = make_params(rng, False, np.float32)
+    scenes = [make_scene(rng) for _ in range(40)]
+    config = TrackerConfig(capacity=M, num_classes=C)
+    got = jax.jit(jax.vmap(lambda d: scan_with_states(params, d, config)))(stack(scenes, jnp.float32))
+    bad = 0
+    for k, scene in enumerate(scenes):
+        exp = ref.track_scene(host, scene, M)
+        bad += bool(compare(scene, exp, jax.tree.map(lambda x, k=k: np.asarray(x[k]), got), 2e-3))
+    assert bad <= 1, f"{bad} of 40 float32 scenes differ from the float64 oracle"
+
+
+def test_padded_frames_leave_state_unchanged():
+    rng = np.random.default_rng(3)
+    _, params = make_params(rng, False, np.float32)
+    scene = make_scene(rng)
+    scene["frame_valid"][:] = True
+    scene["frame_valid"][5] = False
+    config = TrackerConfig(capacity=M, num_classes=C)
+    one = jax.tree.map(lambda x: x[0], stack([scene], jnp.float32))
+    out, mean, cov, valid, tid = jax.jit(lambda d: scan_with_states(params, d, config))(one)
+    np.testing.assert_array_equal(np.asarray(mean[5]), np.asarray(mean[4]))
+    np.testing.assert_array_equal(np.asarray(tid[5]), np.asarray(tid[4]))
+    assert not np.asarray(out.reported[5]).any() and int(out.overflow[5]) == 0
+
+
+def test_ids_unique_and_never_reused():
+    with jax.enable_x64(True):
+        _, _, _, _, _, got = run_case(21, 20, masked=True)
+    valid, tid = np.asarray(got[3]), np.asarray(got[4])
+    for s in range(tid.shape[0]):
+        seen_dead = set()
+        prev = set()
+        for t in range(tid.shape[1]):
+            ids = tid[s, t][valid[s, t]]
+            assert len(set(ids)) == len(ids)
+            assert not (set(ids) & seen_dead)
+            seen_dead |= prev - set(ids)
+            prev = set(ids)
+        assert (tid[s][~valid[s]] == NO_ID).all()
+
+
+def test_validate_detections_names_field():
+    scene = make_scene(np.random.default_rng(0))
+    dets = stack([scene], jnp.float32)
+    rng = np.random.default_rng(0)
+    _, params = make_params(rng, False, np.float32)
+    config = TrackerConfig(capacity=M, num_classes=C)
+    box = np.array(dets.box)
+    label = np.array(dets.label)
+    t, n = np.argwhere(np.asarray(dets.valid[0]))[0]
+    box[0, t, n, 0] = np.nan
+    with pytest.raises(InputError, match="'box'"):
+        tracker.track_batch(params, dets.replace(box=jnp.asarray(box)), config)
+    label[0, t, n] = C
+    with pytest.raises(InputError, match="'label'"):
+        tracker.track_batch(params, dets.replace(label=jnp.asarray(label)), config)
