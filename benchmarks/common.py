@@ -138,7 +138,8 @@ def time_jitted(fn: Callable, args: tuple, repeats: int = 5, kwargs: dict | None
       repeats: timed calls after the warm-up.
       kwargs: keyword arguments passed to ``lower`` and the call.
     Returns:
-      dict(compile_s, steady_s (median), min_s, times_s, out (last output)).
+      dict(compile_s, steady_s (median), min_s, times_s, out (last output), compiled (the executable:
+      ``memory_analysis()`` / ``cost_analysis()`` without compiling again)).
     """
     kwargs = kwargs or {}
     t0 = time.perf_counter()
@@ -156,6 +157,7 @@ def time_jitted(fn: Callable, args: tuple, repeats: int = 5, kwargs: dict | None
         "min_s": min(times),
         "times_s": times,
         "out": out,
+        "compiled": compiled,
     }
 
 

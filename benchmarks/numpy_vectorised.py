@@ -102,13 +102,15 @@ class _Table:
 def _distance(distance: str, det_obs, o_hat, s_cov, prev_xy, m):
     """[S, N, M] raw cost of the chosen distance."""
     if distance == "mahalanobis":
-        y = det_obs[:, :, None, :] - o_hat[:, None, :, :]
-        d = wrap_angle(det_obs[:, :, None, YAW] - o_hat[:, None, :, YAW])
+        # Track-major layout [S, M, N, 9] so the whitening is one stacked GEMM per track (BLAS),
+        # which is several times faster in NumPy than an einsum over the (s, m) batch.
+        y = det_obs[:, None, :, :] - o_hat[:, :, None, :]
+        d = wrap_angle(det_obs[:, None, :, YAW] - o_hat[:, :, None, YAW])
         y[..., YAW] = np.where(np.abs(d) > 0.5 * np.pi, wrap_angle(d + np.pi), d)
         y *= m
         l_inv = np.linalg.inv(np.linalg.cholesky(_sym(s_cov)))  # [S, M, 9, 9]
-        z = np.einsum("smij,snmj->snmi", l_inv, y, optimize=True)
-        return np.sqrt(np.einsum("snmi,snmi->snm", z, z))
+        z = y @ np.swapaxes(l_inv, -1, -2)  # z[s, m, n] = L_m^-1 y[s, m, n]
+        return np.swapaxes(np.sqrt(np.sum(z * z, axis=-1)), 1, 2)
     if distance == "centre":
         back = det_obs[..., :2] - det_obs[..., 7:9] * m[7:9]
         diff = back[:, :, None, :] - prev_xy[:, None, :, :]

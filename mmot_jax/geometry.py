@@ -108,7 +108,7 @@ def _clip_by_halfplane(
     source = jnp.sum(kept_before[..., :, None] <= index, axis=-2)  # [..., K]
     source = jnp.minimum(source, 2 * slots - 1)
     new_poly = jnp.take_along_axis(cand, source[..., None], axis=-2)
-    new_count = jnp.minimum(kept_before[..., -1], slots)
+    new_count = jnp.minimum(kept_before[..., -1], slots).astype(count.dtype)
     return new_poly, new_count
 
 
@@ -129,8 +129,14 @@ def _rect_intersection_area(corners_a: jax.Array, corners_b: jax.Array) -> jax.A
     pad = jnp.zeros(shape[:-2] + (MAX_CLIP_VERTICES - 4, 2), corners_a.dtype)
     poly = jnp.concatenate([corners_a, pad], axis=-2)
     count = jnp.full(shape[:-2], 4, dtype=jnp.int32)
-    for k in range(4):
-        poly, count = _clip_by_halfplane(poly, count, corners_b[..., k, :], corners_b[..., (k + 1) % 4, :])
+    # A scan over the four clipping edges keeps the compiled program (and compile time) small.
+    starts = jnp.moveaxis(corners_b, -2, 0)  # [4, ..., 2]
+    ends = jnp.moveaxis(jnp.roll(corners_b, -1, axis=-2), -2, 0)
+
+    def clip(carry, edge):
+        return _clip_by_halfplane(*carry, *edge), None
+
+    (poly, count), _ = jax.lax.scan(clip, (poly, count), (starts, ends))
     return _polygon_area(poly, count)
 
 
@@ -172,6 +178,7 @@ def _height_overlap(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.maximum(top - bottom, 0.0), jnp.maximum(enc_top - enc_bottom, 0.0)
 
 
+@jax.jit
 def iou_bev_pairs(a: jax.Array, b: jax.Array) -> jax.Array:
     """Rotated BEV IoU of box pairs (broadcasting).
 
@@ -185,6 +192,7 @@ def iou_bev_pairs(a: jax.Array, b: jax.Array) -> jax.Array:
     return _safe_ratio(inter, area_a + area_b - inter)
 
 
+@jax.jit
 def iou_3d_pairs(a: jax.Array, b: jax.Array) -> jax.Array:
     """Rotated 3D IoU of box pairs (broadcasting): BEV intersection x vertical overlap / union volume.
 
@@ -242,6 +250,7 @@ def _hull_area(points: jax.Array) -> jax.Array:
     return _polygon_area(ordered, count)
 
 
+@jax.jit
 def giou_3d_pairs(a: jax.Array, b: jax.Array) -> jax.Array:
     """AB3DMOT's 3D GIoU of box pairs (broadcasting).
 

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mmot_jax.data.batch import (
     CAPACITY_MULTIPLE,
@@ -105,3 +107,28 @@ def test_pad_gt_common_slots_and_no_id_padding():
     np.testing.assert_array_equal(gts[0].valid.sum(-1), [3, 0])
     with pytest.raises(InputError, match="ground truth"):
         pad_gt([[gt_frame]], capacity=2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    counts=st.lists(st.lists(st.integers(0, 12), min_size=0, max_size=4), min_size=1, max_size=3),
+    capacity=st.integers(1, 10),
+    seed=st.integers(0, 1000),
+)
+def test_drop_matches_a_sort_reference(counts, capacity, seed):
+    """Against a plain reference: each frame keeps the `capacity` largest scores, drops n - capacity."""
+    rng = np.random.default_rng(seed)
+    scenes = [[frame(rng.permutation(n) / 10.0) for n in scene] for scene in counts]
+    dets, dropped = pad_scenes_counted(scenes, capacity=capacity, overflow="drop")
+    assert dets.box.shape[:3] == (len(counts), max(len(s) for s in counts), capacity)
+    for s, scene in enumerate(scenes):
+        for t, f in enumerate(scene):
+            n = len(f)
+            assert dropped[s, t] == max(0, n - capacity)
+            want = sorted(f.score.tolist(), reverse=True)[:capacity]
+            got = dets.score[s, t][dets.valid[s, t]].tolist()
+            assert sorted(got, reverse=True) == want
+            # kept rows carry their own box and keep file order
+            rows = [int(np.flatnonzero(f.score == v)[0]) for v in got]
+            assert rows == sorted(rows)
+            np.testing.assert_array_equal(dets.box[s, t, : len(rows)], f.box[rows])

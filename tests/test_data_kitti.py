@@ -328,3 +328,38 @@ def test_missing_root_and_files(tmp_path, monkeypatch):
         kitti.load_sequences(root, ["0000"], "Van")
     with pytest.raises(InputError, match=r"splits/val.txt: file not found"):
         kitti.read_split(root, "val")
+
+
+# README counts over the 21 training sequences: PointRCNN detections and label rows per class
+README_COUNTS = {"Car": (48_553, 27_300), "Pedestrian": (23_462, 11_470), "Cyclist": (8_456, 1_938)}
+
+
+@pytest.mark.parametrize("category", sorted(README_COUNTS))
+def test_all_training_sequences_match_readme_counts(kitti_dir, category):
+    dets, metas, gts = kitti.load_sequences(kitti_dir, kitti.read_split(kitti_dir, "training"), category)
+    n_det, n_gt = README_COUNTS[category]
+    assert int(dets.valid.sum()) == n_det
+    assert sum(int(g.valid.sum()) for g in gts) == n_gt
+    assert all(int(m.extra["dropped"].sum()) == 0 for m in metas)
+
+
+def test_rrc_rows(kitti_dir):
+    rows = kitti.load_rrc(kitti_dir, "0001", "Car")
+    raw = _independent_rows(kitti_dir / "detections/rrc_2d/Car_val/0001.txt", ",")
+    np.testing.assert_array_equal(rows.frame, raw[:, 0].astype(int))
+    np.testing.assert_array_equal(rows.bbox, raw[:, 1:5])
+    assert rows.score.min() >= 0.1 and rows.score.max() <= 1.0
+
+
+def test_capacity_drop_counts_and_row_index(kitti_dir):
+    dets, metas, _ = kitti.load_sequences(kitti_dir, ["0012"], "Car", capacity=4, overflow="drop")
+    raw = _independent_rows(kitti_dir / "detections/pointrcnn/Car_val/0012.txt", ",")
+    per_frame = np.bincount(raw[:, 0].astype(int), minlength=78)
+    np.testing.assert_array_equal(metas[0].extra["dropped"], np.maximum(per_frame - 4, 0))
+    assert dets.box.shape[2] == 4
+    idx = metas[0].extra["det_row_index"]
+    t, k = np.nonzero(idx >= 0)
+    np.testing.assert_allclose(dets.score[0, t, k], raw[idx[t, k], 6], atol=1e-5)
+    np.testing.assert_array_equal(dets.valid[0, :78], idx >= 0)
+    with pytest.raises(InputError, match="capacity is 4"):
+        kitti.load_sequences(kitti_dir, ["0012"], "Car", capacity=4)

@@ -215,6 +215,9 @@ def test_files_malformed_json_and_paths(tmp_path):
     (tmp_path / "bad.json").write_text('{"results": {\n  "a": [1, 2,,]}}')
     with pytest.raises(InputError, match=r"bad.json: malformed JSON at line 2, column 14"):
         nu.load_detection_results(tmp_path / "bad.json")
+    (tmp_path / "dup.json").write_text('{"results": {"a": [], "b": [], "a": []}}')
+    with pytest.raises(InputError, match=r"dup.json: duplicate key 'a'"):
+        nu.load_detection_results(tmp_path / "dup.json")
     with pytest.raises(InputError, match=r"missing.json: file not found"):
         nu.load_gt(tmp_path / "missing.json")
     # errors name the file the data came from
@@ -273,31 +276,125 @@ def test_write_submission_limit_and_meta_fill(tmp_path):
     assert [b["tracking_score"] for b in sub["results"]["sA0"]] == [pytest.approx(0.9)]
 
 
-@pytest.mark.devkit
-def test_devkit_loads_submission_and_agrees_on_yaw(tmp_path, devkit_python):
-    dets, metas, _ = nu.scenes_from_json(*fixture())
-    nu.write_submission(tmp_path / "sub.json", _outputs(dets), metas)
-    rng = np.random.default_rng(0)
-    quats = rng.normal(size=(50, 4))
-    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
-    (tmp_path / "q.json").write_text(json.dumps(quats.tolist()))
-    script = f"""
-import json
+EXPORT_SCRIPT = """
+import importlib.util, json, sys
+spec = importlib.util.spec_from_file_location("nuscenes_export", sys.argv[1])
+mod = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mod)
+from nuscenes.eval.tracking.utils import category_to_tracking_name
+
+class FakeNusc:
+    scene = [{"name": "scene-0001", "token": "sc1", "first_sample_token": "s0"},
+             {"name": "scene-0002", "token": "sc2", "first_sample_token": "t0"}]
+    tables = {
+        "sample": {"s0": {"timestamp": 10, "data": {"LIDAR_TOP": "d0"}, "anns": ["a0", "a1"], "next": "s1"},
+                   "s1": {"timestamp": 500010, "data": {"LIDAR_TOP": "d1"}, "anns": ["a2"], "next": ""},
+                   "t0": {"timestamp": 99, "data": {"LIDAR_TOP": "d2"}, "anns": [], "next": ""}},
+        "sample_data": {"d0": {"ego_pose_token": "e0"}, "d1": {"ego_pose_token": "e1"},
+                        "d2": {"ego_pose_token": "e2"}},
+        "ego_pose": {"e0": {"translation": [1.0, 2.0, 0.0]}, "e1": {"translation": [3.0, 2.0, 0.0]},
+                     "e2": {"translation": [0.0, 0.0, 0.0]}},
+        "sample_annotation": {
+            "a0": {"category_name": "vehicle.car", "instance_token": "i0", "translation": [5.0, 2.0, 1.0],
+                   "size": [2.0, 4.0, 1.5], "rotation": [1.0, 0.0, 0.0, 0.0], "num_lidar_pts": 3,
+                   "num_radar_pts": 1},
+            "a1": {"category_name": "movable_object.barrier", "instance_token": "i1",
+                   "translation": [0, 0, 0], "size": [1, 1, 1], "rotation": [1, 0, 0, 0],
+                   "num_lidar_pts": 1, "num_radar_pts": 0},
+            "a2": {"category_name": "vehicle.car", "instance_token": "i0", "translation": [6.0, 2.0, 1.0],
+                   "size": [2.0, 4.0, 1.5], "rotation": [1.0, 0.0, 0.0, 0.0], "num_lidar_pts": 0,
+                   "num_radar_pts": 0},
+        },
+    }
+    def get(self, table, token):
+        return self.tables[table][token]
+    def box_velocity(self, token):
+        return [2.0, 0.0, 0.0] if token == "a0" else [float("nan")] * 3
+
+gt, counts = mod.export_scenes(FakeNusc(), ["scene-0001", "scene-0002"], category_to_tracking_name)
+mod.write_json_atomic(sys.argv[2], gt)
+
 from pyquaternion import Quaternion
 from nuscenes.eval.common.loaders import load_prediction
 from nuscenes.eval.common.utils import quaternion_yaw
 from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.tracking.data_classes import TrackingBox
 cfg = config_factory("tracking_nips_2019")  # also registers the tracking class names
-boxes, meta = load_prediction({str(tmp_path / "sub.json")!r}, cfg.max_boxes_per_sample, TrackingBox)
-counts = {{t: len(boxes[t]) for t in boxes.sample_tokens}}
-yaws = [quaternion_yaw(Quaternion(q)) for q in json.load(open({str(tmp_path / "q.json")!r}))]
-print(json.dumps({{"counts": counts, "meta": meta, "yaws": yaws, "max": cfg.max_boxes_per_sample,
-                   "ids": [b.tracking_id for t in boxes.sample_tokens for b in boxes[t]]}}))
+boxes, meta = load_prediction(sys.argv[3], cfg.max_boxes_per_sample, TrackingBox)
+print(json.dumps({
+    "export_counts": counts,
+    "counts": {t: len(boxes[t]) for t in boxes.sample_tokens},
+    "meta": meta,
+    "max": cfg.max_boxes_per_sample,
+    "ids": [b.tracking_id for t in boxes.sample_tokens for b in boxes[t]],
+    "yaws": [quaternion_yaw(Quaternion(q)) for q in json.load(open(sys.argv[4]))],
+}))
 """
-    out = subprocess.run([str(devkit_python), "-c", script], capture_output=True, text=True, timeout=120)
+
+QUATS = np.random.default_rng(0).normal(size=(50, 4))
+QUATS /= np.linalg.norm(QUATS, axis=1, keepdims=True)
+
+
+@pytest.fixture(scope="module")
+def devkit_run(tmp_path_factory, devkit_python):
+    """One devkit subprocess (its imports take seconds): export with fake tables, load our submission,
+    and the devkit's quaternion_yaw of random quaternions."""
+    tmp = tmp_path_factory.mktemp("devkit")
+    dets, metas, _ = nu.scenes_from_json(*fixture())
+    nu.write_submission(tmp / "sub.json", _outputs(dets), metas)
+    (tmp / "q.json").write_text(json.dumps(QUATS.tolist()))
+    export = nu.__file__.replace("nuscenes.py", "nuscenes_export.py")
+    args = [export, str(tmp / "gt.json"), str(tmp / "sub.json"), str(tmp / "q.json")]
+    out = subprocess.run(
+        [str(devkit_python), "-c", EXPORT_SCRIPT, *args], capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, out.stderr
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+    return tmp, json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.devkit
+def test_devkit_loads_submission_and_agrees_on_yaw(devkit_run):
+    _, res = devkit_run
     assert res["counts"] == {"sA0": 2, "sA1": 0, "sA2": 0, "sB0": 1} and res["meta"] == META
     assert all(isinstance(i, str) for i in res["ids"]) and res["max"] == nu.DEVKIT_MAX_BOXES_PER_SAMPLE
-    np.testing.assert_allclose(nu.quaternion_yaw(quats), res["yaws"], atol=1e-9)
+    np.testing.assert_allclose(nu.quaternion_yaw(QUATS), res["yaws"], atol=1e-9)
+
+
+@pytest.mark.devkit
+def test_export_script_output_loads(devkit_run):
+    """nuscenes_export (devkit venv, fake NuScenes tables) -> GT JSON -> scenes_from_json."""
+    tmp_path, res = devkit_run
+    counts = res["export_counts"]
+    assert counts == {
+        "scenes": 2,
+        "frames": 3,
+        "boxes": 2,
+        "skipped_category": {"movable_object.barrier": 1},
+        "nan_velocity": 1,
+    }
+    dets, metas, gts = nu.scenes_from_json({"meta": META, "results": {}}, tmp_path / "gt.json")
+    assert [m.name for m in metas] == ["sc1", "sc2"] and metas[0].frame_tokens == ["s0", "s1"]
+    assert metas[0].origin == (2.0, 2.0, 0.0) and not dets.valid.any()
+    rep = nu.load_report(metas)
+    assert rep["missing_samples"] == 3 and rep["nan_velocity_gt"] == 1
+    g = gts[0]
+    assert g.valid.sum(-1).tolist() == [1, 1] and g.track_id[:, 0].tolist() == [0, 0]
+    np.testing.assert_allclose(g.box[:, 0, :3], [[3.0, 0.0, 1.0], [4.0, 0.0, 1.0]])
+    np.testing.assert_allclose(g.vel[:, 0], [[1.0, 0.0], [0.0, 0.0]])  # 2 m/s x 0.5 s; NaN -> 0
+    assert metas[0].extra["gt_num_pts"][:, 0].tolist() == [4, 0]
+
+
+def test_class_subset_skips_are_counted():
+    dets, metas, gts = nu.scenes_from_json(*fixture(), classes=("car",))
+    rep = nu.load_report(metas)
+    assert rep["skipped_class"] == {"barrier": 1, "pedestrian": 1, "truck": 1}
+    assert rep["skipped_gt_class"] == {"pedestrian": 1}
+    assert int(dets.valid.sum()) == 1 and dets.label[0, 0, 0] == 0
+    assert gts[0].valid.sum(-1).tolist() == [1, 1, 0] and metas[0].extra["gt_track_ids"] == ["inst-a"]
+
+
+def test_short_outputs_are_rejected(tmp_path):
+    dets, metas, _ = nu.scenes_from_json(*fixture())
+    short = _outputs(dets).replace(reported=dets.valid[:, :2])
+    with pytest.raises(ValueError, match="2 frames but a scene has 3"):
+        nu.write_submission(tmp_path / "s.json", short, metas)

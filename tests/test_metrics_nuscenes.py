@@ -17,7 +17,13 @@ import pytest
 
 from mmot_jax.classes import NUSCENES_CLASSES
 from mmot_jax.errors import InputError
-from mmot_jax.metrics.nuscenes import METRIC_NAMES, TrackingMetricsConfig, evaluate
+from mmot_jax.metrics.nuscenes import (
+    METRIC_NAMES,
+    TrackingMetricsConfig,
+    evaluate,
+    evaluate_files,
+    prepare_gt,
+)
 
 REFERENCE_SCRIPT = Path(__file__).parent / "devkit_scripts" / "nusc_tracking_reference.py"
 TOLERANCE = 1e-4
@@ -75,16 +81,17 @@ def make_case(seed: int, n_scenes: int = 3, n_frames: int = 15, n_objects: int =
             results[tok] = []
         boxes = []
         objects = []
-        for _ in range(n_objects):
-            name = str(rng.choice(names, p=weights / weights.sum()))
-            objects.append((name, rng.uniform(-55, 55, 2)))
+        for o in range(n_objects):
+            # Scene 0 always has a nearby object of the class without predictions.
+            name = NO_PRED_CLASS if s == o == 0 else str(rng.choice(names, p=weights / weights.sum()))
+            objects.append((name, rng.uniform(-55, 55, 2) if o else rng.uniform(-20, 20, 2)))
             if name == "pedestrian" and rng.random() < 0.7:
                 for _ in range(int(rng.integers(1, 4))):
                     objects.append((name, objects[-1][1] + rng.normal(0, 1.0, 2)))
         next_pred_id = 0
         for o, (name, start) in enumerate(objects):
             first = int(rng.integers(0, n_f - 1))
-            last = int(rng.integers(first + 1, n_f + 1))
+            last = int(rng.integers(first + 1, n_f + 1)) if o else n_f
             vel = rng.normal(0, 1.5 if name != "pedestrian" else 0.5, 2)
             yaw = float(rng.uniform(-math.pi, math.pi))
             size = [float(v) for v in rng.uniform(0.5, 3.0, 3)]
@@ -208,6 +215,7 @@ EQUIVALENCE_CASES = [
     ("short_scenes", 6, 4, 4, 6, 0.4),
     ("long", 7, 2, 25, 8, 0.6),
 ]
+FIXED_INTERPOLATION_CASE = ("fixed_interpolation", 8, 3, 15, 8, 0.6)
 
 
 @pytest.fixture(scope="module")
@@ -215,17 +223,21 @@ def devkit_results(devkit_python, tmp_path_factory) -> tuple[dict, dict]:
     cases = {}
     for name, seed, n_s, n_f, n_o, noise in EQUIVALENCE_CASES:
         cases[name] = make_case(seed, n_s, n_f, n_o, noise)
-    ref = run_devkit(devkit_python, [{"name": k, "pred": p, "gt": g} for k, (p, g) in cases.items()],
-                     tmp_path_factory.mktemp("devkit"))
+    payload = [{"name": k, "pred": p, "gt": g} for k, (p, g) in cases.items()]
+    name, seed, n_s, n_f, n_o, noise = FIXED_INTERPOLATION_CASE
+    cases[name] = make_case(seed, n_s, n_f, n_o, noise)
+    payload.append({"name": name, "pred": cases[name][0], "gt": cases[name][1], "fix_interpolation": True})
+    ref = run_devkit(devkit_python, payload, tmp_path_factory.mktemp("devkit"))
     return cases, ref
 
 
-@pytest.mark.parametrize("name", [c[0] for c in EQUIVALENCE_CASES])
+@pytest.mark.parametrize("name", [c[0] for c in EQUIVALENCE_CASES] + [FIXED_INTERPOLATION_CASE[0]])
 def test_equals_devkit(devkit_results, name):
     cases, ref = devkit_results
     assert "error" not in ref[name], ref[name]
     pred, gt = cases[name]
-    ours = evaluate(pred, gt).to_json()
+    config = TrackingMetricsConfig(fix_interpolation=name == FIXED_INTERPOLATION_CASE[0])
+    ours = evaluate(pred, gt, config).to_json()
     dev = deviations(ours, ref[name])
     bad = {m: d for m, d in dev.items() if d > (0 if m in COUNT_METRICS else TOLERANCE)}
     assert not bad, f"{name}: deviations {bad}"
@@ -315,3 +327,44 @@ def test_to_json_is_strict_json():
     text = json.dumps(out, allow_nan=False)
     assert set(json.loads(text)["per_class"]) == set(NUSCENES_CLASSES)
     assert set(out["overall"]) == set(METRIC_NAMES)
+
+
+def test_evaluate_files_and_text(tmp_path):
+    pred, gt = _small()
+    (tmp_path / "pred.json").write_text(json.dumps(pred))
+    (tmp_path / "gt.json").write_text(json.dumps(gt))
+    table = evaluate_files(tmp_path / "pred.json", tmp_path / "gt.json")
+    assert table.to_json() == evaluate(pred, gt).to_json()
+    text = table.to_text()
+    assert "AMOTA" in text and "overall" in text and len(text.splitlines()) == len(NUSCENES_CLASSES) + 2
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(InputError, match="bad.json"):
+        evaluate_files(tmp_path / "bad.json", tmp_path / "gt.json")
+    with pytest.raises(FileNotFoundError):
+        evaluate_files(tmp_path / "missing.json", tmp_path / "gt.json")
+
+
+def test_empty_inputs_follow_the_devkit_rules():
+    """No predictions: worst values (FP/IDS/FRAG NaN per class); no GT: NaN rows, sums 0."""
+    pred, gt = _small()
+    empty_pred = {"meta": pred["meta"], "results": {t: [] for t in pred["results"]}}
+    table = evaluate(empty_pred, gt)
+    classes_with_gt = [c for c, row in table.per_class.items() if not math.isnan(row["gt"])]
+    assert classes_with_gt
+    for c in classes_with_gt:
+        row = table.per_class[c]
+        worst = (row["amota"], row["amotp"], row["mota"], row["motp"], row["faf"])
+        assert worst == (0.0, 2.0, 0.0, 2.0, 500.0)
+        assert math.isnan(row["fp"]) and row["fn"] == row["gt"]
+    empty_gt = {**gt, "scenes": {s: [] for s in gt["scenes"]}}
+    table = evaluate(pred, empty_gt)
+    assert all(math.isnan(table.per_class[c]["amota"]) for c in NUSCENES_CLASSES)
+    assert table.overall["tp"] == 0.0 and math.isnan(table.overall["amota"])
+
+
+def test_prepared_gt_gives_the_same_numbers():
+    pred, gt = _small()
+    prepared = prepare_gt(gt)
+    assert evaluate(pred, prepared).to_json() == evaluate(pred, gt).to_json()
+    with pytest.raises(ValueError, match="config"):
+        evaluate(pred, prepared, TrackingMetricsConfig(fix_interpolation=True))

@@ -15,18 +15,26 @@ from mmot_jax.nn import modules as mod
 from mmot_jax.nn import pairs, train
 from mmot_jax.types import Detections, SceneGT, TrackerConfig, TrackerParams
 
-CFG = mod.ModelConfig(mode="2d3d", f3d_channels=4, f3d_size=3, f2d_dim=6, g1_hidden=8, conv_channels=6,
-                      mlp_hidden=5)
+CFG = mod.ModelConfig(
+    mode="2d3d", f3d_channels=4, f3d_size=3, f2d_dim=6, g1_hidden=8, conv_channels=6, mlp_hidden=5
+)
 C = 2
 TCONF = TrackerConfig(capacity=8, num_classes=C)
 
 
 def tparams(threshold=11.0):
     eye = lambda d, v: np.broadcast_to(np.eye(d) * v, (C, d, d)).astype(np.float32)
-    return TrackerParams(P0=jnp.asarray(eye(11, 1.0)), Q=jnp.asarray(eye(11, 0.1)), R=jnp.asarray(eye(9, 0.1)),
-                         obs_mask=jnp.ones(9, jnp.float32), threshold=jnp.float32(threshold),
-                         centre_gate=jnp.ones(C, jnp.float32), max_age=jnp.int32(2), min_hits=jnp.int32(1),
-                         min_score=jnp.float32(0.0))
+    return TrackerParams(
+        P0=jnp.asarray(eye(11, 1.0)),
+        Q=jnp.asarray(eye(11, 0.1)),
+        R=jnp.asarray(eye(9, 0.1)),
+        obs_mask=jnp.ones(9, jnp.float32),
+        threshold=jnp.float32(threshold),
+        centre_gate=jnp.ones(C, jnp.float32),
+        max_age=jnp.int32(2),
+        min_hits=jnp.int32(1),
+        min_score=jnp.float32(0.0),
+    )
 
 
 def scenes(s=2, t=5, n=6, seed=0):
@@ -40,18 +48,32 @@ def scenes(s=2, t=5, n=6, seed=0):
     box[..., :2] = xy + rng.normal(0, 0.05, xy.shape)
     valid = rng.random((s, t, n)) < 0.85
     label = np.broadcast_to(rng.integers(0, C, (s, 1, n)), (s, t, n)).astype(np.int32)
-    dets = Detections(box=box, vel=np.broadcast_to(vel, (s, t, n, 2)).astype(np.float32),
-                      score=rng.uniform(0.2, 1, (s, t, n)).astype(np.float32), label=label, valid=valid,
-                      frame_valid=np.ones((s, t), bool))
+    dets = Detections(
+        box=box,
+        vel=np.broadcast_to(vel, (s, t, n, 2)).astype(np.float32),
+        score=rng.uniform(0.2, 1, (s, t, n)).astype(np.float32),
+        label=label,
+        valid=valid,
+        frame_valid=np.ones((s, t), bool),
+    )
     gts = []
     for i in range(s):
         gbox = np.zeros((t, n, 7))
         gbox[..., :2] = xy[i]
-        gts.append(SceneGT(box=gbox, vel=np.zeros((t, n, 2)), track_id=np.broadcast_to(np.arange(n) + 100, (t, n)),
-                           label=label[i], valid=np.ones((t, n), bool)))
+        gts.append(
+            SceneGT(
+                box=gbox,
+                vel=np.zeros((t, n, 2)),
+                track_id=np.broadcast_to(np.arange(n) + 100, (t, n)),
+                label=label[i],
+                valid=np.ones((t, n), bool),
+            )
+        )
     rng2 = np.random.default_rng(seed + 1)
-    latents = {"f3d": rng2.normal(size=(s, t, n, *CFG.f3d_shape)).astype(np.float32),
-               "f2d": rng2.normal(size=(s, t, n, CFG.f2d_dim)).astype(np.float32)}
+    latents = {
+        "f3d": rng2.normal(size=(s, t, n, *CFG.f3d_shape)).astype(np.float32),
+        "f2d": rng2.normal(size=(s, t, n, CFG.f2d_dim)).astype(np.float32),
+    }
     return dets, gts, latents
 
 
@@ -82,32 +104,43 @@ def test_neutral_modules_reproduce_the_baseline():
     model = lt.LearnedModel(params, CFG, {})
     out = lt.track_batch(tparams(), dets, TCONF, model, latents, train.RawFeatures())
     _assert_same(out, base)
-    off = lt.track_batch(tparams(), dets, TCONF, model.with_switches(False, False), latents, train.RawFeatures())
+    off = lt.track_batch(
+        tparams(), dets, TCONF, model.with_switches(False, False), latents, train.RawFeatures()
+    )
     _assert_same(off, base)
 
 
 def test_birth_gate_and_cost_shift():
     dets, _, latents = scenes()
     params = mod.init_params(jax.random.key(0), CFG)
-    never = _set(_set(params, "g4", ("out", "kernel"), jnp.zeros_like), "g4", ("out", "bias"), lambda b: b - 50.0)
-    out = lt.track_batch(tparams(), dets, TCONF, lt.LearnedModel(never, CFG, {}).with_switches(use_dc=False),
-                         latents, train.RawFeatures())
+    never = _set(
+        _set(params, "g4", ("out", "kernel"), jnp.zeros_like), "g4", ("out", "bias"), lambda b: b - 50.0
+    )
+    out = lt.track_batch(
+        tparams(),
+        dets,
+        TCONF,
+        lt.LearnedModel(never, CFG, {}).with_switches(use_dc=False),
+        latents,
+        train.RawFeatures(),
+    )
     assert (np.asarray(out.track_id) == -1).all()
-    # alpha = 100, beta = 0 everywhere pushes every D >= D_mah - 50 ... make all costs huge: alpha large and
-    # D_feat - 0.5 - beta > 0 with beta = -10  ->  D >= D_mah + 950 > T: nothing ever matches.
+    # alpha = 100, beta = -10 everywhere: D = D_mah + 100 (D_feat + 9.5) > T, nothing ever matches.
     far = _set(params, "g3", ("trunk", "out", "kernel"), jnp.zeros_like)
     far = _set(far, "g3", ("trunk", "out", "bias"), lambda b: jnp.array([100.0, -10.0]))
-    out = lt.track_batch(tparams(), dets, TCONF, lt.LearnedModel(far, CFG, {}).with_switches(use_ti=False),
-                         latents, train.RawFeatures())
+    out = lt.track_batch(
+        tparams(),
+        dets,
+        TCONF,
+        lt.LearnedModel(far, CFG, {}).with_switches(use_ti=False),
+        latents,
+        train.RawFeatures(),
+    )
     base = tracker.track_batch(tparams(), jax.tree.map(jnp.asarray, dets), TCONF)
     assert (np.asarray(base.det_index) >= 0).sum() > 0
-    # every live track is a fresh birth: hits never exceed one, so ids are never carried over
-    ids = np.asarray(out.track_id)
-    for s in range(ids.shape[0]):
-        seen = [set(ids[s, t][ids[s, t] >= 0]) for t in range(ids.shape[1])]
-        for t in range(1, len(seen)):
-            assert not (seen[t] & seen[t - 1]) or True  # coasting tracks keep their id while unmatched
-    assert (np.asarray(out.det_index) >= 0).sum() == np.asarray(dets.valid).sum()  # each det births
+    # No pair is ever admissible: every valid detection starts a track (or overflows the capacity).
+    births = (np.asarray(out.det_index) >= 0).sum() + np.asarray(out.overflow).sum()
+    assert births == np.asarray(dets.valid).sum()
 
 
 def test_tracks_store_projections_of_last_matched_detection():
@@ -121,8 +154,10 @@ def test_tracks_store_projections_of_last_matched_detection():
     state = tracker.init_state(tparams(), TCONF, lt._encoding_template(cfg, frame.valid.shape[-1]))
     last = {}
     for t in range(frame.valid.shape[0]):
-        f = jax.tree.map(lambda x: x[t], frame)
-        enc = mod.encode_detections(params, cfg, lat["f3d"][t], lat["f2d"][t])
+        f = jax.tree.map(lambda x, t=t: x[t], frame)
+        enc = mod.encode_detections(
+            params, cfg, *train.RawFeatures()(None, {k: v[t] for k, v in lat.items()})
+        )
         state, out = tracker.step(tparams(), state, f, TCONF, hooks, enc, params)
         for m, d in enumerate(np.asarray(out.det_index)):
             if d >= 0:
@@ -144,13 +179,24 @@ def test_pair_labels_of_a_hand_made_scene():
     box[0, :, 2, :2] = [[0.0, 1.5], [1.0, 1.5], [2.0, 1.5]]  # a duplicate of object 0, 1.5 m aside
     valid = np.ones((1, t, n), bool)
     valid[0, 1, 1] = False
-    dets = Detections(box=box, vel=np.zeros((1, t, n, 2), np.float32), score=np.ones((1, t, n), np.float32),
-                      label=np.zeros((1, t, n), np.int32), valid=valid, frame_valid=np.ones((1, t), bool))
+    dets = Detections(
+        box=box,
+        vel=np.zeros((1, t, n, 2), np.float32),
+        score=np.ones((1, t, n), np.float32),
+        label=np.zeros((1, t, n), np.int32),
+        valid=valid,
+        frame_valid=np.ones((1, t), bool),
+    )
     gbox = np.zeros((t, 2, 7))
     gbox[:, 0, 0] = [0.0, 1.0, 2.0]
     gbox[:, 1, 0] = 30.0
-    gt = SceneGT(box=gbox, vel=np.zeros((t, 2, 2)), track_id=np.array([[7, 9]] * t), label=np.zeros((t, 2), np.int32),
-                 valid=np.ones((t, 2), bool))
+    gt = SceneGT(
+        box=gbox,
+        vel=np.zeros((t, 2, 2)),
+        track_id=np.array([[7, 9]] * t),
+        label=np.zeros((t, 2), np.int32),
+        valid=np.ones((t, 2), bool),
+    )
     p = tparams(threshold=100.0)  # everything matches the baseline gate
     ds = pairs.record_pairs(p, dets, [gt], TCONF, pairs.PairConfig(match_radius=2.0, record_gate=1e6))
     assert list(ds.frame) == [0, 1, 2]  # frame 0: births only (G4 targets), no pairs

@@ -8,8 +8,9 @@ import pytest
 
 from mmot_jax.nn import modules as M
 
-SMALL = M.ModelConfig(mode="2d3d", f3d_channels=8, f3d_size=3, f2d_dim=10, g1_hidden=12,
-                      conv_channels=6, mlp_hidden=5)
+SMALL = M.ModelConfig(
+    mode="2d3d", f3d_channels=8, f3d_size=3, f2d_dim=10, g1_hidden=12, conv_channels=6, mlp_hidden=5
+)
 
 
 def _feats(key, lead, cfg):
@@ -57,7 +58,9 @@ def test_fusion_is_mlp_plus_f3d():
     p = params["g1"]
     h = np.maximum(np.asarray(f2d) @ np.asarray(p["hidden"]["kernel"]) + np.asarray(p["hidden"]["bias"]), 0)
     out = h @ np.asarray(p["out"]["kernel"]) + np.asarray(p["out"]["bias"])
-    np.testing.assert_allclose(fused, out.reshape(4, *SMALL.f3d_shape) + np.asarray(f3d), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        fused, out.reshape(4, *SMALL.f3d_shape) + np.asarray(f3d), rtol=1e-5, atol=1e-5
+    )
     cfg3d = M.ModelConfig(**{**SMALL.__dict__, "mode": "3d"})
     np.testing.assert_array_equal(M.fuse(params, cfg3d, f3d, f2d), f3d)
 
@@ -66,8 +69,12 @@ def _naive_pair_trunk(p, f_det, f_trk):
     """Materialise every pair [N, M, 2C, S, S] and run a real nn.Conv (VALID) + the MLP."""
     n, m = f_det.shape[0], f_trk.shape[0]
     pairs = jnp.concatenate(
-        [jnp.broadcast_to(f_det[:, None], (n, m, *f_det.shape[1:])),
-         jnp.broadcast_to(f_trk[None, :], (n, m, *f_trk.shape[1:]))], axis=2)
+        [
+            jnp.broadcast_to(f_det[:, None], (n, m, *f_det.shape[1:])),
+            jnp.broadcast_to(f_trk[None, :], (n, m, *f_trk.shape[1:])),
+        ],
+        axis=2,
+    )
     nhwc = jnp.transpose(pairs.reshape(n * m, *pairs.shape[2:]), (0, 2, 3, 1))
     k = p["conv_kernel"].shape[-1]
     conv = nn.Conv(k, p["conv_kernel"].shape[:2], padding="VALID")
@@ -109,13 +116,16 @@ def test_encodings_reproduce_direct_modules_and_combination():
     d_mah = jax.random.uniform(jax.random.key(8), (6, 4)) * 20
     got = M.combine(params, SMALL, d_mah, enc, trk)
     np.testing.assert_allclose(got, d_mah + alpha * (d_feat - (0.5 + beta)), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(enc.init_logit, g4.apply({"params": params["g4"]}, fused), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        enc.init_logit, g4.apply({"params": params["g4"]}, fused), rtol=1e-5, atol=1e-6
+    )
     # G4 against a hand-written conv (einsum over C, S, S) + MLP.
     p = params["g4"]
     h = np.maximum(np.einsum("nchw,hwck->nk", fused, p["conv_kernel"]) + p["conv_bias"], 0)
     h = np.maximum(h @ p["hidden"]["kernel"] + p["hidden"]["bias"], 0)
-    np.testing.assert_allclose(enc.init_logit, (h @ p["out"]["kernel"] + p["out"]["bias"])[:, 0],
-                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        enc.init_logit, (h @ p["out"]["kernel"] + p["out"]["bias"])[:, 0], rtol=1e-4, atol=1e-5
+    )
 
 
 def test_combined_distance_formula():

@@ -13,16 +13,19 @@ from mmot_jax.nn import checkpoint, losses, train
 from mmot_jax.nn import modules as mod
 from mmot_jax.nn.pairs import PairDataset, take
 
-CFG = mod.ModelConfig(mode="2d3d", f3d_channels=4, f3d_size=3, f2d_dim=6, g1_hidden=8,
-                      conv_channels=6, mlp_hidden=5)
+CFG = mod.ModelConfig(
+    mode="2d3d", f3d_channels=4, f3d_size=3, f2d_dim=6, g1_hidden=8, conv_channels=6, mlp_hidden=5
+)
 TCFG = train.TrainConfig(stage1_epochs=2, stage2_epochs=2, batch_size=4, progress=False)
 S, T, N, M, E = 2, 3, 4, 5, 7
 
 
 def random_data(seed=0):
     rng = np.random.default_rng(seed)
-    latents = {"f3d": rng.normal(size=(S, T, N, *CFG.f3d_shape)).astype(np.float32),
-               "f2d": rng.normal(size=(S, T, N, CFG.f2d_dim)).astype(np.float32)}
+    latents = {
+        "f3d": rng.normal(size=(S, T, N, *CFG.f3d_shape)).astype(np.float32),
+        "f2d": rng.normal(size=(S, T, N, CFG.f2d_dim)).astype(np.float32),
+    }
     pair_mask = rng.random((E, N, M)) < 0.7
     ds = PairDataset(
         scene=rng.integers(0, S, E).astype(np.int32),
@@ -41,7 +44,7 @@ def random_data(seed=0):
 @pytest.mark.parametrize("stage", [train.STAGE1, train.STAGE2])
 def test_one_step_decreases_loss(stage):
     ds, latents = random_data()
-    latents = jax.tree.map(jnp.asarray, latents)
+    latents = (None, jax.tree.map(jnp.asarray, latents))
     params = mod.init_params(jax.random.key(0), CFG)
     batch = take(ds, np.arange(E))
     if stage == train.STAGE1:
@@ -53,8 +56,9 @@ def test_one_step_decreases_loss(stage):
     tx = train.make_optimizer(TCFG)
     trainable, frozen = train.split_params(params, stage)
     before = float(loss(params))
-    new_tr, _, total, _ = train.train_step(trainable, tx.init(trainable), frozen, batch, latents, aux, stage,
-                                           CFG, train.RawFeatures(), tx)
+    new_tr, _, total, _ = train.train_step(
+        trainable, tx.init(trainable), frozen, batch, latents, aux, stage, CFG, train.RawFeatures(), tx
+    )
     assert float(total) == pytest.approx(before, rel=1e-5)
     after = float(loss({**frozen, **new_tr}))
     assert after < before
@@ -71,8 +75,11 @@ def test_stage2_freezes_g1_g2_and_runs_end_to_end(tmp_path):
     res1 = train.train(ds, latents, train.RawFeatures(), CFG, TCFG, stop_after=2)
     for name in ("g1", "g2", "g4"):
         jax.tree.map(np.testing.assert_array_equal, res1.params[name], res.params[name])
-    assert not all(jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)),
-                                                res1.params["g3"], res.params["g3"])))
+    assert not all(
+        jax.tree.leaves(
+            jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), res1.params["g3"], res.params["g3"])
+        )
+    )
 
 
 def test_resume_gives_same_weights_as_uninterrupted(tmp_path):

@@ -35,20 +35,32 @@ def make_params(rng: np.random.Generator, masked: bool, dtype=np.float64):
     if masked:
         obs_mask[7:] = 0.0
     host = ref.Params(
-        P0=P0, Q=Q, R=R, obs_mask=obs_mask, threshold=11.0,
-        centre_gate=np.array([1.0, 2.0, 3.0]), max_age=int(rng.integers(1, 4)),
-        min_hits=int(rng.integers(1, 4)), min_score=0.1,
-    )  # fmt: skip
+        P0=P0,
+        Q=Q,
+        R=R,
+        obs_mask=obs_mask,
+        threshold=11.0,
+        centre_gate=np.array([1.0, 2.0, 3.0]),
+        max_age=int(rng.integers(1, 4)),
+        min_hits=int(rng.integers(1, 4)),
+        min_score=0.1,
+    )
     return host, to_jax_params(host, dtype)
 
 
 def to_jax_params(p: ref.Params, dtype) -> TrackerParams:
     f = lambda a: jnp.asarray(a, dtype)
     return TrackerParams(
-        P0=f(p.P0), Q=f(p.Q), R=f(p.R), obs_mask=f(p.obs_mask), threshold=f(p.threshold),
-        centre_gate=f(p.centre_gate), max_age=jnp.int32(p.max_age), min_hits=jnp.int32(p.min_hits),
+        P0=f(p.P0),
+        Q=f(p.Q),
+        R=f(p.R),
+        obs_mask=f(p.obs_mask),
+        threshold=f(p.threshold),
+        centre_gate=f(p.centre_gate),
+        max_age=jnp.int32(p.max_age),
+        min_hits=jnp.int32(p.min_hits),
         min_score=f(p.min_score),
-    )  # fmt: skip
+    )
 
 
 def make_scene(rng: np.random.Generator) -> dict:
@@ -94,14 +106,21 @@ def make_scene(rng: np.random.Generator) -> dict:
             valid[t, i] = True
         box[t, ~valid[t]] = rng.uniform(-1, 1, (int((~valid[t]).sum()), 7))  # garbage in padding
     frame_valid = np.arange(T) < t_valid
-    return dict(box=box, vel=dvel, score=score, label=lab.astype(np.int32), valid=valid,
-                frame_valid=frame_valid)  # fmt: skip
+    return dict(
+        box=box, vel=dvel, score=score, label=lab.astype(np.int32), valid=valid, frame_valid=frame_valid
+    )
 
 
 def stack(scenes: list[dict], dtype) -> Detections:
     g = lambda k, dt=dtype: jnp.asarray(np.stack([s[k] for s in scenes]), dt)
-    return Detections(box=g("box"), vel=g("vel"), score=g("score"), label=g("label", jnp.int32),
-                      valid=g("valid", bool), frame_valid=g("frame_valid", bool))  # fmt: skip
+    return Detections(
+        box=g("box"),
+        vel=g("vel"),
+        score=g("score"),
+        label=g("label", jnp.int32),
+        valid=g("valid", bool),
+        frame_valid=g("frame_valid", bool),
+    )
 
 
 def scan_with_states(params, dets, config):
@@ -156,11 +175,11 @@ def run_case(seed: int, n_scenes: int, masked: bool, distance="mahalanobis", mat
     config = TrackerConfig(capacity=M, num_classes=C, distance=distance, matcher=matcher)
     dets = stack(scenes, jnp.float64)
     fn = jax.vmap(lambda d: scan_with_states(params, d, config))
-    got = jax.jit(fn)(dets) if jit else fn(dets)
+    got = jax.tree.map(np.asarray, jax.jit(fn)(dets) if jit else fn(dets))
     bad = {}
     for k, scene in enumerate(scenes):
         expected = ref.track_scene(host, scene, M, distance, matcher)
-        errs = compare(scene, expected, jax.tree.map(lambda x, k=k: np.asarray(x[k]), got), 1e-6)
+        errs = compare(scene, expected, jax.tree.map(lambda x, k=k: x[k], got), 1e-6)
         if errs:
             bad[k] = errs[:3]
     overflow = int(np.asarray(got[0].overflow).sum())
@@ -199,10 +218,11 @@ def test_float32_agreement_rate():
     scenes = [make_scene(rng) for _ in range(40)]
     config = TrackerConfig(capacity=M, num_classes=C)
     got = jax.jit(jax.vmap(lambda d: scan_with_states(params, d, config)))(stack(scenes, jnp.float32))
+    got = jax.tree.map(np.asarray, got)
     bad = 0
     for k, scene in enumerate(scenes):
         exp = ref.track_scene(host, scene, M)
-        bad += bool(compare(scene, exp, jax.tree.map(lambda x, k=k: np.asarray(x[k]), got), 2e-3))
+        bad += bool(compare(scene, exp, jax.tree.map(lambda x, k=k: x[k], got), 2e-3))
     assert bad <= 1, f"{bad} of 40 float32 scenes differ from the float64 oracle"
 
 

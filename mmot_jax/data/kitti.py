@@ -507,8 +507,8 @@ def load_sequences(
     Returns:
       (dets [S, T, N] NumPy ``Detections``, metas, gts). ``meta.extra`` holds: "subset", "category",
       "calib" (arrays), "det_rows" (``DetRows``), "det_row_index" [T_s, N] (file row of each slot, -1
-      empty), "dropped" [T_s], "wrapped_yaw" (detections whose rot_y was outside [-pi, pi)),
-      "frame_interval_s", and (training) "labels" (``LabelRows``).
+      empty), "dropped" [T_s], "wrapped_yaw" (detections whose |rot_y| exceeded pi),
+      "frame_interval_s" [T_s] (0.1 s), and (training) "labels" (``LabelRows``).
     """
     base = _root(root)
     if subset not in SUBSETS:
@@ -557,7 +557,7 @@ def load_sequences(
             "det_row_index": row_index,
             "dropped": dropped,
             "wrapped_yaw": int((np.abs(rows.rot_y) > np.pi).sum()),
-            "frame_interval_s": FRAME_INTERVAL_US / US_PER_S,
+            "frame_interval_s": np.full(n_frames, FRAME_INTERVAL_US / US_PER_S),
         }
         if subset == "training":
             gt_frames.append(_gt_frames(base, seq, category, label, n_frames, extra))
@@ -671,6 +671,8 @@ def write_results(
     reported = np.asarray(outputs.reported)
     if reported.shape[0] != len(metas):
         raise ValueError(f"outputs hold {reported.shape[0]} scenes but {len(metas)} metas were given")
+    if reported.shape[1] < max((m.num_frames for m in metas), default=0):
+        raise ValueError(f"outputs hold {reported.shape[1]} frames, fewer than the longest sequence")
     box, ids, score = np.asarray(outputs.box), np.asarray(outputs.track_id), np.asarray(outputs.score)
     written = behind = 0
     for s, meta in enumerate(metas):

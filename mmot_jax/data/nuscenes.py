@@ -14,16 +14,17 @@ Inputs (both plain JSON):
 Conventions:
 - box (x, y, z, yaw, l, w, h): translation minus the scene origin, yaw = rotation about z (the devkit's
   ``quaternion_yaw``), size reordered from [w, l, h].
-- origin = the mean ego position of the scene's frames: every box then lies within the scene's extent
-  plus the sensor range of 0, where float32 keeps sub-millimetre precision.
+- origin = the mean ego position of the scene's frames: boxes then lie within a few hundred metres
+  of 0, where float32 keeps sub-millimetre precision (global nuScenes coordinates reach ~2 km).
 - dx, dy = velocity x frame interval, with dt_t = ts_t - ts_{t-1} and, for the first frame, the next
   interval (``NOMINAL_FRAME_INTERVAL_S`` for a single-frame scene). A NaN velocity (the devkit allows
   it) becomes 0 and is counted.
 - Counted, reported skips (``meta.extra["counts"]``, summed by ``load_report``): detections of the
-  devkit's detection classes that are not tracked (barrier, traffic_cone, construction_vehicle),
-  NaN velocities, samples with no entry in the results (empty frames; the devkit itself requires every
-  sample, so this is reported), rows dropped by ``overflow="drop"``. Everything else that is wrong is an
-  ``InputError`` naming the file and the token. An empty scene (no frames) is an error.
+  devkit's detection classes that are not in ``classes`` (barrier, traffic_cone, construction_vehicle
+  by default), GT boxes of tracking classes outside ``classes``, NaN velocities, samples with no
+  entry in the results (empty frames; the devkit itself requires every sample, so this is reported),
+  rows dropped by ``overflow="drop"``. Everything else that is wrong is an ``InputError`` naming the
+  file and the token. An empty scene (no frames) is an error.
 """
 
 from __future__ import annotations
@@ -62,6 +63,9 @@ DETECTION_NAMES: tuple[str, ...] = (
 SUBMISSION_META_KEYS = ("use_camera", "use_lidar", "use_radar", "use_map", "use_external")
 NO_NUM_PTS = -1  # GT box without a num_pts field (the devkit's default)
 NO_SOURCE = -1  # padding slot in ``det_source_index``
+# Submission boxes (not scores) are rounded to 1e-6, below float32 resolution at nuScenes coordinates:
+# the JSON gets half as long and twice as fast to write as with 17-digit reprs of upcast float32s.
+JSON_DECIMALS = 6
 
 Json = dict[str, Any]
 
@@ -70,13 +74,30 @@ Json = dict[str, Any]
 # Files
 
 
-def _load_json(path: str | os.PathLike) -> Any:
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
+    """json object hook: a repeated key (e.g. a sample token listed twice) would silently drop data."""
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise _DuplicateKey(dup)
+    return obj
+
+
+def _load_json(path: str | os.PathLike, check_duplicates: bool = True) -> Any:
+    """Parse a JSON file; malformed text and (optionally) repeated object keys are ``InputError``."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: file not found")
     try:
         with open(path) as f:
-            return json.load(f)
+            return json.load(f, object_pairs_hook=_unique_keys if check_duplicates else None)
+    except _DuplicateKey as err:
+        raise InputError(f"{path}: duplicate key {err.args[0]!r} in a JSON object") from None
     except json.JSONDecodeError as err:
         msg = f"{path}: malformed JSON at line {err.lineno}, column {err.colno}: {err.msg}"
         raise InputError(msg) from None
@@ -94,33 +115,37 @@ def _require(obj: Any, keys: Sequence[str], kind: type | tuple, where: str) -> N
             raise InputError(f"{where}: {key!r} must be a JSON object, got {type(obj[key]).__name__}")
 
 
-def load_detection_results(path: str | os.PathLike) -> Json:
+def load_detection_results(path: str | os.PathLike, check_duplicates: bool = True) -> Json:
     """Read a nuScenes detection-results JSON.
 
     Args:
       path: the file.
+      check_duplicates: reject repeated keys (a sample token listed twice), which ``json`` would
+        otherwise resolve silently by keeping the last; costs ~1.5x parse time.
 
     Returns:
       The parsed dict ({"meta": {...}, "results": {sample_token: [box]}}; "meta" defaults to {}).
       The file name is kept under "_source" for error messages.
     """
-    data = _load_json(path)
+    data = _load_json(path, check_duplicates)
     _require(data, ["results"], dict, str(path))
     if "meta" in data and not isinstance(data["meta"], dict):
         raise InputError(f"{path}: 'meta' must be a JSON object")
     return {"meta": data.get("meta", {}), "results": data["results"], "_source": str(path)}
 
 
-def load_gt(path: str | os.PathLike) -> Json:
+def load_gt(path: str | os.PathLike, check_duplicates: bool = True) -> Json:
     """Read the project's GT JSON ({"scenes", "frames", "ego_poses"}).
 
     Args:
       path: the file.
+      check_duplicates: reject repeated object keys (scene or sample tokens), see
+        ``load_detection_results``.
 
     Returns:
       The parsed dict, with "_source" = the file name.
     """
-    data = _load_json(path)
+    data = _load_json(path, check_duplicates)
     _require(data, ["scenes", "frames", "ego_poses"], dict, str(path))
     return {**data, "_source": str(path)}
 
@@ -380,10 +405,10 @@ def scenes_from_json(
                                     label=f["label"][keep]))
         frames_all.append(frames)
         p["counts"]["dropped"] = int(dropped.sum())
-        g_frames, g_extra, nan_gt = _scene_gt(
+        g_frames, g_extra, g_counts = _scene_gt(
             gt, name, tokens, where_is, p["origin"], p["dt"], classes, gt_src
         )
-        p["counts"]["nan_velocity_gt"] = nan_gt
+        p["counts"].update(g_counts)
         gt_frames.append(g_frames)
         metas.append(
             SceneMeta(
@@ -465,8 +490,8 @@ def _scene_dets(
 def _scene_gt(
     gt: Json, scene: str, tokens: list[str], where_is: dict, origin: np.ndarray, dt: np.ndarray,
     classes: tuple[str, ...], src: str,
-) -> tuple[list[FrameGT], dict, int]:
-    """Per-frame GT of one scene, its extra metadata, and the count of NaN GT velocities."""
+) -> tuple[list[FrameGT], dict, dict]:
+    """Per-frame GT of one scene, its extra metadata, and its counts (NaN velocities, skipped classes)."""
     boxes = gt["scenes"].get(scene, [])
     where = f"{src} (scene {scene})"
     if not isinstance(boxes, list):
@@ -475,6 +500,7 @@ def _scene_gt(
     arr = _box_arrays(boxes, tok_of, ("sample_token", "tracking_id", "tracking_name"), where)
     frame_of = np.zeros(len(boxes), np.int64)
     class_of = {c: i for i, c in enumerate(classes)}
+    keep, skipped = [], {}
     for i, (tok, b) in enumerate(zip(arr["sample_token"], boxes, strict=True)):
         loc = where_is.get(tok)
         if loc is None or loc[0] != scene:
@@ -482,26 +508,35 @@ def _scene_gt(
         frame_of[i] = loc[1]
         if "frame_index" in b and b["frame_index"] != loc[1]:
             raise InputError(f"{where}: sample {tok}: frame_index {b['frame_index']!r}, frames say {loc[1]}")
-        if arr["tracking_name"][i] not in class_of:
+        name = arr["tracking_name"][i]
+        if name in class_of:
+            keep.append(i)
+        elif name in NUSCENES_CLASSES:  # a tracking class the caller did not ask for
+            skipped[name] = skipped.get(name, 0) + 1
+        else:
             raise InputError(
-                f"{where}: sample {tok}: unknown tracking_name {arr['tracking_name'][i]!r}; expected one of "
-                f"{list(classes)}"
+                f"{where}: sample {tok}: unknown tracking_name {name!r}; expected one of {list(classes)}"
             )
-    box = _local_box(arr, origin)
+    keep = np.asarray(keep, dtype=np.int64)
+    arr = {k: arr[k][keep] for k in _BOX_KEYS}
+    frame_of = frame_of[keep]
+    names = [boxes[i]["tracking_name"] for i in keep]
+    box = _local_box(arr, origin).reshape(-1, 7)
     vel, nan = _velocity(arr, dt[frame_of])
+    vel = vel.reshape(-1, 2)
     id_of: dict[str, int] = {}
-    ids = np.array([id_of.setdefault(str(tid), len(id_of)) for tid in arr["tracking_id"]], np.int64)
-    label = np.array([class_of[n] for n in arr["tracking_name"]], np.int32)
-    num_pts = np.array([b.get("num_pts", NO_NUM_PTS) for b in boxes], np.int64)
+    ids = np.array([id_of.setdefault(str(boxes[i]["tracking_id"]), len(id_of)) for i in keep], np.int64)
+    label = np.array([class_of[n] for n in names], np.int32)
+    num_pts = np.array([boxes[i].get("num_pts", NO_NUM_PTS) for i in keep], np.int64)
     frames, pts = [], []
     for t in range(len(tokens)):
         idx = np.flatnonzero(frame_of == t)
         if np.unique(ids[idx]).size != idx.size:
             raise InputError(f"{where}: sample {tokens[t]}: duplicate tracking_id in one frame")
-        frames.append(FrameGT(box=box[idx].reshape(-1, 7), vel=vel[idx].reshape(-1, 2), track_id=ids[idx],
-                              label=label[idx]))
+        frames.append(FrameGT(box=box[idx], vel=vel[idx], track_id=ids[idx], label=label[idx]))
         pts.append(num_pts[idx])
-    return frames, {"gt_track_ids": list(id_of), "_num_pts": pts}, nan
+    counts = {"nan_velocity_gt": nan, "skipped_gt_class": skipped}
+    return frames, {"gt_track_ids": list(id_of), "_num_pts": pts}, counts
 
 
 def load_report(metas: Sequence[SceneMeta]) -> dict:
@@ -512,14 +547,15 @@ def load_report(metas: Sequence[SceneMeta]) -> dict:
 
     Returns:
       {"scenes", "frames", "missing_samples", "nan_velocity_det", "nan_velocity_gt", "dropped",
-       "skipped_class": {name: n}, "unknown_samples", "unknown_sample_boxes"}.
+       "skipped_class": {name: n} (detections), "skipped_gt_class": {name: n} (GT of tracking classes
+       outside ``classes``), "unknown_samples", "unknown_sample_boxes"}.
     """
-    out: dict[str, Any] = {"scenes": len(metas), "skipped_class": {}}
+    out: dict[str, Any] = {"scenes": len(metas), "skipped_class": {}, "skipped_gt_class": {}}
     for meta in metas:
         for key, val in meta.extra["counts"].items():
-            if key == "skipped_class":
+            if isinstance(val, dict):  # per-class counts
                 for name, n in val.items():
-                    out["skipped_class"][name] = out["skipped_class"].get(name, 0) + n
+                    out[key][name] = out[key].get(name, 0) + n
             else:
                 out[key] = out.get(key, 0) + val
     if metas:
@@ -529,6 +565,15 @@ def load_report(metas: Sequence[SceneMeta]) -> dict:
 
 # ---------------------------------------------------------------------------------------------
 # Writer
+
+
+def _check_output_shape(reported: np.ndarray, metas: Sequence[SceneMeta]) -> None:
+    """Outputs must cover every scene and every frame of it (a short T axis would lose frames)."""
+    if reported.shape[0] != len(metas):
+        raise ValueError(f"outputs hold {reported.shape[0]} scenes but {len(metas)} metas were given")
+    longest = max((m.num_frames for m in metas), default=0)
+    if reported.shape[1] < longest:
+        raise ValueError(f"outputs hold {reported.shape[1]} frames but a scene has {longest}")
 
 
 def write_submission(
@@ -558,8 +603,7 @@ def write_submission(
       {"samples", "boxes", "dropped_over_limit", "meta_filled"}.
     """
     reported = np.asarray(outputs.reported)
-    if reported.shape[0] != len(metas):
-        raise ValueError(f"outputs hold {reported.shape[0]} scenes but {len(metas)} metas were given")
+    _check_output_shape(reported, metas)
     box = np.asarray(outputs.box, np.float64)
     vel = np.asarray(outputs.vel, np.float64)
     ids, score, label = np.asarray(outputs.track_id), np.asarray(outputs.score), np.asarray(outputs.label)
@@ -582,13 +626,15 @@ def write_submission(
                 raise ValueError(f"scene {meta.name} sample {tok}: non-finite reported box")
             if (ids[s, t, m] < 0).any():
                 raise ValueError(f"scene {meta.name} sample {tok}: reported box without a track id")
-            trans = (rows[:, :3] + origin).tolist()
-            size = rows[:, [5, 4, 6]].tolist()
-            quat = yaw_quaternion(rows[:, 3]).tolist()
-            v = v.tolist()
+            if ((label[s, t, m] < 0) | (label[s, t, m] >= len(meta.classes))).any():
+                raise ValueError(f"scene {meta.name} sample {tok}: label outside classes {meta.classes}")
+            trans = np.round(rows[:, :3] + origin, JSON_DECIMALS).tolist()
+            size = np.round(rows[:, [5, 4, 6]], JSON_DECIMALS).tolist()
+            quat = np.round(yaw_quaternion(rows[:, 3]), JSON_DECIMALS).tolist()
+            v = np.round(v, JSON_DECIMALS).tolist()
             tid = [str(int(i)) for i in ids[s, t, m]]
             name = [meta.classes[int(c)] for c in label[s, t, m]]
-            conf = score[s, t, m].astype(np.float64).tolist()
+            conf = score[s, t, m].astype(np.float64).tolist()  # exact: score ties decide thresholds
             results[tok] = [
                 {
                     "sample_token": tok,

@@ -313,21 +313,31 @@ def _pedestrians(rng, cfg, t, dt, n, span, sidewalk, road_half, x_int, crossing)
     return _Agents(x, y, yaw, sample_sizes(rng, cfg, labels), labels)
 
 
-def _occlusion(cfg, x, y, yaw, size, ego_xy):
-    """Geometric visibility [A, T]: 1 - the largest angular share hidden by a nearer, taller agent."""
+def _occlusion(cfg, x, y, yaw, size, label, ego_xy):
+    """Geometric visibility [A, T] of each agent from the roof LiDAR.
+
+    An occluder i nearer than j hides the angular share it covers of j, up to the height of its
+    shadow at j's range (the ray from the sensor over i's top: a low car hides less of what stands
+    far behind it), times i's class opacity (LiDAR passes car windows, bicycle frames); visibility =
+    1 - the largest hidden share over occluders.
+    """
+    occ = cfg.occlusion
     dx, dy = x - ego_xy[None, :, 0], y - ego_xy[None, :, 1]
     r = np.maximum(np.hypot(dx, dy), cfg.detector.min_range)
     az = np.arctan2(dy, dx)
     across = size[:, 0, None] * np.abs(np.sin(yaw - az)) + size[:, 1, None] * np.abs(np.cos(yaw - az))
     half = np.arctan(0.5 * across / r)  # [A, T]
-    # pairwise (occluder i, occluded j) per frame
-    d_az = wrap_angle(az[:, None] - az[None, :])  # [A, A, T]
+    # pairwise (occluder i, occluded j) per frame: [A, A, T]
+    d_az = wrap_angle(az[:, None] - az[None, :])
     lo = np.maximum(d_az - half[:, None], -half[None, :])
     hi = np.minimum(d_az + half[:, None], half[None, :])
     share = np.clip(hi - lo, 0.0, None) / np.maximum(2 * half[None, :], 1e-6)
-    nearer = r[:, None] < r[None, :] - cfg.occlusion.min_depth_gap
-    taller = np.minimum(1.0, size[:, None, 2] / size[None, :, 2])[..., None]
-    hidden = np.where(nearer, np.minimum(share, 1.0) * taller, 0.0)
+    nearer = r[:, None] < r[None, :] - occ.min_depth_gap
+    h_sensor = occ.sensor_height
+    shadow = h_sensor + (size[:, None, 2, None] - h_sensor) * r[None, :] / r[:, None]
+    height_share = np.clip(shadow / size[None, :, 2, None], 0.0, 1.0)
+    opacity = np.array([occ.opacity[NUSCENES_CLASSES[c]] for c in label])[:, None, None]
+    hidden = np.where(nearer, np.minimum(share, 1.0) * height_share * opacity, 0.0)
     return 1.0 - hidden.max(axis=0) if len(x) else np.ones_like(x)
 
 
@@ -432,7 +442,7 @@ def generate_scene(cfg: WorldConfig, seed: int, split: str, index: int) -> Scene
     near = (ego_range <= cfg.detector.annotation_range).any(1)
     x, y, yaw, size, label, vx, vy = x[near], y[near], yaw[near], size[near], label[near], vx[near], vy[near]
     ego_range = ego_range[near]
-    vis = _occlusion(cfg, x, y, yaw, size, ego_xy) * _episodes(rng, cfg, len(x), T)
+    vis = _occlusion(cfg, x, y, yaw, size, label, ego_xy) * _episodes(rng, cfg, len(x), T)
     area = size[:, 0:1] * size[:, 2:3] + size[:, 1:2] * size[:, 2:3]
     r = np.maximum(ego_range, cfg.detector.min_range)
     num_pts = rng.poisson(cfg.detector.lidar_density * area * vis / r**2)

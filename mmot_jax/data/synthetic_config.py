@@ -113,7 +113,7 @@ class ClassConfig:
     # Mean number of agents per scene (Poisson, times WorldConfig.density_scale).  Tuned so the
     # nuscenes preset has ~40 GT boxes per frame within the class ranges (world_stats reports it).
     count: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
-        car=93.0, pedestrian=60.0, truck=12.6, trailer=3.6, bus=2.9, motorcycle=12.0, bicycle=12.0))
+        car=60.0, pedestrian=31.0, truck=11.0, trailer=3.6, bus=2.6, motorcycle=6.5, bicycle=7.0))
     # Fractions over behaviours: lane (main road queue), cross (crossing road queue), parked (kerb
     # row), lot (parking lot slot), rack (parked cluster), bike (bike lane with sharp turns),
     # walk (sidewalk walkers), crossing (pedestrians crossing the road).
@@ -143,11 +143,15 @@ class ClassConfig:
 class OcclusionConfig:
     """Visibility = geometric (ray-shadow by nearer agents) x random episodes (buildings, vegetation)."""
 
-    episode_rate: float = 0.8  # mean random occlusion episodes per agent per 40 frames
+    episode_rate: float = 0.5  # mean random occlusion episodes per agent per 40 frames
     episode_frames: tuple[int, int] = (1, 8)
-    full_prob: float = 0.5  # an episode hides the object completely (no LiDAR points)
+    full_prob: float = 0.35  # an episode hides the object completely (no LiDAR points)
     partial_visibility: tuple[float, float] = (0.15, 0.7)
     min_depth_gap: float = 1.0  # an occluder must be this much nearer than the occluded object
+    sensor_height: float = 1.84  # roof LiDAR height above the ground (nuScenes)
+    # Share of the rays an occluder of the class blocks (glass, frames and gaps let points through).
+    opacity: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
+        car=0.7, truck=0.9, bus=0.95, trailer=0.9, pedestrian=0.5, motorcycle=0.4, bicycle=0.25))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,32 +172,34 @@ class DetectorConfig:
     error_correlation: float = 0.5  # AR(1) coefficient of an object's detection error across frames
     detection_range: float = 54.0  # square half-size of the detector's BEV grid (ego frame)
     annotation_range: float = 60.0  # GT boxes are written within this BEV distance of the ego
-    lidar_density: float = 1500.0  # expected points = density * (l + w) * h * visibility / range^2
+    lidar_density: float = 4000.0  # expected points = density * (l + w) * h * visibility / range^2
     min_range: float = 1.5  # range floor in the point model
     p_max: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
-        car=0.97, truck=0.9, bus=0.93, trailer=0.8, pedestrian=0.93, motorcycle=0.9, bicycle=0.85))
-    pts_half: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
-        car=4.0, truck=8.0, bus=8.0, trailer=14.0, pedestrian=4.0, motorcycle=4.0, bicycle=5.0))
+        car=0.97, truck=0.9, bus=0.9, trailer=0.7, pedestrian=0.95, motorcycle=0.9, bicycle=0.85))
+    # Detection probability = p_max * (1 - exp(-points / pts_scale)): range, size and occlusion all
+    # act through the LiDAR point count.
+    pts_scale: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
+        car=3.0, truck=5.0, bus=6.0, trailer=12.0, pedestrian=2.0, motorcycle=3.0, bicycle=4.0))
     # Score logit = score_bias[c] + score_pts * log1p(points) - score_error * |pos error| / std + noise
     score_bias: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
         car=-1.0, truck=-1.8, bus=-1.4, trailer=-2.4, pedestrian=-1.2, motorcycle=-1.6, bicycle=-2.0))
     score_pts: float = 0.7
     score_error: float = 0.3
-    score_noise: float = 0.8
+    score_noise: float = 1.0
     # False positives.
     clutter_per_frame: float = 18.0  # Poisson mean of low-score clutter boxes per frame
-    clutter_score_bias: float = -3.2
+    clutter_score_bias: float = -2.6
     clutter_class: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
         car=0.35, pedestrian=0.3, truck=0.1, trailer=0.05, bus=0.03, motorcycle=0.07, bicycle=0.1))
     ghosts_per_scene: float = 6.0  # persistent FP objects (poles, bushes) near the road
     ghost_detect_prob: float = 0.6
     ghost_frames: tuple[int, int] = (2, 12)
-    ghost_score_bias: float = -1.8
+    ghost_score_bias: float = -1.0
     ghost_area: tuple[float, float] = (45.0, 15.0)  # +/- along / across the road around the ego
     fp_height_std: float = 0.3  # clutter/ghost box centre height scatter around the ground
     duplicate_prob: float = 0.06  # near-duplicate box next to a true detection
     duplicate_offset: float = 0.8  # m, std of the duplicate's centre offset
-    duplicate_score: tuple[float, float] = (0.1, 0.6)  # multiplies the true detection's score
+    duplicate_score: tuple[float, float] = (0.2, 0.8)  # multiplies the true detection's score
     confusion_prob: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
         car=0.01, truck=0.08, bus=0.0, trailer=0.0, pedestrian=0.0, motorcycle=0.06, bicycle=0.06))
     confusion_pairs: Mapping[str, str] = dataclasses.field(default_factory=lambda: {
@@ -208,16 +214,16 @@ class LatentConfig:
 
     dim3d: int = 16
     dim2d: int = 16
-    class_similarity: float = 0.3  # share of an identity that is its class prototype
+    class_similarity: float = 0.5  # share of an identity that is its class prototype
     # Identity persistence per frame (AR(1) coefficient); pedestrians drift fastest (pose change).
     persistence: Mapping[str, float] = dataclasses.field(default_factory=lambda: _per_class(
-        car=0.985, truck=0.985, bus=0.99, trailer=0.99, pedestrian=0.85, motorcycle=0.96, bicycle=0.95))
+        car=0.985, truck=0.985, bus=0.99, trailer=0.99, pedestrian=0.75, motorcycle=0.95, bicycle=0.93))
     # Nuisance norm (identity norm = 1): 3D a + b * range / class_range + c * (1 - visibility);
     # 2D a + b * range / (class_range * sqrt(w * h)) + c * (1 - visibility) (blur of far/small boxes).
-    nuisance3d: tuple[float, float, float] = (0.15, 0.45, 0.6)
-    nuisance2d: tuple[float, float, float] = (0.1, 0.5, 0.4)
-    objectness_shift3d: float = 0.09  # +/- along a fixed direction: real objects vs false positives
-    objectness_shift2d: float = 0.07
+    nuisance3d: tuple[float, float, float] = (0.3, 0.6, 0.6)
+    nuisance2d: tuple[float, float, float] = (0.25, 0.9, 0.6)
+    objectness_shift3d: float = 0.12  # +/- along a fixed direction: real objects vs false positives
+    objectness_shift2d: float = 0.09
     duplicate_nuisance: float = 0.3  # extra nuisance of a duplicate box's latent
     camera_count: int = 6  # 60 degrees each, nuScenes camera order (front, front-right, ...)
     camera_range: float = 55.0

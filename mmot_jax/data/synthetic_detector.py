@@ -104,6 +104,15 @@ def base_noise_std(cfg: WorldConfig, label: np.ndarray) -> np.ndarray:
     return np.concatenate([std, vel, vel], -1)
 
 
+def detection_prob(cfg: WorldConfig, label: np.ndarray, num_pts: np.ndarray) -> np.ndarray:
+    """Probability that the detector finds an object with ``num_pts`` LiDAR points (shapes broadcast)."""
+    det = cfg.detector
+    lab = np.asarray(label)
+    p_max = _table(det.p_max, lab.ravel()).reshape(lab.shape)
+    scale = _table(det.pts_scale, lab.ravel()).reshape(lab.shape)
+    return p_max * (1.0 - np.exp(-np.asarray(num_pts) / scale))
+
+
 def flip_prob(cfg: WorldConfig, label: np.ndarray) -> np.ndarray:
     """Per-class pi-flip rate: total yaw variance = r_scale^2 * R_yaw (PT-2020)."""
     det = cfg.detector
@@ -205,8 +214,7 @@ def detect_scene(cfg: WorldConfig, truth: SceneTruth, seed: int, split_rng: np.r
     classes = list(NUSCENES_CLASSES)
 
     # --- true detections --------------------------------------------------------------------
-    pts_half = _table(det.pts_half, labels)[:, None]
-    p_det = _table(det.p_max, labels)[:, None] * truth.num_pts / (truth.num_pts + pts_half)
+    p_det = detection_prob(cfg, labels[:, None], truth.num_pts)
     fwd, left = _ego_frame(truth, frames.ravel(), truth.box[..., :2].reshape(-1, 2))
     in_grid = _in_grid(cfg, fwd, left).reshape(a, t)
     hit = in_grid & (rng.random((a, t)) < p_det)

@@ -22,17 +22,21 @@ Bad input raises ``mmot_jax.errors.InputError`` (see ``nuscenes_prep.parse_predi
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import warnings
 from collections.abc import Mapping
 
 import numpy as np
 
+from mmot_jax.errors import InputError
 from mmot_jax.metrics.nuscenes_clear import ClearEvents, accumulate, object_metrics
 from mmot_jax.metrics.nuscenes_prep import (
     MOSTLY_LOST_RATIO,
     MOSTLY_TRACKED_RATIO,
     SAMPLE_PERIOD_S,
     BoxArrays,
+    FrameIndex,
     TrackingMetricsConfig,
     create_tracks,
     index_frames,
@@ -40,7 +44,10 @@ from mmot_jax.metrics.nuscenes_prep import (
     parse_predictions,
 )
 
-__all__ = ["METRIC_NAMES", "MetricsTable", "TrackingMetricsConfig", "evaluate", "evaluate_boxes"]
+__all__ = [
+    "METRIC_NAMES", "MetricsTable", "PreparedGT", "TrackingMetricsConfig", "evaluate", "evaluate_boxes",
+    "evaluate_files", "prepare_gt",
+]
 
 # The devkit's TRACKING_METRICS order.
 METRIC_NAMES: tuple[str, ...] = (
@@ -77,6 +84,29 @@ class MetricsTable:
             return {k: (None if not np.isfinite(v) else float(v)) for k, v in d.items()}
 
         return {"overall": clean(self.overall), "per_class": {c: clean(m) for c, m in self.per_class.items()}}
+
+    def to_text(self) -> str:
+        """A per-class table plus the overall row, formatted like the devkit's printout."""
+        columns = "".join(m.upper().rjust(TEXT_COL_WIDTH) for m in METRIC_NAMES)
+        header = "class".ljust(TEXT_NAME_WIDTH) + columns
+        lines = [header]
+        for name, row in [*self.per_class.items(), ("overall", self.overall)]:
+            cells = "".join(_format_metric(m, row[m]).rjust(TEXT_COL_WIDTH) for m in METRIC_NAMES)
+            lines.append(name[:TEXT_NAME_WIDTH - 1].ljust(TEXT_NAME_WIDTH) + cells)
+        return "\n".join(lines)
+
+
+TEXT_NAME_WIDTH = 11
+TEXT_COL_WIDTH = 8
+# The devkit's print formats (tracking/utils.py metric_name_to_print_format).
+PRINT_FORMATS = {**{m: "{:.3f}" for m in ("amota", "amotp", "motar", "recall", "mota", "motp")},
+                 "tid": "{:.2f}", "lgd": "{:.2f}", "faf": "{:.1f}"}
+
+
+def _format_metric(name: str, value: float) -> str:
+    if not np.isfinite(value):
+        return "nan"
+    return PRINT_FORMATS.get(name, "{:.0f}").format(value)
 
 
 def compute_thresholds(
@@ -242,7 +272,36 @@ def _gt_tracks_per_class(gt: BoxArrays, num_classes: int) -> np.ndarray:
     return np.bincount(keys % num_classes, minlength=num_classes)
 
 
-def evaluate(pred: Mapping, gt: Mapping, config: TrackingMetricsConfig | None = None) -> MetricsTable:
+@dataclasses.dataclass
+class PreparedGT:
+    """GT parsed and pre-processed once, for evaluating many submissions (sweeps).
+
+    Attributes:
+      frames: sample bookkeeping of the GT JSON.
+      boxes: GT boxes after filtering and interpolation.
+      config: the configuration they were prepared with.
+    """
+
+    frames: FrameIndex
+    boxes: BoxArrays
+    config: TrackingMetricsConfig
+
+
+def prepare_gt(gt: Mapping, config: TrackingMetricsConfig | None = None) -> PreparedGT:
+    """Parse and pre-process the GT JSON dict once (see ``evaluate``).
+
+    Raises:
+      InputError: malformed GT.
+    """
+    config = config or TrackingMetricsConfig()
+    frames = index_frames(gt)
+    boxes = create_tracks(parse_gt(gt, frames, config), frames.timestamps, config, gt=True)
+    return PreparedGT(frames, boxes, config)
+
+
+def evaluate(
+    pred: Mapping, gt: Mapping | PreparedGT, config: TrackingMetricsConfig | None = None
+) -> MetricsTable:
     """nuScenes tracking metrics of a submission, equal to nuscenes-devkit 1.2.0.
 
     Args:
@@ -251,7 +310,7 @@ def evaluate(pred: Mapping, gt: Mapping, config: TrackingMetricsConfig | None = 
         tracking_name, tracking_score}.
       gt: the project's GT JSON {"scenes": {scene: [box]}, "frames": {scene: [{sample_token, timestamp,
         frame_index}]}, "ego_poses": {sample_token: [x, y, z]}}; GT box as above without the score,
-        plus optional num_pts.
+        plus optional num_pts. Or a ``PreparedGT`` from ``prepare_gt`` (parsed once for sweeps).
       config: TrackingMetricsConfig (default: tracking_nips_2019 with the devkit 1.2.0 quirks).
 
     Returns:
@@ -260,8 +319,40 @@ def evaluate(pred: Mapping, gt: Mapping, config: TrackingMetricsConfig | None = 
     Raises:
       InputError: malformed input (see ``nuscenes_prep.parse_predictions``).
     """
-    config = config or TrackingMetricsConfig()
-    frames = index_frames(gt)
-    gt_boxes = create_tracks(parse_gt(gt, frames, config), frames.timestamps, config, gt=True)
+    if isinstance(gt, PreparedGT):
+        if config is not None and config != gt.config:
+            raise ValueError("evaluate: config differs from the one the PreparedGT was made with")
+        prepared = gt
+    else:
+        prepared = prepare_gt(gt, config)
+    config, frames = prepared.config, prepared.frames
     pred_boxes = create_tracks(parse_predictions(pred, frames, config), frames.timestamps, config, gt=False)
-    return evaluate_boxes(gt_boxes, pred_boxes, config)
+    return evaluate_boxes(prepared.boxes, pred_boxes, config)
+
+
+def _read_json(path: str | os.PathLike, what: str) -> dict:
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except json.JSONDecodeError as err:
+        raise InputError(f"{what} {path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{what} {path}: expected a JSON object at the top level")
+    return data
+
+
+def evaluate_files(
+    results_path: str | os.PathLike, gt_path: str | os.PathLike, config: TrackingMetricsConfig | None = None
+) -> MetricsTable:
+    """``evaluate`` on a submission JSON file and a GT JSON file.
+
+    Raises:
+      FileNotFoundError: a path does not exist.
+      InputError: invalid JSON or content; the message names the file.
+    """
+    pred = _read_json(results_path, "results")
+    gt = _read_json(gt_path, "GT")
+    try:
+        return evaluate(pred, gt, config)
+    except InputError as err:
+        raise InputError(f"{results_path} / {gt_path}: {err}") from None

@@ -104,6 +104,8 @@ class FrameIndex:
       sample_frame: sample token -> frame position inside its scene (sorted by timestamp).
       timestamps: [S] arrays [T_s] of int64 microseconds.
       ego_xy: sample token -> (x, y) of the ego pose.
+      sample_index: sample token -> row of the per-sample arrays below.
+      sample_scene_arr, sample_frame_arr: [n_samples] int64; sample_ego_arr: [n_samples, 2] float64.
     """
 
     scene_tokens: list[str]
@@ -111,6 +113,17 @@ class FrameIndex:
     sample_frame: dict[str, int]
     timestamps: list[np.ndarray]
     ego_xy: dict[str, tuple[float, float]]
+    sample_index: dict[str, int] = dataclasses.field(default_factory=dict)
+    sample_scene_arr: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    sample_frame_arr: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    sample_ego_arr: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __post_init__(self) -> None:
+        self.sample_index = {t: i for i, t in enumerate(self.sample_scene)}
+        self.sample_scene_arr = np.array(list(self.sample_scene.values()), dtype=np.int64)
+        self.sample_frame_arr = np.array([self.sample_frame[t] for t in self.sample_scene], dtype=np.int64)
+        ego = [self.ego_xy[t] for t in self.sample_scene]
+        self.sample_ego_arr = np.array(ego, dtype=np.float64).reshape(-1, 2)
 
 
 @dataclasses.dataclass
@@ -202,6 +215,8 @@ def _numeric(values: list, length: int, field: str, describe) -> np.ndarray:
     Returns:
       [n, length] float64, all finite.
     """
+    if not values:
+        return np.zeros((0, length))
     try:
         arr = np.asarray(values, dtype=np.float64)
         ok = arr.shape == (len(values), length)
@@ -217,7 +232,10 @@ def _numeric(values: list, length: int, field: str, describe) -> np.ndarray:
 def _classes(names: list, config: TrackingMetricsConfig, describe) -> np.ndarray:
     """[n] int64 class indices; InputError naming the first unknown tracking_name."""
     lookup = {c: i for i, c in enumerate(config.class_names)}
-    cls = np.array([lookup.get(n, -1) if isinstance(n, str) else -1 for n in names], dtype=np.int64)
+    try:
+        cls = np.array([lookup.get(n, -1) for n in names], dtype=np.int64)
+    except TypeError:  # an unhashable name
+        cls = np.array([lookup.get(n, -1) if isinstance(n, str) else -1 for n in names], dtype=np.int64)
     bad = np.flatnonzero(cls < 0)
     if len(bad):
         raise InputError(f"{describe(int(bad[0]))}: unknown tracking_name {names[bad[0]]!r}; "
@@ -225,13 +243,12 @@ def _classes(names: list, config: TrackingMetricsConfig, describe) -> np.ndarray
     return cls
 
 
-def _check_unique_ids(scene: np.ndarray, frame: np.ndarray, ids: list[str], describe) -> None:
+def _check_unique_ids(track: np.ndarray, frame: np.ndarray, ids: list[str], describe) -> None:
     """InputError if one tracking_id appears twice in one sample.
 
     The devkit accepts this silently, but motmetrics keys its matching state by id and the
     interpolation bisects per-id timestamps, so such a frame has no defined result.
     """
-    track, _ = _track_index(scene, ids)
     key = track * (int(frame.max(initial=0)) + 1) + frame
     _, first, counts = np.unique(key, return_index=True, return_counts=True)
     dup = np.flatnonzero(counts > 1)
@@ -252,12 +269,15 @@ def parse_gt(gt: Mapping, frames: FrameIndex, config: TrackingMetricsConfig) -> 
       dict of [n] arrays: scene, frame, rank, cls, num_pts, ego [n,2], xy [n,2], and ``ids`` (list
       of tracking_id strings).
     """
-    tokens, translations, names, ids, num_pts, where = [], [], [], [], [], []
+    tokens, translations, names, ids, num_pts = [], [], [], [], []
+    scene_names, counts = [], []
     for scene, boxes in gt["scenes"].items():
         if not isinstance(boxes, list):
             raise InputError(f"GT scenes[{scene!r}] must be a list of boxes")
+        scene_names.append(scene)
+        counts.append(len(boxes))
         for i, box in enumerate(boxes):
-            if not isinstance(box, Mapping):
+            if type(box) is not dict and not isinstance(box, Mapping):
                 raise InputError(f"GT scenes[{scene!r}][{i}]: a box must be a dict")
             tokens.append(box.get("sample_token"))
             translations.append(box.get("translation"))
@@ -265,39 +285,51 @@ def parse_gt(gt: Mapping, frames: FrameIndex, config: TrackingMetricsConfig) -> 
             ids.append(str(box.get("tracking_id")))
             pts = box.get("num_pts", NO_NUM_PTS)
             num_pts.append(NO_NUM_PTS if pts is None else pts)
-            where.append((scene, i))
-
-    def describe(i: int) -> str:
-        return f"GT scenes[{where[i][0]!r}][{where[i][1]}]"
-
+    describe = _describer("GT scenes", scene_names, counts)
     scene_index = {t: i for i, t in enumerate(frames.scene_tokens)}
-    scene = np.array([scene_index[w[0]] for w in where], dtype=np.int64)
-    box_scene = np.array([frames.sample_scene.get(t, -1) for t in tokens], dtype=np.int64)
-    bad = np.flatnonzero(box_scene != scene)
+    scene = np.repeat(np.array([scene_index[s] for s in scene_names], dtype=np.int64), counts)
+    sample = np.array([frames.sample_index.get(t, -1) for t in tokens], dtype=np.int64)
+    bad = np.flatnonzero((sample < 0) | (frames.sample_scene_arr[sample] != scene))
     if len(bad):
         raise InputError(
             f"{describe(int(bad[0]))}: sample token {tokens[bad[0]]!r} is not a frame of this scene"
         )
-    return _flat(tokens, translations, names, ids, num_pts, scene, frames, config, describe)
+    return _flat(sample, translations, names, ids, num_pts, frames, config, describe)
 
 
-def _flat(
-    tokens, translations, names, ids, num_pts, scene, frames, config, describe
-) -> dict[str, np.ndarray]:
-    """Common array building of GT and predictions (rank = position in the sample's list)."""
+def _describer(prefix: str, keys: list[str], counts: list[int]):
+    """i -> "prefix[key][j]" for the i-th box of lists of the given lengths (error messages)."""
+    ends = np.cumsum(counts)
+
+    def describe(i: int) -> str:
+        k = int(np.searchsorted(ends, i, side="right"))
+        return f"{prefix}[{keys[k]!r}][{i - (ends[k] - counts[k])}]"
+
+    return describe
+
+
+def _flat(sample, translations, names, ids, num_pts, frames, config, describe) -> dict[str, np.ndarray]:
+    """Common array building of GT and predictions (rank = position in the sample's list).
+
+    Args:
+      sample: [n] row of each box's sample in the FrameIndex arrays; the other arguments are [n]
+        per-box lists; describe: i -> location of box i.
+    """
     xy = _numeric(translations, 3, "translation", describe)[:, :2]
-    bad = [i for i, v in enumerate(num_pts) if isinstance(v, bool) or not isinstance(v, int)]
+    bad = [i for i, v in enumerate(num_pts) if type(v) is not int]
     if bad:
         raise InputError(f"{describe(bad[0])}: field 'num_pts' must be an integer, got {num_pts[bad[0]]!r}")
     pts = np.array(num_pts, dtype=np.int64)
-    frame = np.array([frames.sample_frame[t] for t in tokens], dtype=np.int64)
-    order = np.lexsort((np.arange(len(tokens)), frame, scene))
-    rank = np.empty(len(tokens), dtype=np.int64)
+    scene = frames.sample_scene_arr[sample]
+    frame = frames.sample_frame_arr[sample]
+    order = np.lexsort((np.arange(len(sample)), frame, scene))
+    rank = np.empty(len(sample), dtype=np.int64)
     rank[order] = _rank_in_frame(scene[order], frame[order])
-    ego = np.array([frames.ego_xy[t] for t in tokens], dtype=np.float64).reshape(-1, 2)
-    _check_unique_ids(scene, frame, ids, describe)
+    track, num_tracks = _track_index(scene, ids)
+    _check_unique_ids(track, frame, ids, describe)
     return {"scene": scene, "frame": frame, "rank": rank, "cls": _classes(names, config, describe),
-            "num_pts": pts, "xy": xy, "ego": ego, "ids": ids}
+            "num_pts": pts, "xy": xy, "ego": frames.sample_ego_arr[sample], "ids": ids, "track": track,
+            "num_tracks": num_tracks}
 
 
 def parse_predictions(
@@ -333,8 +365,8 @@ def parse_predictions(
                     f"predictions: results lacks GT sample token {token!r} (every sample must be listed, "
                     "possibly with an empty list, as the devkit requires)"
                 )
-    tokens, translations, sizes, rotations, velocities = [], [], [], [], []
-    names, ids, num_pts, scores, where = [], [], [], [], []
+    translations, sizes, rotations, velocities = [], [], [], []
+    names, ids, num_pts, scores, token_list, counts = [], [], [], [], [], []
     for token, boxes in results.items():
         if not isinstance(boxes, list):
             raise InputError(f"predictions: results[{token!r}] must be a list of boxes")
@@ -343,18 +375,20 @@ def parse_predictions(
                 f"predictions: results[{token!r}] has {len(boxes)} boxes; at most "
                 f"{config.max_boxes_per_sample} per sample are allowed"
             )
+        token_list.append(token)
+        counts.append(len(boxes))
         for r, box in enumerate(boxes):
-            loc = f"predictions results[{token!r}][{r}]"
-            if not isinstance(box, Mapping):
-                raise InputError(f"{loc}: a box must be a dict")
+            if type(box) is not dict and not isinstance(box, Mapping):
+                raise InputError(f"predictions results[{token!r}][{r}]: a box must be a dict")
             if box.get("sample_token") != token:
-                raise InputError(f"{loc}: sample_token {box.get('sample_token')!r} differs from its key")
+                raise InputError(f"predictions results[{token!r}][{r}]: sample_token "
+                                 f"{box.get('sample_token')!r} differs from its key")
             if "tracking_id" not in box:
-                raise InputError(f"{loc}: missing field 'tracking_id'")
+                raise InputError(f"predictions results[{token!r}][{r}]: missing field 'tracking_id'")
             score = box.get("tracking_score")
-            if isinstance(score, bool) or not isinstance(score, int | float) or not math.isfinite(score):
-                raise InputError(f"{loc}: tracking_score must be a finite number, got {score!r}")
-            tokens.append(token)
+            if type(score) is not float and (isinstance(score, bool) or not isinstance(score, int)):
+                raise InputError(f"predictions results[{token!r}][{r}]: tracking_score must be a finite "
+                                 f"number, got {score!r}")
             translations.append(box.get("translation"))
             sizes.append(box.get("size"))
             rotations.append(box.get("rotation"))
@@ -362,11 +396,14 @@ def parse_predictions(
             names.append(box.get("tracking_name"))
             ids.append(str(box["tracking_id"]))
             num_pts.append(box.get("num_pts", NO_NUM_PTS))
-            scores.append(float(score))
-            where.append((token, r))
-
-    def describe(i: int) -> str:
-        return f"predictions results[{where[i][0]!r}][{where[i][1]}]"
+            scores.append(score)
+    describe = _describer("predictions results", token_list, counts)
+    score_arr = np.array(scores, dtype=np.float64)
+    bad = np.flatnonzero(~np.isfinite(score_arr))
+    if len(bad):
+        raise InputError(
+            f"{describe(int(bad[0]))}: tracking_score must be a finite number, got {scores[bad[0]]!r}"
+        )
 
     _numeric(sizes, 3, "size", describe)
     _numeric(rotations, 4, "rotation", describe)
@@ -374,9 +411,9 @@ def parse_predictions(
         # The devkit allows NaN velocities (its database has some) but not a wrong length.
         if not isinstance(v, list | tuple) or len(v) != 2:
             raise InputError(f"{describe(i)}: field 'velocity' must be a list of 2 numbers, got {v!r}")
-    scene = np.array([frames.sample_scene[t] for t in tokens], dtype=np.int64)
-    out = _flat(tokens, translations, names, ids, num_pts, scene, frames, config, describe)
-    out["score"] = np.array(scores, dtype=np.float64)
+    sample = np.repeat(np.array([frames.sample_index[t] for t in token_list], dtype=np.int64), counts)
+    out = _flat(sample, translations, names, ids, num_pts, frames, config, describe)
+    out["score"] = score_arr
     return out
 
 
@@ -398,12 +435,20 @@ def keep_mask(boxes: dict[str, np.ndarray], config: TrackingMetricsConfig) -> np
 
 
 def _track_index(scene: np.ndarray, ids: list[str]) -> tuple[np.ndarray, int]:
-    """Integer track index of (scene, tracking_id) pairs. Returns ([n] int64, number of tracks)."""
-    lookup: dict[tuple[int, str], int] = {}
-    out = np.empty(len(ids), dtype=np.int64)
-    for i, key in enumerate(zip(scene.tolist(), ids, strict=False)):
-        out[i] = lookup.setdefault(key, len(lookup))
-    return out, len(lookup)
+    """Integer track index of (scene, tracking_id) pairs, numbered by first appearance.
+
+    Returns:
+      ([n] int64, number of tracks).
+    """
+    if not ids:
+        return np.zeros(0, dtype=np.int64), 0
+    _, id_code = np.unique(np.array(ids), return_inverse=True)
+    key = scene * (int(id_code.max()) + 1) + id_code.reshape(-1)
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    # Renumber by first appearance (stable, readable ids; not needed for correctness).
+    rename = np.empty(len(first), dtype=np.int64)
+    rename[np.argsort(first, kind="stable")] = np.arange(len(first))
+    return rename[inverse.reshape(-1)], len(first)
 
 
 def _chronological(scene: np.ndarray, frame: np.ndarray, rank: np.ndarray) -> np.ndarray:
@@ -476,10 +521,11 @@ def interpolate_tracks(
     t_left = table[scene, b["frame"][li]]
     t_right = table[scene, b["frame"][ri]]
     span = (t_right - t_left).astype(np.float64)
+    # The devkit's weight of the RIGHT box is (t_right - t) / span, i.e. the left box's true weight.
+    ratio = (t_right - t_fill).astype(np.float64) / span
     if fix:
-        ratio = (t_fill - t_left).astype(np.float64) / span
-    else:
-        ratio = (t_right - t_fill).astype(np.float64) / span
+        # Swap the weights (1 - devkit weight = (t - t_left) / span).
+        ratio = 1.0 - ratio
     w = ratio[:, None]
     filled = {
         "scene": scene,
@@ -525,14 +571,14 @@ def create_tracks(
       BoxArrays in devkit order.
     """
     keep = keep_mask(parsed, config)
-    ids = [i for i, k in zip(parsed["ids"], keep.tolist(), strict=False) if k]
     boxes = {k: parsed[k][keep] for k in ("scene", "frame", "rank", "xy", "cls")}
-    boxes["score"] = np.full(len(ids), GT_SCORE) if gt else parsed["score"][keep]
-    track, num_tracks = _track_index(boxes["scene"], ids)
-    if not gt and len(ids):
+    track, num_tracks = parsed["track"][keep], parsed["num_tracks"]
+    n = len(track)
+    boxes["score"] = np.full(n, GT_SCORE) if gt else parsed["score"][keep]
+    if not gt and n:
         order = _chronological(boxes["scene"], boxes["frame"], boxes["rank"])
         boxes["score"] = _track_mean_scores(track, boxes["score"], order, num_tracks)[track]
-    if len(ids) == 0:
+    if n == 0:
         empty = np.zeros(0, dtype=np.int64)
         return BoxArrays(empty, empty, empty, np.zeros((0, 2)), empty, empty, np.zeros(0), 0)
     out = interpolate_tracks(boxes, track, timestamps, config.fix_interpolation)

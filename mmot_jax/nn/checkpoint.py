@@ -25,7 +25,9 @@ from mmot_jax.errors import InputError
 FORMAT = "mmot_jax.nn.checkpoint/1"
 
 
-def manager(directory: str | Path, max_to_keep: int | None = None, read_only: bool = False) -> ocp.CheckpointManager:
+def manager(
+    directory: str | Path, max_to_keep: int | None = None, read_only: bool = False
+) -> ocp.CheckpointManager:
     """A CheckpointManager over ``directory`` (created unless read-only)."""
     directory = Path(directory).absolute()
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=not read_only, read_only=read_only)
@@ -56,8 +58,9 @@ def _check_tree(restored: Any, abstract: Any, where: str) -> None:
     flat_a, tree_a = jax.tree_util.tree_flatten(abstract)
     if tree_r != tree_a:
         raise InputError(f"{where}: checkpoint structure does not match the model config")
-    for path_a, (r, a) in zip(jax.tree_util.tree_flatten_with_path(abstract)[0], zip(flat_r, flat_a, strict=True),
-                              strict=True):
+    for path_a, (r, a) in zip(
+        jax.tree_util.tree_flatten_with_path(abstract)[0], zip(flat_r, flat_a, strict=True), strict=True
+    ):
         if tuple(np.shape(r)) != tuple(a.shape):
             name = jax.tree_util.keystr(path_a[0])
             raise InputError(f"{where}: array {name} has shape {np.shape(r)}, the config expects {a.shape}")
@@ -94,14 +97,18 @@ def restore(
         except Exception as err:  # orbax raises many types for a damaged folder: name the folder once
             raise InputError(f"{where}: cannot read checkpoint meta ({type(err).__name__}: {err})") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise InputError(f"{where}: not a mmot_jax learned-module checkpoint (format {FORMAT!r} expected)")
+            raise InputError(
+                f"{where}: not a mmot_jax learned-module checkpoint (format {FORMAT!r} expected)"
+            )
         abstract = abstract_from_meta(meta)
         try:
-            restored = mgr.restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
-            )["state"]
+            restored = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))[
+                "state"
+            ]
         except Exception as err:
-            raise InputError(f"{where}: cannot restore checkpoint arrays ({type(err).__name__}: {err})") from None
+            raise InputError(
+                f"{where}: cannot restore checkpoint arrays ({type(err).__name__}: {err})"
+            ) from None
         _check_tree(restored, abstract, where)
         return restored, meta, step
     finally:

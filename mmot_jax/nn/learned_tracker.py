@@ -113,7 +113,9 @@ def load_for_tracking(checkpoint_dir: str | Path, step: int | None = None) -> Le
 def _encoding_template(cfg: mod.ModelConfig, n: int) -> mod.DetectionEncoding:
     k_dc = cfg.conv_channels if cfg.use_dc else 0
     z = jnp.zeros((n, k_dc), jnp.float32)
-    return mod.DetectionEncoding(g2_det=z, g2_trk=z, g3_det=z, g3_trk=z, init_logit=jnp.zeros((n,), jnp.float32))
+    return mod.DetectionEncoding(
+        g2_det=z, g2_trk=z, g3_det=z, g3_trk=z, init_logit=jnp.zeros((n,), jnp.float32)
+    )
 
 
 def track_scene(
@@ -124,6 +126,7 @@ def track_scene(
     model_params: dict,
     latents: Any,
     feature_fn: Callable,
+    feature_params: Any = None,
 ) -> TrackOutputs:
     """Track one scene with the learned hooks: scan over frames, encoding each frame's detections.
 
@@ -134,7 +137,8 @@ def track_scene(
       cfg: static model config (switches included).
       model_params: trained module parameters (traced).
       latents: pytree of [T, N, ...] per-detection latents.
-      feature_fn: static rows [N, ...] -> (F3D [N, C, S, S], F2D [N, F]).
+      feature_fn: static (feature_params, rows [N, ...]) -> (F3D [N, C, S, S], F2D [N, F]).
+      feature_params: traced pytree for ``feature_fn`` (e.g. a FeatureSource) or None.
     Returns:
       TrackOutputs [T, M, ...].
     """
@@ -143,7 +147,7 @@ def track_scene(
 
     def body(state, xs):
         frame, lat = xs
-        f3d, f2d = feature_fn(lat)
+        f3d, f2d = feature_fn(feature_params, lat)
         enc = mod.encode_detections(model_params, cfg, f3d, f2d)
         return tracker.step(params, state, frame, config, hooks, enc, model_params)
 
@@ -152,8 +156,10 @@ def track_scene(
 
 
 @functools.partial(jax.jit, static_argnames=("config", "cfg", "feature_fn"))
-def _track_batch(params, dets, config, cfg, model_params, latents, feature_fn):
-    fn = functools.partial(track_scene, config=config, cfg=cfg, feature_fn=feature_fn)
+def _track_batch(params, dets, config, cfg, model_params, latents, feature_fn, feature_params):
+    fn = functools.partial(
+        track_scene, config=config, cfg=cfg, feature_fn=feature_fn, feature_params=feature_params
+    )
     return jax.vmap(lambda d, lat: fn(params, d, model_params=model_params, latents=lat))(dets, latents)
 
 
@@ -164,6 +170,7 @@ def track_batch(
     model: LearnedModel,
     latents: Any,
     feature_fn: Callable,
+    feature_params: Any = None,
 ) -> TrackOutputs:
     """Track a padded batch of scenes with the learned modules in one compiled call.
 
@@ -173,14 +180,17 @@ def track_batch(
       config: static tracker config.
       model: :func:`load_for_tracking` result (optionally ``.with_switches(...)``).
       latents: pytree of [S, T, N, ...] per-detection latents aligned with ``dets``.
-      feature_fn: static hashable rows -> (F3D, F2D).
+      feature_fn: static hashable (feature_params, rows) -> (F3D, F2D).
+      feature_params: traced pytree for ``feature_fn`` (e.g. a FeatureSource) or None.
     Returns:
       TrackOutputs [S, T, M, ...].
     """
     if model.cfg.use_dc and config.distance != "mahalanobis":
-        raise InputError(f"tracker.distance: the learned distance combination needs mahalanobis, got {config.distance!r}")
+        raise InputError(
+            f"tracker.distance: the learned distance combination needs mahalanobis, got {config.distance!r}"
+        )
     if not isinstance(dets.box, jax.core.Tracer):
         tracker.validate_detections(dets, config)
     dets = jax.tree.map(jnp.asarray, dets)
     latents = jax.tree.map(jnp.asarray, latents)
-    return _track_batch(params, dets, config, model.cfg, model.params, latents, feature_fn)
+    return _track_batch(params, dets, config, model.cfg, model.params, latents, feature_fn, feature_params)

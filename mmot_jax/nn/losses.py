@@ -91,7 +91,9 @@ def init_prob_loss(logits: jax.Array, target: jax.Array, mask: jax.Array, pos_we
     return weighted_bce(logits, target, mask, pos_weight)
 
 
-def _contrastive_terms(d: jax.Array, pos: jax.Array, neg: jax.Array, margin: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _contrastive_terms(
+    d: jax.Array, pos: jax.Array, neg: jax.Array, margin: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """Sum and count of max(0, margin - (d_j - d_i)) over (pos i, neg j) sharing the last-but-one axis.
 
     Args:

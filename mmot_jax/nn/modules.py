@@ -278,7 +278,9 @@ def encode_detections(params: dict, cfg: ModelConfig, f3d: jax.Array, f2d: jax.A
     fused = fuse(params, cfg, f3d, f2d)
     lead = fused.shape[:-3]
     empty = jnp.zeros((*lead, 0), fused.dtype)
-    enc = dict(g2_det=empty, g2_trk=empty, g3_det=empty, g3_trk=empty, init_logit=jnp.zeros(lead, fused.dtype))
+    enc = dict(
+        g2_det=empty, g2_trk=empty, g3_det=empty, g3_trk=empty, init_logit=jnp.zeros(lead, fused.dtype)
+    )
     if cfg.use_dc:
         for name in ("g2", "g3"):
             var = {"params": params[name]}
@@ -294,7 +296,9 @@ def track_encoding(det: DetectionEncoding) -> TrackEncoding:
     return TrackEncoding(g2=det.g2_trk, g3=det.g3_trk)
 
 
-def feature_distance_logits(params: dict, cfg: ModelConfig, det: DetectionEncoding, trk: TrackEncoding) -> jax.Array:
+def feature_distance_logits(
+    params: dict, cfg: ModelConfig, det: DetectionEncoding, trk: TrackEncoding
+) -> jax.Array:
     """G2 logits [..., N, M] from det [..., N] and track [..., M] encodings; D_feat = sigmoid(logits)."""
     return build_modules(cfg)["g2"].apply({"params": params["g2"]}, det.g2_det, trk.g2, method="logits")
 

@@ -159,7 +159,10 @@ def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: Tra
         near_det = det_d < pcfg.match_radius
         near_trk = trk_d < pcfg.match_radius
         positive = (
-            (det_id[:, None] == trk_id[None, :]) & (det_id != NO_GT)[:, None] & near_det[:, None] & near_trk[None, :]
+            (det_id[:, None] == trk_id[None, :])
+            & (det_id != NO_GT)[:, None]
+            & near_det[:, None]
+            & near_trk[None, :]
         )
         new_state, out = tracker.step(params, state, frame, config, tracker.NO_HOOKS, feat)
         # A detection is "matched" iff an already-live track (same id after the step) took it.
@@ -211,13 +214,15 @@ def record_pairs(
     chunks = []
     for lo in range(0, num_s, scene_chunk):
         idx = np.arange(lo, lo + scene_chunk) % num_s  # pad the last chunk by wrapping: one compile
-        sub = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[idx]), dets)
+        sub = jax.tree.map(lambda x, idx=idx: jnp.asarray(np.asarray(x)[idx]), dets)
         gsub = {k: jnp.asarray(v[idx]) for k, v in gt.items()}
         rec = jax.device_get(_record_batch(params, sub, gsub, config, pcfg))
         keep = min(scene_chunk, num_s - lo)
         chunks.append({k: v[:keep] for k, v in rec.items()})
     rec = {k: np.concatenate([c[k] for c in chunks], axis=0) for k in chunks[0]}
-    scene, frame = np.meshgrid(np.arange(num_s, dtype=np.int32), np.arange(num_t, dtype=np.int32), indexing="ij")
+    scene, frame = np.meshgrid(
+        np.arange(num_s, dtype=np.int32), np.arange(num_t, dtype=np.int32), indexing="ij"
+    )
     flat = {k: v.reshape(num_s * num_t, *v.shape[2:]) for k, v in rec.items()}
     useful = flat["pair_mask"].any(axis=(1, 2)) | flat["init_mask"].any(axis=1)
     return PairDataset(

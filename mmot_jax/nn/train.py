@@ -9,7 +9,9 @@ every epoch.
 
 Features: the examples only hold indices. ``latents`` is a pytree of [S, T, N, ...] per-detection
 arrays (e.g. the synthetic world's compact latents, or KITTI descriptors) and ``feature_fn`` (static,
-hashable) expands gathered rows [..., ...] into (F3D [..., C, S, S], F2D [..., F]) inside jit.
+hashable) expands gathered rows inside jit: ``feature_fn(feature_params, rows) -> (F3D [..., C, S, S],
+F2D [..., F])``, ``feature_params`` a traced pytree (e.g. the world's ``SyntheticFeatureSource``
+projection matrices) or None.
 """
 
 from __future__ import annotations
@@ -59,8 +61,16 @@ class TrainConfig:
 class RawFeatures:
     """feature_fn for latents that already are the features: {"f3d": [..., C, S, S], "f2d": [..., F]}."""
 
-    def __call__(self, rows: dict) -> tuple[jax.Array, jax.Array]:
-        return rows["f3d"], rows["f2d"]
+    def __call__(self, feature_params: Any, rows: dict) -> tuple[jax.Array, jax.Array]:
+        return jnp.asarray(rows["f3d"], jnp.float32), jnp.asarray(rows["f2d"], jnp.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceFeatures:
+    """feature_fn of a :mod:`mmot_jax.data.features` FeatureSource passed as ``feature_params``."""
+
+    def __call__(self, source: Any, rows: dict) -> tuple[jax.Array, jax.Array]:
+        return source.expand(rows)
 
 
 @dataclasses.dataclass
@@ -87,15 +97,21 @@ def split_params(params: dict, stage: int) -> tuple[dict, dict]:
 
 
 def _gather_features(latents: Any, feature_fn: Callable, batch: dict):
-    """Raw features of the batch's detections [B, N] and of its tracks' source detections [B, M]."""
+    """Raw features of the batch's detections [B, N] and of its tracks' source detections [B, M].
+
+    ``latents`` = (feature_params, rows pytree [S, T, N, ...]).
+    """
+    fparams, latents = latents
     n = jax.tree.leaves(latents)[0].shape[2]
     s = batch["scene"]
     det = jax.tree.map(lambda x: x[s[:, None], batch["frame"][:, None], jnp.arange(n)[None, :]], latents)
     trk = jax.tree.map(lambda x: x[s[:, None], batch["trk_frame"], batch["trk_det"]], latents)
-    return feature_fn(det), feature_fn(trk)
+    return feature_fn(fparams, det), feature_fn(fparams, trk)
 
 
-def stage1_loss(params: dict, batch: dict, latents: Any, weights: dict, cfg: mod.ModelConfig, feature_fn) -> tuple:
+def stage1_loss(
+    params: dict, batch: dict, latents: Any, weights: dict, cfg: mod.ModelConfig, feature_fn
+) -> tuple:
     """Stage-1 loss: BCE of G2 (if use_dc) + BCE of G4 (if use_ti). Returns (total, dict of parts)."""
     (f3d_d, f2d_d), (f3d_t, f2d_t) = _gather_features(latents, feature_fn, batch)
     modules = mod.build_modules(cfg)
@@ -104,16 +120,25 @@ def stage1_loss(params: dict, batch: dict, latents: Any, weights: dict, cfg: mod
     if cfg.use_dc:
         fused_t = mod.fuse(params, cfg, f3d_t, f2d_t)
         logits = modules["g2"].apply({"params": params["g2"]}, fused_d, fused_t)
-        parts["feat"] = losses.feature_distance_loss(logits, batch["positive"], batch["pair_mask"], weights["pair"])
+        parts["feat"] = losses.feature_distance_loss(
+            logits, batch["positive"], batch["pair_mask"], weights["pair"]
+        )
     if cfg.use_ti:
         init_logits = modules["g4"].apply({"params": params["g4"]}, fused_d)
-        parts["init"] = losses.init_prob_loss(init_logits, batch["init_target"], batch["init_mask"], weights["init"])
+        parts["init"] = losses.init_prob_loss(
+            init_logits, batch["init_target"], batch["init_mask"], weights["init"]
+        )
     total = sum(parts.values())
     return total, parts
 
 
 def stage2_loss(
-    params: dict, batch: dict, latents: Any, margins: losses.CoefficientMargins, cfg: mod.ModelConfig, feature_fn
+    params: dict,
+    batch: dict,
+    latents: Any,
+    margins: losses.CoefficientMargins,
+    cfg: mod.ModelConfig,
+    feature_fn,
 ) -> tuple:
     """Stage-2 loss L_coef on the combined distance D = D_mah + alpha (D_feat - (0.5 + beta))."""
     (f3d_d, f2d_d), (f3d_t, f2d_t) = _gather_features(latents, feature_fn, batch)
@@ -209,17 +234,19 @@ def train(
     checkpoint_dir: str | Path | None = None,
     stop_after: int | None = None,
     extra_meta: dict | None = None,
+    feature_params: Any = None,
 ) -> TrainResult:
     """Train G1-G4 in two stages; resume from ``checkpoint_dir`` if it holds a checkpoint.
 
     Args:
       ds: recorded training examples (:func:`mmot_jax.nn.pairs.record_pairs`).
       latents: pytree of [S, T, N, ...] per-detection arrays the examples index.
-      feature_fn: static hashable callable rows -> (F3D, F2D).
+      feature_fn: static hashable callable (feature_params, rows) -> (F3D, F2D).
       model_cfg, train_cfg: configs (static).
       checkpoint_dir: where to write (and resume from) orbax checkpoints; None = no checkpoints.
       stop_after: stop after this many global epochs (simulates an interruption; tests resume).
       extra_meta: JSON-able data stored in each checkpoint's meta (e.g. the data config).
+      feature_params: traced pytree handed to ``feature_fn`` (e.g. a FeatureSource), or None.
     Returns:
       TrainResult(params, per-epoch history, data statistics incl. the class weights).
     """
@@ -228,10 +255,12 @@ def train(
     stages = schedule(model_cfg, train_cfg)
     weights = class_weights(ds, train_cfg)
     stats = {**ds.stats(), "pos_weight_pair": weights["pair"], "pos_weight_init": weights["init"]}
-    margins = losses.CoefficientMargins.create(train_cfg.threshold, train_cfg.c_contr, train_cfg.c_pos, train_cfg.c_neg)
+    margins = losses.CoefficientMargins.create(
+        train_cfg.threshold, train_cfg.c_contr, train_cfg.c_pos, train_cfg.c_neg
+    )
     aux = {STAGE1: jax.tree.map(jnp.float32, weights), STAGE2: margins}
     tx = make_optimizer(train_cfg)
-    latents = jax.tree.map(jnp.asarray, latents)
+    latents = (feature_params, jax.tree.map(jnp.asarray, latents))
 
     params = mod.init_params(jax.random.key(train_cfg.seed), model_cfg)
     opt_state, history, done = None, [], 0
@@ -243,7 +272,9 @@ def train(
             def abstract(meta):
                 m_cfg, t_cfg = configs_from_meta(meta, where)
                 if m_cfg != model_cfg:
-                    raise InputError(f"{where}: checkpoint model config {m_cfg} differs from the requested {model_cfg}")
+                    raise InputError(
+                        f"{where}: checkpoint model config {m_cfg} differs from the requested {model_cfg}"
+                    )
                 return abstract_state(m_cfg, t_cfg, stages[meta["epochs_done"] - 1])
 
             state, meta, done = checkpoint.restore(checkpoint_dir, abstract)
@@ -265,8 +296,12 @@ def train(
             sums: dict[str, float] = {}
             steps, examples, t_steady, n_steady = 0, 0, 0.0, 0
             idx_batches = _batches(len(ds), train_cfg.batch_size, train_cfg.seed, epoch)
-            bar = tqdm(idx_batches, desc=f"stage {stage} epoch {epoch + 1}/{len(stages)}",
-                       disable=not train_cfg.progress, leave=False)
+            bar = tqdm(
+                idx_batches,
+                desc=f"stage {stage} epoch {epoch + 1}/{len(stages)}",
+                disable=not train_cfg.progress,
+                leave=False,
+            )
             for i, idx in enumerate(bar):
                 batch = _padded_batch(ds, idx, train_cfg.batch_size)
                 t0 = time.perf_counter()
@@ -283,9 +318,14 @@ def train(
                 examples += len(idx)
                 bar.set_postfix(loss=f"{total:.4f}")
             params = {**frozen, **trainable}
-            entry = {"stage": stage, "epoch": epoch + 1, "steps": steps, "examples": examples,
-                     **{k: v / examples for k, v in sums.items()},
-                     "examples_per_s": n_steady / t_steady if t_steady > 0 else None}
+            entry = {
+                "stage": stage,
+                "epoch": epoch + 1,
+                "steps": steps,
+                "examples": examples,
+                **{k: v / examples for k, v in sums.items()},
+                "examples_per_s": n_steady / t_steady if t_steady > 0 else None,
+            }
             history.append(entry)
             if mgr is not None:
                 meta = {**meta_base, "epochs_done": epoch + 1, "stage": stage, "history": history}

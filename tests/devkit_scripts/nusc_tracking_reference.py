@@ -2,8 +2,10 @@
 
 Usage: python nusc_tracking_reference.py CASES.json OUT.json
 
-CASES.json: [{"name", "pred": submission dict, "gt": project GT JSON dict}, ...].
-OUT.json: {name: {"overall": {...}, "per_class": {...}}} or {name: {"error": "..."}}.
+CASES.json: [{"name", "pred": submission dict, "gt": project GT JSON dict, "fix_interpolation": bool
+(optional: swap the devkit 1.2.0 interpolation weights, issue #1141)}, ...].
+OUT.json: {name: {"overall": {...}, "per_class": {...}, "seconds", "cpu_seconds": time of the case}} or
+{name: {"error": "..."}}.
 
 No dataset is needed: a minimal in-memory stand-in for the ``NuScenes`` object answers the few table
 look-ups the devkit makes (sample, sample_data, ego_pose, scene, sample_annotation), and a temporary
@@ -17,10 +19,12 @@ import math
 import os
 import sys
 import tempfile
+import time
 
 from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.common.data_classes import EvalBoxes
 from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes
+from nuscenes.eval.tracking import loaders
 from nuscenes.eval.tracking.data_classes import TrackingBox
 from nuscenes.eval.tracking.evaluate import TrackingEval
 from nuscenes.eval.tracking.loaders import create_tracks
@@ -78,7 +82,17 @@ def clean(d):
     return {k: (None if (isinstance(v, float) and not math.isfinite(v)) else v) for k, v in d.items()}
 
 
+def swapped_weights(left_box, right_box, right_ratio):
+    """The devkit's interpolation with the two weights swapped (the #1141 fix)."""
+    return DEVKIT_INTERPOLATE(left_box, right_box, 1.0 - right_ratio)
+
+
+DEVKIT_INTERPOLATE = loaders.interpolate_tracking_boxes
+
+
 def evaluate_case(case, cfg, root):
+    fix = case.get("fix_interpolation", False)
+    loaders.interpolate_tracking_boxes = swapped_weights if fix else DEVKIT_INTERPOLATE
     gt, pred = case["gt"], case["pred"]
     os.makedirs(os.path.join(root, "v1.0-mmot"), exist_ok=True)
     with open(os.path.join(root, "v1.0-mmot", "splits.json"), "w") as f:
@@ -111,7 +125,10 @@ def main():
     for case in cases:
         with tempfile.TemporaryDirectory() as root:
             try:
+                start, cpu_start = time.perf_counter(), time.process_time()
                 out[case["name"]] = evaluate_case(case, cfg, root)
+                out[case["name"]]["seconds"] = time.perf_counter() - start
+                out[case["name"]]["cpu_seconds"] = time.process_time() - cpu_start
             except (AssertionError, KeyError, ValueError) as err:
                 out[case["name"]] = {"error": f"{type(err).__name__}: {err}"}
     with open(sys.argv[2], "w") as f:

@@ -1,0 +1,12 @@
+# The learned modules G1-G4 (Chiu et al. 2021, §III-B/C), paper sizes. Feature sizes null = taken from
+# the data's features (world: features.json; nuscenes_json: the .npz; kitti: the descriptor layout).
+mode: 2d3d  # 3d (F_fused = F3D, no G1) | 2d3d (F_fused = G1(F2D) + F3D)
+use_dc: true  # distance combination: G2 (feature distance) + G3 (alpha, beta)
+use_ti: true  # track initialisation: G4 (birth iff P > 0.5)
+f3d_channels: null
+f3d_size: null
+f2d_dim: null
+g1_hidden: 1536
+conv_channels: 256
+mlp_hidden: 128
+checkpoint: null  # set by experiments/track.py users: model.checkpoint=OUT/checkpoints

@@ -1,0 +1,19 @@
+# python experiments/train.py data=<world preset | kitti> model.mode=3d|2d3d hydra.run.dir=OUT
+#   -> OUT/checkpoints (orbax: params + optimizer state + config per epoch), OUT/train_metrics.json
+# then: python experiments/track.py ... model.checkpoint=OUT/checkpoints
+defaults:
+  - data: tiny
+  - tracker: mahalanobis
+  - covariance: estimate
+  - model: learned
+  - train: paper
+  - _self_
+
+pairs:  # training examples recorded by running the baseline tracker on the train split (§III-D)
+  match_radius: 2.0  # metres: GT association radius of the pair labels and of the G4 targets
+  record_gate: 22.0  # record a pair iff its Mahalanobis distance < this (2 T)
+
+output:
+  dir: null  # null: the Hydra run dir (hydra.run.dir=OUT)
+  checkpoints: checkpoints
+  metrics: train_metrics.json

@@ -1,0 +1,41 @@
+"""Statistics report of a synthetic world split (counts, detector quality, ambiguity, features).
+
+    python experiments/world_stats.py data=small [split=val] hydra.run.dir=OUT
+
+generates the split into the cache if needed and writes OUT/stats.json and OUT/stats.md.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from mmot_jax.data import world
+from mmot_jax.data.synthetic_stats import markdown_report, world_statistics
+from mmot_jax.errors import InputError, clean_exit
+from mmot_jax.io import atomic_write_json, atomic_write_text
+
+
+@hydra.main(config_path="../conf", config_name="world_stats", version_base="1.3")
+@clean_exit
+def main(cfg: DictConfig) -> None:
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    out = Path(HydraConfig.get().runtime.output_dir)
+    if cfg.data.name != "world":
+        raise InputError(f"data.name: world_stats needs a synthetic world preset, got {cfg.data.name!r}")
+    split = str(cfg.split or cfg.data.split)
+    files = world.ensure_split(cfg.data, split, progress=True)
+    _, wcfg = world.preset_config(str(cfg.data.preset), OmegaConf.to_container(cfg.data.world, resolve=True))
+    stats = world_statistics(wcfg, files, seed=int(cfg.seed))
+    stats["split"] = {"preset": str(cfg.data.preset), "split": split, "seed": int(cfg.data.seed),
+                      "dir": str(files["dir"])}
+    atomic_write_json(out / "stats.json", stats)
+    atomic_write_text(out / "stats.md", markdown_report(stats, f"World {cfg.data.preset} / {split}"))
+
+
+if __name__ == "__main__":
+    main()
