@@ -101,7 +101,8 @@ def main() -> None:
             "ratio": reference / steady, "reference_cpu_s": devkit_sub_cpu * scale,
             "ratio_cpu": devkit_sub_cpu * scale / steady_cpu, "devkit_subset_s": devkit_sub,
             "devkit_subset_cpu_s": devkit_sub_cpu, "devkit_subset_scenes": args.devkit_scenes,
-            "devkit_subset_gt_boxes": sub_gt_boxes, "ours_subset_s": sub_ours, "ours_subset_cpu_s": sub_ours_cpu,
+            "devkit_subset_gt_boxes": sub_gt_boxes, "ours_subset_s": sub_ours,
+            "ours_subset_cpu_s": sub_ours_cpu,
             "subset_ratio": devkit_sub / sub_ours, "subset_ratio_cpu": devkit_sub_cpu / sub_ours_cpu,
             "subset_max_deviation": max(deviations(sub_metrics, ref).values()),
         })

@@ -26,6 +26,17 @@ from typing import Any
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+# XLA CPU's multi-threaded Eigen intra-op pool wedged here: executions of the vmapped tracker
+# (8 x 40 x 128 x 256) never returned, every thread parked in futex_wait under block_until_ready
+# (4 of 4 default runs hung; 6 of 6 passed with the flag; the same symptom and fix are reported in
+# PyAutoLabs/PyAutoFit#1528). Benchmarks therefore run with it unless MMOT_BENCH_EIGEN_THREADS=1;
+# the flag is recorded in the machine description and the "xla_flags" suite times both settings.
+EIGEN_OFF_FLAG = "--xla_cpu_multi_thread_eigen=false"
+if os.environ.get("MMOT_BENCH_EIGEN_THREADS") != "1" and "xla_cpu_multi_thread_eigen" not in os.environ.get(
+    "XLA_FLAGS", ""
+):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + EIGEN_OFF_FLAG).strip()
+
 BENCH_DIR = Path(__file__).resolve().parent
 REPO = BENCH_DIR.parent
 RESULTS_MD = BENCH_DIR / "RESULTS.md"

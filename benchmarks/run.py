@@ -524,6 +524,26 @@ def worker_shard_point(ctx: Ctx, s_n: int) -> Iterator[dict]:
                             N=s.n, M=s.m, devices=len(devices), outputs_equal=same, status="ok")
 
 
+def suite_xla_flags(ctx: Ctx) -> Iterator[dict]:
+    """The tracker with XLA's multi-threaded Eigen pool on (XLA default) and off (harness default).
+
+    Each arm is a fresh subprocess with a timeout: with the pool on, executions were seen to hang.
+    """
+    base = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "multi_thread_eigen" not in f)
+    arms = (("eigen_threads_off", {"XLA_FLAGS": (base + " " + common.EIGEN_OFF_FLAG).strip()}),
+            ("eigen_threads_on", {"XLA_FLAGS": base, "MMOT_BENCH_EIGEN_THREADS": "1"}))
+    s_n = min(ctx.sizes.scenes, 32)
+    for label, env in arms:
+        yield from _run_worker("jax_point", ctx.mode, timeout=SUITE_TIMEOUT_S[ctx.mode] / 2,
+                               extra=[f"--S={s_n}", f"--N={ctx.sizes.n}", f"--label={label}"], env=env)
+
+
+def worker_jax_point(ctx: Ctx, s_n: int, n: int, label: str) -> Iterator[dict]:
+    """One JAX tracker point (M = 2 N) in this process's XLA settings."""
+    rec = _scaling_point(ctx, f"xla_flags/{label}", s_n, n, 2 * n, xla_flags=os.environ.get("XLA_FLAGS", ""))
+    yield rec
+
+
 def suite_external(ctx: Ctx) -> Iterator[dict]:
     """The other owners' benchmarks/bench_*.py scripts, each a subprocess; their JSON lines collected."""
     yield from external_benchmarks(ctx.mode)
@@ -541,11 +561,12 @@ SUITES: dict[str, Callable[[Ctx], Iterator[dict]]] = {
     "learned": suite_learned,
     "memory": suite_memory,
     "sharding": suite_sharding,
+    "xla_flags": suite_xla_flags,
     "external": suite_external,
 }
 SUITE_ENV = {"dtype": {"JAX_ENABLE_X64": "1"}}
 # Suites that only orchestrate subprocesses themselves (no jax in the parent).
-ORCHESTRATING = {"memory", "sharding", "external"}
+ORCHESTRATING = {"memory", "sharding", "xla_flags", "external"}
 SUITE_TIMEOUT_S = {"smoke": 300, "quick": 240, "full": 3600}
 
 
@@ -617,7 +638,9 @@ def _run_worker(suite: str, mode: str, timeout: float, extra: list[str] | None =
 
 def run_suite_inprocess(name: str, ctx: Ctx, **kwargs) -> list[dict]:
     """Run one suite (or worker) in this process, emitting its records; errors become a record."""
-    fn = SUITES.get(name) or {"rss_point": worker_rss_point, "shard_point": worker_shard_point}[name]
+    workers = {"rss_point": worker_rss_point, "shard_point": worker_shard_point,
+               "jax_point": worker_jax_point}
+    fn = SUITES.get(name) or workers[name]
     out = []
     try:
         for rec in fn(ctx, **kwargs):
@@ -642,6 +665,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--mode", help=argparse.SUPPRESS)
     parser.add_argument("--S", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--N", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--label", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     mode = args.mode or ("smoke" if args.smoke else "quick" if args.quick else "full")
     ctx = Ctx(mode, MODES[mode], [])
@@ -656,6 +680,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
             kwargs = {"s_n": args.S, "n": args.N}
         elif args.worker == "shard_point":
             kwargs = {"s_n": args.S}
+        elif args.worker == "jax_point":
+            kwargs = {"s_n": args.S, "n": args.N, "label": args.label}
         return run_suite_inprocess(args.worker, ctx, **kwargs)
 
     names = [n for n in (args.only.split(",") if args.only else SUITES) if n]

@@ -49,7 +49,9 @@ def _evaluate_kitti(cfg: DictConfig) -> tuple[dict, str]:
     if missing:
         text += f"\nmissing result files (evaluated as empty): {missing}"
     # metrics.json holds numbers only; the missing sequences are reported on stdout.
-    numeric = {thr: {k: v for k, v in row.items() if k != "missing_sequences"} for thr, row in metrics.items()}
+    numeric = {
+        thr: {k: v for k, v in row.items() if k != "missing_sequences"} for thr, row in metrics.items()
+    }
     return numeric, text
 
 

@@ -13,11 +13,13 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = REPO.parent / "shared" / "reference" / "kitti_ab3dmot_results" / "Car_val"
 # Published scores (../shared/reference/kitti_ab3dmot_results/README.md).
-OFFICIAL = {
-    "0.25": dict(sAMOTA=93.16, AMOTA=45.41, AMOTP=77.36, MOTA=86.05, MOTP=78.45, IDS=0, FRAG=14, FP=368, FN=801),
-    "0.5": dict(sAMOTA=90.29, AMOTA=42.73, AMOTP=75.59, MOTA=83.90, MOTP=78.97, IDS=0, FRAG=50, FP=478, FN=871),
-    "0.7": dict(sAMOTA=69.69, AMOTA=27.25, AMOTP=66.99, MOTA=57.36, MOTP=82.40, IDS=0, FRAG=158, FP=965, FN=2608),
+_COLUMNS = ("sAMOTA", "AMOTA", "AMOTP", "MOTA", "MOTP", "IDS", "FRAG", "FP", "FN")
+_TABLE = {
+    "0.25": (93.16, 45.41, 77.36, 86.05, 78.45, 0, 14, 368, 801),
+    "0.5": (90.29, 42.73, 75.59, 83.90, 78.97, 0, 50, 478, 871),
+    "0.7": (69.69, 27.25, 66.99, 57.36, 82.40, 0, 158, 965, 2608),
 }
+OFFICIAL = {thr: dict(zip(_COLUMNS, row, strict=True)) for thr, row in _TABLE.items()}
 TIMEOUT_S = 300
 
 
@@ -36,7 +38,8 @@ def test_kitti_reference_vector(kitti_dir, tmp_path):
         pytest.skip(f"reference results not found at {REFERENCE}")
     out = tmp_path / "out"
     proc = _run(
-        ["data=kitti", "data.split=val", "data.category=Car", f"results_dir={REFERENCE}", f"hydra.run.dir={out}"],
+        ["data=kitti", "data.split=val", "data.category=Car", f"results_dir={REFERENCE}",
+         f"hydra.run.dir={out}"],
         kitti_dir,
     )
     assert proc.returncode == 0, proc.stderr
@@ -53,7 +56,8 @@ def test_kitti_reference_vector(kitti_dir, tmp_path):
 
 
 def test_missing_results_dir_is_one_clean_error(kitti_dir, tmp_path):
-    proc = _run(["data=kitti", f"results_dir={tmp_path / 'nope'}", f"hydra.run.dir={tmp_path / 'out'}"], kitti_dir)
+    args = ["data=kitti", f"results_dir={tmp_path / 'nope'}", f"hydra.run.dir={tmp_path / 'out'}"]
+    proc = _run(args, kitti_dir)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert "results folder not found" in proc.stderr
@@ -104,7 +108,7 @@ def _nuscenes_case() -> tuple[dict, dict]:
                                for i, t in enumerate(tokens)]},
         "ego_poses": {t: [0.0, 0.0, 0.0] for t in tokens},
     }
-    meta = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
+    meta = dict(use_camera=False, use_lidar=True, use_radar=False, use_map=False, use_external=False)
     return {"meta": meta, "results": results}, gt
 
 

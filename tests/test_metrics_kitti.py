@@ -15,11 +15,13 @@ REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" 
 
 # Published scores of the reference output by AB3DMOT's own evaluator
 # (../shared/reference/kitti_ab3dmot_results/README.md): an independent reference.
-OFFICIAL = {
-    "0.25": dict(sAMOTA=93.16, AMOTA=45.41, AMOTP=77.36, MOTA=86.05, MOTP=78.45, IDS=0, FRAG=14, FP=368, FN=801),
-    "0.5": dict(sAMOTA=90.29, AMOTA=42.73, AMOTP=75.59, MOTA=83.90, MOTP=78.97, IDS=0, FRAG=50, FP=478, FN=871),
-    "0.7": dict(sAMOTA=69.69, AMOTA=27.25, AMOTP=66.99, MOTA=57.36, MOTP=82.40, IDS=0, FRAG=158, FP=965, FN=2608),
+_COLUMNS = ("sAMOTA", "AMOTA", "AMOTP", "MOTA", "MOTP", "IDS", "FRAG", "FP", "FN")
+_TABLE = {
+    "0.25": (93.16, 45.41, 77.36, 86.05, 78.45, 0, 14, 368, 801),
+    "0.5": (90.29, 42.73, 75.59, 83.90, 78.97, 0, 50, 478, 871),
+    "0.7": (69.69, 27.25, 66.99, 57.36, 82.40, 0, 158, 965, 2608),
 }
+OFFICIAL = {thr: dict(zip(_COLUMNS, row, strict=True)) for thr, row in _TABLE.items()}
 OFFICIAL_NGT = 8379  # non-ignored GT boxes at IoU 0.25 (same README)
 PERCENT_TOL = 0.01
 COUNTS = ("IDS", "FRAG", "FP", "FN")
@@ -138,7 +140,8 @@ def test_ignore_rules_hand_case(tmp_path):
             _result_line(0, 1),  # TP
             _result_line(0, 2, x=10.0),  # matches the Van: TP, not FP
             _result_line(0, 3, box2d=(0.0, 0.0, 50.0, 20.0), **far),  # 20 px tall: ignored
-            _result_line(0, 4, box2d=(310.0, 310.0, 390.0, 420.0), z=40.0, **far),  # 82 % inside the DontCare box
+            # 82 % inside the DontCare box: ignored
+            _result_line(0, 4, box2d=(310.0, 310.0, 390.0, 420.0), z=40.0, **far),
             _result_line(0, 5, z=60.0, **far),  # plain FP
         ],
     )

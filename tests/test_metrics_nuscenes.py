@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import subprocess
 from pathlib import Path
 
@@ -103,7 +104,7 @@ def make_case(seed: int, n_scenes: int = 3, n_frames: int = 15, n_objects: int =
             if rng.random() < 0.3 and last - first > 4:
                 g0 = int(rng.integers(first + 1, last - 2))
                 gap = (g0, g0 + int(rng.integers(1, 3)))
-            switch_at = int(rng.integers(first + 1, last)) if rng.random() < 0.25 and last - first > 2 else -1
+            switch_at = int(rng.integers(first + 1, last)) if rng.random() < 0.4 and last - first > 2 else -1
             for i in range(first, last):
                 pos = ego[first] + start + vel * (i - first)
                 num_pts = 0 if rng.random() < 0.05 else int(rng.integers(1, 200))
@@ -149,14 +150,21 @@ def make_case(seed: int, n_scenes: int = 3, n_frames: int = 15, n_objects: int =
                     box["tracking_name"] = "car" if box["tracking_name"] != "car" else "truck"
                 elif u < 0.04:
                     box["num_pts"] = 0
-        # Low-score false-positive tracks, some of a class without GT, some with a gap.
+        # Low-score false-positive tracks, some of a class without GT, some with a gap. Some of the
+        # no-GT-class ones reuse the id of a real track (another class): per-class trackers do that,
+        # and the devkit then averages scores and interpolates across the two classes.
+        reusable = list(range(next_pred_id))
+        rng.shuffle(reusable)
         for _ in range(max(1, n_objects // 2)):
             name = NO_GT_CLASS if rng.random() < 0.3 else str(rng.choice(["car", "pedestrian", "truck"]))
             first = int(rng.integers(0, n_f))
             length = int(rng.integers(1, 5))
             pos = ego[first] + rng.uniform(-45, 45, 2)
-            pred_id = f"trk{next_pred_id}"
-            next_pred_id += 1
+            if name == NO_GT_CLASS and reusable and rng.random() < 0.5:
+                pred_id = f"trk{reusable.pop()}"
+            else:
+                pred_id = f"trk{next_pred_id}"
+                next_pred_id += 1
             score = float(rng.uniform(0.0, 0.4))
             for i in range(first, min(n_f, first + length)):
                 if length > 2 and i == first + 1:
@@ -216,6 +224,16 @@ EQUIVALENCE_CASES = [
     ("long", 7, 2, 25, 8, 0.6),
 ]
 FIXED_INTERPOLATION_CASE = ("fixed_interpolation", 8, 3, 15, 8, 0.6)
+
+
+def _extra_cases(count: int) -> list[tuple]:
+    """Opt-in sweep (env MMOT_NUSC_EXTRA_CASES=N): N more cases with random sizes and noise."""
+    rng = np.random.default_rng(12345)
+    return [(f"extra_{i}", 100 + i, int(rng.integers(1, 5)), int(rng.integers(2, 26)), int(rng.integers(1, 16)),
+             float(rng.uniform(0.1, 1.5))) for i in range(count)]
+
+
+EQUIVALENCE_CASES += _extra_cases(int(os.environ.get("MMOT_NUSC_EXTRA_CASES", "0")))
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +300,7 @@ def test_duplicate_tracking_id_in_one_sample():
     pred, gt = _small()
     token = next(t for t, boxes in pred["results"].items() if boxes)
     pred["results"][token].append(copy.deepcopy(pred["results"][token][0]))
-    with pytest.raises(InputError, match="twice"):
+    with pytest.raises(InputError, match="twice with one class"):
         evaluate(pred, gt)
 
 

@@ -30,6 +30,7 @@ Conventions:
 from __future__ import annotations
 
 import json
+import operator
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -266,15 +267,14 @@ def _box_arrays(boxes: list[Any], tokens: list[str], extra_keys: Sequence[str], 
       {"translation" [n, 3], "size" [n, 3], "rotation" [n, 4] normalised, "velocity" [n, 2] (NaN kept),
        key: [n] list for each extra key}.
     """
-    cols: dict[str, list] = {k: [] for k in (*_BOX_KEYS, *extra_keys)}
-    for i, b in enumerate(boxes):
-        if not isinstance(b, dict):
-            raise InputError(f"{where}: sample {tokens[i]}: box is not a JSON object")
-        for key, col in cols.items():
-            try:
-                col.append(b[key])
-            except KeyError:
-                raise InputError(f"{where}: sample {tokens[i]}: box missing key {key!r}") from None
+    keys = (*_BOX_KEYS, *extra_keys)
+    getter = operator.itemgetter(*keys)  # one C-level lookup per box: the loader's hot loop
+    try:
+        columns = list(zip(*[getter(b) for b in boxes], strict=True)) or [[] for _ in keys]
+    except (KeyError, TypeError):
+        _explain_bad_box(boxes, tokens, keys, where)
+        raise
+    cols = {k: list(c) for k, c in zip(keys, columns, strict=True)}
     out: dict[str, Any] = {k: cols[k] for k in extra_keys}
     for key, width in zip(_BOX_KEYS, (3, 3, 4, 2), strict=True):
         out[key] = _numeric(cols[key], width, key, tokens, where)
@@ -299,6 +299,16 @@ def _box_arrays(boxes: list[Any], tokens: list[str], extra_keys: Sequence[str], 
         i = int(np.argmax(bad))
         raise InputError(f"{where}: sample {tokens[i]}: velocity {cols['velocity'][i]} is infinite")
     return out
+
+
+def _explain_bad_box(boxes: list[Any], tokens: list[str], keys: Sequence[str], where: str) -> None:
+    """Slow path of ``_box_arrays``: name the first box that is not an object or lacks a key."""
+    for i, b in enumerate(boxes):
+        if not isinstance(b, dict):
+            raise InputError(f"{where}: sample {tokens[i]}: box is not a JSON object")
+        for key in keys:
+            if key not in b:
+                raise InputError(f"{where}: sample {tokens[i]}: box missing key {key!r}")
 
 
 def _numeric(values: list, width: int, key: str, tokens: list[str], where: str) -> np.ndarray:

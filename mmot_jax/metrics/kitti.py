@@ -60,9 +60,8 @@ _COL_HWL = slice(10, 13)
 _COL_XYZ = slice(13, 16)
 _COL_ROTY = 16
 _COL_SCORE = 17
-# Pairs are evaluated in padded chunks of a power-of-two size (few compilations, bounded memory).
-_MIN_PAIR_CHUNK = 1024
-_MAX_PAIR_CHUNK = 1 << 16
+# Pairs are evaluated in padded chunks of one fixed size: one compilation, bounded memory.
+_PAIR_CHUNK = 8192
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,42 +128,46 @@ def _type_of(token: str, category: str) -> str | None:
     return "neighbour" if neighbour is not None and low == neighbour else "class"
 
 
-def _parse_rows(path: Path, ncols: int, category: str) -> tuple[list[list[float]], list[str]]:
+def _parse_rows(path: Path, ncols: int, category: str) -> tuple[np.ndarray, list[str]]:
     """Parse the rows of a KITTI tracking file that the category loads.
 
-    Returns (numeric rows with the type column set to 0, kinds 'class'/'neighbour'/'dontcare').
-    Raises InputError naming the file and line for a wrong column count or a non-numeric token.
+    Returns (numeric table [R, ncols] with the type column set to 0, kinds 'class' / 'neighbour' /
+    'dontcare' per row).  Raises InputError naming the file and line for a wrong column count, a
+    non-numeric token, a non-finite value or a negative frame.
     """
     try:
         with open(path) as f:
             lines = f.read().splitlines()
     except UnicodeDecodeError as err:
         raise InputError(f"{path}: not a text file ({err})") from None
-    rows, kinds = [], []
-    for number, line in enumerate(lines, start=1):
-        tokens = line.split()
-        if not tokens:
-            continue
+    numbered = [(n, ln.split()) for n, ln in enumerate(lines, start=1)]
+    numbered = [(n, tok) for n, tok in numbered if tok]
+    for number, tokens in numbered:
         if len(tokens) != ncols:
             raise InputError(f"{path}: line {number}: expected {ncols} columns, got {len(tokens)}")
-        try:
-            values = [float(t) for i, t in enumerate(tokens) if i != _COL_TYPE]
-        except ValueError:
-            bad = next(t for i, t in enumerate(tokens) if i != _COL_TYPE and not _is_number(t))
-            raise InputError(f"{path}: line {number}: non-numeric token {bad!r}") from None
-        if not all(np.isfinite(values)):
-            raise InputError(f"{path}: line {number}: non-finite value")
-        kind = _type_of(tokens[_COL_TYPE], category)
-        if kind is None:
-            continue
-        values.insert(_COL_TYPE, 0.0)
-        if int(values[_COL_ID]) == INVALID_TRACK_ID and kind != DONTCARE:
-            continue
-        if values[_COL_FRAME] < 0:
-            raise InputError(f"{path}: line {number}: negative frame {tokens[_COL_FRAME]}")
-        rows.append(values)
-        kinds.append(kind)
-    return rows, kinds
+    kind_of = {ty: _type_of(ty, category) for ty in {tok[_COL_TYPE] for _, tok in numbered}}
+    loaded = [(n, tok) for n, tok in numbered if kind_of[tok[_COL_TYPE]] is not None]
+    numbers = np.asarray([n for n, _ in loaded], np.int64)
+    text = [tok[:_COL_TYPE] + ["0"] + tok[_COL_TYPE + 1 :] for _, tok in loaded]
+    try:
+        table = np.asarray(text, dtype=str).astype(np.float64).reshape(len(loaded), ncols)
+    except ValueError:
+        for number, tokens in loaded:
+            bad = [t for i, t in enumerate(tokens) if i != _COL_TYPE and not _is_number(t)]
+            if bad:
+                raise InputError(f"{path}: line {number}: non-numeric token {bad[0]!r}") from None
+        raise
+    finite = np.all(np.isfinite(table), axis=1)
+    if not np.all(finite):
+        raise InputError(f"{path}: line {numbers[np.argmin(finite)]}: non-finite value")
+    if np.any(table[:, _COL_FRAME] < 0):
+        raise InputError(f"{path}: line {numbers[np.argmax(table[:, _COL_FRAME] < 0)]}: negative frame")
+    kinds = [kind_of[tok[_COL_TYPE]] for _, tok in loaded]
+    # The devkit skips rows with track id -1 unless they are DontCare regions.
+    keep = (table[:, _COL_ID].astype(np.int64) != INVALID_TRACK_ID) | np.asarray(
+        [k == DONTCARE for k in kinds], bool
+    ).reshape(-1)
+    return table[keep], [k for k, ok in zip(kinds, keep.tolist(), strict=True) if ok]
 
 
 def _is_number(token: str) -> bool:
@@ -175,10 +178,6 @@ def _is_number(token: str) -> bool:
     return True
 
 
-def _table(rows: list[list[float]], ncols: int) -> np.ndarray:
-    return np.asarray(rows, np.float64).reshape(len(rows), ncols)
-
-
 def load_result_file(path: str | os.PathLike, category: str) -> SeqTracks:
     """Read one ``<seq>.txt`` of tracking results (18 columns: KITTI tracking + score).
 
@@ -187,9 +186,9 @@ def load_result_file(path: str | os.PathLike, category: str) -> SeqTracks:
     """
     path = Path(path)
     category = _check_category(category)
-    rows, kinds = _parse_rows(path, RESULT_COLUMNS, category)
-    keep = [k != DONTCARE for k in kinds]
-    table = _table([r for r, k in zip(rows, keep, strict=True) if k], RESULT_COLUMNS)
+    table, kinds = _parse_rows(path, RESULT_COLUMNS, category)
+    keep = np.asarray([k != DONTCARE for k in kinds], bool).reshape(-1)
+    table = table[keep]
     kinds = [k for k in kinds if k != DONTCARE]
     tracks = SeqTracks(
         frame=table[:, _COL_FRAME].astype(np.int64),
@@ -218,8 +217,7 @@ def _check_unique_ids(tracks: SeqTracks, where: str) -> None:
 
 @functools.lru_cache(maxsize=64)
 def _load_labels_cached(path: str, category: str) -> SeqLabels:
-    rows, kinds = _parse_rows(Path(path), LABEL_COLUMNS, category)
-    table = _table(rows, LABEL_COLUMNS)
+    table, kinds = _parse_rows(Path(path), LABEL_COLUMNS, category)
     kinds_arr = np.asarray(kinds, dtype=object)
     obj = kinds_arr != DONTCARE
     dc = ~obj
@@ -283,20 +281,13 @@ def _frame_pairs(frame_a: np.ndarray, frame_b: np.ndarray) -> tuple[np.ndarray, 
     return idx_a, idx_b
 
 
-def _chunk_size(num: int) -> int:
-    size = _MIN_PAIR_CHUNK
-    while size < num and size < _MAX_PAIR_CHUNK:
-        size *= 2
-    return size
-
-
 def pair_iou_3d(box_a: np.ndarray, box_b: np.ndarray) -> np.ndarray:
-    """3D IoU of box pairs [P, 7] x [P, 7] -> [P], float64, in padded power-of-two chunks."""
+    """3D IoU of box pairs [P, 7] x [P, 7] -> [P], float64, in fixed-size padded chunks."""
     num = box_a.shape[0]
     out = np.zeros(num)
     if num == 0:
         return out
-    size = _chunk_size(num)
+    size = _PAIR_CHUNK
     with jax.enable_x64(True):
         for lo in range(0, num, size):
             a = np.zeros((size, 7))
@@ -385,7 +376,8 @@ def _flatten(labels: list[SeqLabels], tracks: list[SeqTracks], slots: list[int])
 
     gt_key, gt_traj, gt_ign, gt_box = cat(gt_key), cat(gt_traj), cat(gt_ign), cat(gt_box, (7,))
     trk_key, trk_box, trk_box2d = cat(trk_key), cat(trk_box, (7,)), cat(trk_box2d, (4,))
-    trk_ign = cat(trk_ign).astype(bool) | _dontcare_covered(trk_key, trk_box2d, cat(dc_key), cat(dc_box, (4,)))
+    in_dontcare = _dontcare_covered(trk_key, trk_box2d, cat(dc_key), cat(dc_box, (4,)))
+    trk_ign = cat(trk_ign).astype(bool) | in_dontcare
     order = np.lexsort((gt_key, gt_traj))  # trajectory-major, frame-minor: the devkit's per-GT lists
     gt_key, gt_traj, gt_ign, gt_box = gt_key[order], gt_traj[order], gt_ign[order], gt_box[order]
     ig, it = _frame_pairs(gt_key, trk_key)
@@ -487,7 +479,8 @@ def evaluate(
     else:
         tracks, missing = load_results(results, seq_list, category, allow_missing)
     if missing:
-        warnings.warn(f"KITTI results: no result file for sequences {missing}; evaluated as empty", stacklevel=2)
+        message = f"KITTI results: no result file for sequences {missing}; evaluated as empty"
+        warnings.warn(message, stacklevel=2)
     labels = [load_labels(base, s, category) for s in seq_list]
     seqmap = _seqmap_slots(str(base.resolve()))
     slots = []

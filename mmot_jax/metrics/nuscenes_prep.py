@@ -185,7 +185,12 @@ def index_frames(gt: Mapping) -> FrameIndex:
     for s, scene in enumerate(scene_tokens):
         # The devkit walks each scene's sample linked list, i.e. chronological order.
         frames = sorted(gt["frames"][scene], key=lambda fr: int(fr["timestamp"]))
-        timestamps.append(np.array([int(fr["timestamp"]) for fr in frames], dtype=np.int64))
+        times = np.array([int(fr["timestamp"]) for fr in frames], dtype=np.int64)
+        if len(times) and np.any(np.diff(times) == 0):
+            # The devkit keys a scene's frames by timestamp: two samples would merge into one.
+            raise InputError(f"GT frames[{scene!r}]: two samples share the timestamp "
+                             f"{int(times[np.flatnonzero(np.diff(times) == 0)[0]])}")
+        timestamps.append(times)
         for f, fr in enumerate(frames):
             token = fr["sample_token"]
             if token in sample_scene:
@@ -243,18 +248,22 @@ def _classes(names: list, config: TrackingMetricsConfig, describe) -> np.ndarray
     return cls
 
 
-def _check_unique_ids(track: np.ndarray, frame: np.ndarray, ids: list[str], describe) -> None:
-    """InputError if one tracking_id appears twice in one sample.
+def _check_unique_ids(
+    track: np.ndarray, cls: np.ndarray, frame: np.ndarray, ids: list[str], num_classes: int, describe
+) -> None:
+    """InputError if one tracking_id appears twice with one class in one sample.
 
-    The devkit accepts this silently, but motmetrics keys its matching state by id and the
-    interpolation bisects per-id timestamps, so such a frame has no defined result.
+    The devkit accepts this silently, but motmetrics keys its matching state by id, so such a frame
+    has no defined result. One id in two classes is fine (each class is evaluated on its own; like the
+    devkit, score averaging and interpolation still group by id across classes).
     """
-    key = track * (int(frame.max(initial=0)) + 1) + frame
+    key = (track * num_classes + cls) * (int(frame.max(initial=0)) + 1) + frame
     _, first, counts = np.unique(key, return_index=True, return_counts=True)
     dup = np.flatnonzero(counts > 1)
     if len(dup):
         i = int(np.flatnonzero(key == key[first[dup[0]]])[1])
-        raise InputError(f"{describe(i)}: tracking_id {ids[i]!r} appears twice in this sample")
+        raise InputError(f"{describe(i)}: tracking_id {ids[i]!r} appears twice with one class in this "
+                         "sample (ids must be unique per scene and class)")
 
 
 def parse_gt(gt: Mapping, frames: FrameIndex, config: TrackingMetricsConfig) -> dict[str, np.ndarray]:
@@ -326,8 +335,9 @@ def _flat(sample, translations, names, ids, num_pts, frames, config, describe) -
     rank = np.empty(len(sample), dtype=np.int64)
     rank[order] = _rank_in_frame(scene[order], frame[order])
     track, num_tracks = _track_index(scene, ids)
-    _check_unique_ids(track, frame, ids, describe)
-    return {"scene": scene, "frame": frame, "rank": rank, "cls": _classes(names, config, describe),
+    cls = _classes(names, config, describe)
+    _check_unique_ids(track, cls, frame, ids, len(config.class_names), describe)
+    return {"scene": scene, "frame": frame, "rank": rank, "cls": cls,
             "num_pts": pts, "xy": xy, "ego": frames.sample_ego_arr[sample], "ids": ids, "track": track,
             "num_tracks": num_tracks}
 

@@ -43,6 +43,7 @@ class DescriptorConfig:
     overlap_count_scale: float = 3.0  # number of overlapping RRC boxes / this
     image_width: float = 1242.0  # KITTI image size (pixels)
     image_height: float = 375.0
+    min_size: float = 1.0e-3  # metres: floor of l, w, h before the log
 
 
 def iou_2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -61,16 +62,16 @@ def geometric_descriptor(
     box: np.ndarray, score: np.ndarray, alpha: np.ndarray, bbox: np.ndarray, dcfg: DescriptorConfig
 ) -> np.ndarray:
     """3D descriptors [n, D3] from tracking-frame boxes [n, 7], scores [n], alpha [n], 2D boxes [n, 4]."""
-    l, w, h = (np.maximum(box[:, i], 1e-3) for i in (4, 5, 6))
+    length, width, height = (np.maximum(box[:, i], dcfg.min_size) for i in (4, 5, 6))
     rng = np.hypot(box[:, 0], box[:, 1])
     bw = (bbox[:, 2] - bbox[:, 0]) / dcfg.image_width
     bh = (bbox[:, 3] - bbox[:, 1]) / dcfg.image_height
     u = 0.5 * (bbox[:, 0] + bbox[:, 2]) / dcfg.image_width
     v = 0.5 * (bbox[:, 1] + bbox[:, 3]) / dcfg.image_height
     cols = [
-        np.log(l),
-        np.log(w),
-        np.log(h),
+        np.log(length),
+        np.log(width),
+        np.log(height),
         np.tanh(score / dcfg.score_scale),
         rng / dcfg.range_scale,
         np.cos(box[:, 3]),
