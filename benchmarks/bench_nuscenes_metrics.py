@@ -9,7 +9,9 @@ and extrapolated linearly in the number of GT boxes; ours is also timed on that 
 same-data ratio, and the subset metrics are compared.
 
 Prints one JSON line: {name, rate, compile_s, reference, ratio, ...}; ``rate`` is scene-frames/s of
-ours on the full case, ``reference`` the extrapolated devkit seconds, ``ratio`` = reference / ours.
+ours on the full case, ``reference`` the extrapolated devkit seconds, ``ratio`` = reference / ours
+(wall; ``ratio_cpu`` on process CPU time, steadier on a shared machine); ``sweep_point_s`` is one
+evaluation in sweep mode (``prepare_gt`` once, predictions as arrays through ``evaluate_arrays``).
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_nuscenes_metrics.py
 """
 
@@ -27,9 +29,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from test_metrics_nuscenes import REFERENCE_SCRIPT, deviations, make_case  # noqa: E402
+from test_metrics_nuscenes import REFERENCE_SCRIPT, _as_arrays, deviations, make_case  # noqa: E402
 
-from mmot_jax.metrics.nuscenes import evaluate  # noqa: E402
+from mmot_jax.metrics.nuscenes import evaluate, evaluate_arrays, prepare_gt  # noqa: E402
 
 SEED = 2021
 
@@ -62,6 +64,22 @@ def time_ours(pred: dict, gt: dict, repeat: int) -> tuple[float, float, float, d
     return first, best, best_cpu, out
 
 
+def time_sweep_point(pred: dict, gt: dict, repeat: int) -> tuple[float, float]:
+    """Sweep mode: GT prepared once, predictions as arrays. (best wall s, best CPU s) per evaluation."""
+    for boxes in pred["results"].values():
+        for box in boxes:
+            box.pop("num_pts", None)  # arrays carry no num_pts
+    prepared = prepare_gt(gt)
+    arrays = _as_arrays(pred, prepared)
+    best, best_cpu = float("inf"), float("inf")
+    for _ in range(max(repeat, 1)):
+        start, cpu = time.perf_counter(), time.process_time()
+        evaluate_arrays(prepared, *arrays)
+        best = min(best, time.perf_counter() - start)
+        best_cpu = min(best_cpu, time.process_time() - cpu)
+    return best, best_cpu
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=150)
@@ -84,6 +102,7 @@ def main() -> None:
               "scenes": args.scenes,
               "scene_frames": scene_frames, "gt_boxes": n_gt, "pred_boxes": n_pred,
               "gt_per_frame": n_gt / scene_frames}
+    record["sweep_point_s"], record["sweep_point_cpu_s"] = time_sweep_point(pred, gt, args.repeat)
     if args.devkit_scenes > 0:
         sub_pred, sub_gt = subset(pred, gt, args.devkit_scenes)
         sub_gt_boxes = sum(len(b) for b in sub_gt["scenes"].values())

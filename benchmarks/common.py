@@ -336,3 +336,84 @@ def append_results(records: list[dict[str, Any]], machine: dict[str, Any], title
 
     atomic_write_text(path, text.rstrip("\n") + "\n" + "\n".join(section))
     return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Linear-algebra variant (jaxlib 0.10.2 LAPACK deadlock)
+#
+# jaxlib 0.10.2's CPU LAPACK kernels (potrf / trsm behind jnp.linalg.cholesky, solve_triangular,
+# cho_solve) split their batch over XLA's intra-op pool with ParallelBatchMap and block on a counter;
+# when the thunk executor runs as many such calls concurrently as the pool has threads (2 here), every
+# worker waits for sub-tasks that no free thread can run: the call never returns (gdb: all threads in
+# futex_wait, one in lapack_strsm_ffi -> ParallelBatchMap -> BlockingCounter::Wait). jax 0.11.2 builds
+# drop that parallel path. ``MMOT_BENCH_LINALG=pure`` swaps the three functions for small-matrix
+# pure-XLA versions (unrolled Cholesky / substitution, d <= 11) before the tracker is traced: no custom
+# calls, so no deadlock. Records say which variant ran; outputs are still checked against the oracle.
+
+LINALG_ENV = "MMOT_BENCH_LINALG"
+
+
+def linalg_variant() -> str:
+    """"lapack" (jax's own functions, as shipped) or "pure" (the harness's pure-XLA versions)."""
+    return os.environ.get(LINALG_ENV, "lapack")
+
+
+def _pure_cholesky(a):
+    """Lower Cholesky factor of [..., d, d] by the unrolled column algorithm (d static and small)."""
+    import jax.numpy as jnp
+
+    d = a.shape[-1]
+    factor = jnp.zeros_like(a)
+    for j in range(d):
+        row = factor[..., j, :j]
+        diag = jnp.sqrt(a[..., j, j] - jnp.sum(row * row, axis=-1))
+        factor = factor.at[..., j, j].set(diag)
+        if j + 1 < d:
+            below = a[..., j + 1 :, j] - jnp.einsum("...ik,...k->...i", factor[..., j + 1 :, :j], row)
+            factor = factor.at[..., j + 1 :, j].set(below / diag[..., None])
+    return factor
+
+
+def _pure_solve_lower(factor, b, transpose: bool = False):
+    """Solve L X = B (or L^T X = B) by unrolled substitution; B is [..., d] or [..., d, k]."""
+    import jax.numpy as jnp
+
+    vector = b.ndim == factor.ndim - 1
+    x = b[..., None] if vector else b
+    mat = jnp.swapaxes(factor, -1, -2) if transpose else factor
+    d = factor.shape[-1]
+    order = range(d - 1, -1, -1) if transpose else range(d)
+    out = jnp.zeros_like(x)
+    for i in order:
+        done = slice(i + 1, d) if transpose else slice(0, i)
+        acc = jnp.einsum("...k,...kj->...j", mat[..., i, done], out[..., done, :])
+        out = out.at[..., i, :].set((x[..., i, :] - acc) / mat[..., i, i][..., None])
+    return out[..., 0] if vector else out
+
+
+def install_linalg_variant() -> str:
+    """Apply ``MMOT_BENCH_LINALG`` (call before the tracker is traced); returns the variant name."""
+    variant = linalg_variant()
+    if variant != "pure":
+        return variant
+    import jax.numpy as jnp
+    import jax.scipy.linalg as jsl
+
+    def cholesky(a, *args, **kwargs):
+        return _pure_cholesky(a)
+
+    def solve_triangular(a, b, trans=0, lower=False, *args, **kwargs):
+        if not lower:
+            raise NotImplementedError("pure solve_triangular: lower=True only")
+        return _pure_solve_lower(a, b, transpose=trans in (1, "T", "C"))
+
+    def cho_solve(c_and_lower, b, *args, **kwargs):
+        factor, lower = c_and_lower
+        if not lower:
+            raise NotImplementedError("pure cho_solve: lower factor only")
+        return _pure_solve_lower(factor, _pure_solve_lower(factor, b), transpose=True)
+
+    jnp.linalg.cholesky = cholesky
+    jsl.solve_triangular = solve_triangular
+    jsl.cho_solve = cho_solve
+    return variant

@@ -626,10 +626,22 @@ def _subprocess_records(label: str, cmd: list[str], timeout: float, env: dict) -
     return recs
 
 
+HANG_RETRIES = 2  # extra attempts of a worker that timed out (jaxlib 0.10.2 LAPACK pool deadlock)
+
+
 def _run_worker(suite: str, mode: str, timeout: float, extra: list[str] | None = None,
-                env: dict | None = None) -> list[dict]:
+                env: dict | None = None, retries: int = HANG_RETRIES) -> list[dict]:
+    """Run one suite/worker in a fresh subprocess; a timed-out (hung) attempt is retried.
+
+    Every record of the kept attempt carries ``attempts`` (1 = no hang), so hangs stay visible.
+    """
     cmd = [sys.executable, str(RUN_PY), "--worker", suite, "--mode", mode, *(extra or [])]
-    return _subprocess_records(suite, cmd, timeout, env or {})
+    for attempt in range(1, retries + 2):
+        recs = _subprocess_records(suite, cmd, timeout, env or {})
+        hung = any(r.get("status") == "timeout" for r in recs)
+        if not hung or attempt == retries + 1:
+            return [{**r, "attempts": attempt} for r in recs]
+    return recs
 
 
 # ---------------------------------------------------------------------------------------------

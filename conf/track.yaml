@@ -10,3 +10,8 @@ output:
   dir: null  # null: the Hydra run dir (hydra.run.dir=OUT)
   summary: summary.json
   covariance: covariance.yaml  # the covariances used, in the covariance-file layout (null: not written)
+
+run:
+  # map: lax.map over scenes inside the one compiled call; vmap: mmot_jax.tracker.track_batch.
+  # vmap deadlocks on this XLA CPU build for the 11 KITTI val sequences (mmot_jax/pipeline.py).
+  batch_mode: map

@@ -30,7 +30,8 @@ def main(cfg: DictConfig) -> None:
         raise InputError(f"splits: unknown {sorted(unknown)}; expected a subset of {list(SPLITS)}")
     summary = {"preset": str(cfg.preset), "seed": int(cfg.seed), "splits": {}}
     for split in cfg.splits:
-        info = write_split(world, int(cfg.seed), split, int(scenes[split]), out / split, progress=cfg.progress)
+        info = write_split(world, int(cfg.seed), split, int(scenes[split]), out / split,
+                           progress=bool(cfg.progress))
         summary["splits"][split] = {k: v for k, v in info.items() if k != "config"}
     atomic_write_json(out / "make_world.json", summary)
 

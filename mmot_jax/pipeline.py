@@ -228,8 +228,30 @@ def tracker_config(tracker_cfg: Any, num_classes: int) -> TrackerConfig:
     )
 
 
+BATCH_MODES = ("map", "vmap")
+
+
+def batched_tracker(config: TrackerConfig, batch_mode: str):
+    """The whole-batch tracking function ``(params, dets[S, ...]) -> TrackOutputs[S, ...]`` to jit.
+
+    ``vmap`` is the core's :func:`mmot_jax.tracker.track_batch`. ``map`` runs the same per-scene
+    :func:`mmot_jax.tracker.track_scene` under ``lax.map`` (a scan over scenes) inside the one compiled
+    call. ``map`` is the default: on this jax/XLA CPU build (0.10.2) the vmapped batch of the 11 KITTI
+    val sequences (S = 11, T >= 300) deadlocks in ``block_until_ready`` (all XLA threads asleep,
+    also with ``--xla_cpu_multi_thread_eigen=false``), while ``map`` finishes; FACTS.md also measured no
+    per-scene gain from vmapping scenes on CPU.
+    """
+    from mmot_jax import tracker
+
+    if batch_mode == "vmap":
+        return functools.partial(tracker.track_batch, config=config)
+    if batch_mode == "map":
+        return lambda p, d: jax.lax.map(lambda scene: tracker.track_scene(p, scene, config), d)
+    raise InputError(f"run.batch_mode must be one of {BATCH_MODES}, got {batch_mode!r}")
+
+
 def run_tracker(
-    params: TrackerParams, dets: Detections, config: TrackerConfig
+    params: TrackerParams, dets: Detections, config: TrackerConfig, batch_mode: str = "map"
 ) -> tuple[TrackOutputs, dict[str, float]]:
     """Track the whole padded batch in ONE compiled call; compile and steady state timed apart.
 
@@ -237,6 +259,7 @@ def run_tracker(
       params: tracker parameters (jnp leaves).
       dets: Detections with NumPy or jnp leaves [S, T, N, ...].
       config: static tracker config.
+      batch_mode: "map" or "vmap" over scenes (:func:`batched_tracker`).
     Returns:
       (TrackOutputs with NumPy leaves [S, T, M, ...], {"compile_s", "run_s"}).
     """
@@ -244,7 +267,7 @@ def run_tracker(
 
     tracker.validate_detections(dets, config)
     dets = jax.tree.map(jax.numpy.asarray, dets)
-    fn = jax.jit(functools.partial(tracker.track_batch, config=config))
+    fn = jax.jit(batched_tracker(config, batch_mode))
     t0 = time.perf_counter()
     compiled = fn.lower(params, dets).compile()
     t1 = time.perf_counter()
@@ -271,8 +294,8 @@ def write_outputs(ds: Dataset, outputs: TrackOutputs, out_dir: Path) -> dict:
         return {"results": str(out_dir / "results"), **info}
     from mmot_jax.data import nuscenes
 
-    meta_header = ds.extra.get("meta") or {}
-    info = nuscenes.write_submission(out_dir / "results.json", outputs, ds.metas, meta_header)
+    # None: the writer copies the detection file's meta header
+    info = nuscenes.write_submission(out_dir / "results.json", outputs, ds.metas, ds.extra.get("meta"))
     return {"results": str(out_dir / "results.json"), **(info if isinstance(info, dict) else {})}
 
 
@@ -294,7 +317,8 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
     load_s = time.perf_counter() - t_load
     config = tracker_config(cfg.tracker, len(ds.classes))
     params = cov_lib.make_params(cov, cfg.tracker)
-    outputs, timing = run_tracker(params, ds.dets, config)
+    batch_mode = str(_get(_get(cfg, "run", {}), "batch_mode", "map"))
+    outputs, timing = run_tracker(params, ds.dets, config, batch_mode)
     written = write_outputs(ds, outputs, out_dir)
     cov_file = _get(cfg.output, "covariance")
     if cov_file:
@@ -327,6 +351,7 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
             "min_hits": int(params.min_hits),
             "min_score": float(params.min_score),
             "capacity": config.capacity,
+            "batch_mode": batch_mode,
         },
         "written": written,
     }

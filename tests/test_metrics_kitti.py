@@ -241,3 +241,13 @@ def test_unknown_category(tmp_path):
     root = _kitti_folder(tmp_path, [_label_line(0, 1)], 1)
     with pytest.raises(InputError, match="unknown KITTI category"):
         kitti.evaluate(_results(tmp_path, []), root, ["0000"], "Truck")
+
+
+def test_in_memory_tracks_with_bad_shape(tmp_path):
+    root = _kitti_folder(tmp_path, [_label_line(0, 1)], 1)
+    good = kitti.load_result_file(_results(tmp_path, [_result_line(0, 1)]) / "0000.txt", "Car")
+    bad = kitti.SeqTracks(**{**good.__dict__, "hwl": good.hwl[:, :2]})
+    with pytest.raises(InputError, match="sequence 0000: field hwl"):
+        kitti.evaluate({"0000": bad}, root, ["0000"], "Car")
+    m = kitti.evaluate({"0000": good}, root, ["0000"], "Car", iou_thresholds=(0.7,))["0.7"]
+    assert (m["TP"], m["FP"], m["FN"]) == (1, 0, 0)

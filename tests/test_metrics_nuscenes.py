@@ -22,6 +22,7 @@ from mmot_jax.metrics.nuscenes import (
     METRIC_NAMES,
     TrackingMetricsConfig,
     evaluate,
+    evaluate_arrays,
     evaluate_files,
     prepare_gt,
 )
@@ -229,8 +230,8 @@ FIXED_INTERPOLATION_CASE = ("fixed_interpolation", 8, 3, 15, 8, 0.6)
 def _extra_cases(count: int) -> list[tuple]:
     """Opt-in sweep (env MMOT_NUSC_EXTRA_CASES=N): N more cases with random sizes and noise."""
     rng = np.random.default_rng(12345)
-    return [(f"extra_{i}", 100 + i, int(rng.integers(1, 5)), int(rng.integers(2, 26)), int(rng.integers(1, 16)),
-             float(rng.uniform(0.1, 1.5))) for i in range(count)]
+    return [(f"extra_{i}", 100 + i, int(rng.integers(1, 5)), int(rng.integers(2, 26)),
+             int(rng.integers(1, 16)), float(rng.uniform(0.1, 1.5))) for i in range(count)]
 
 
 EQUIVALENCE_CASES += _extra_cases(int(os.environ.get("MMOT_NUSC_EXTRA_CASES", "0")))
@@ -386,3 +387,27 @@ def test_prepared_gt_gives_the_same_numbers():
     assert evaluate(pred, prepared).to_json() == evaluate(pred, gt).to_json()
     with pytest.raises(ValueError, match="config"):
         evaluate(pred, prepared, TrackingMetricsConfig(fix_interpolation=True))
+
+
+def _as_arrays(pred: dict, prepared) -> tuple[np.ndarray, ...]:
+    """A submission as the flat arrays of ``evaluate_arrays`` (samples in GT order, list order kept)."""
+    frames = prepared.frames
+    classes = prepared.config.class_names
+    rows = [(frames.sample_scene[t], frames.sample_frame[t], b["translation"][:2],
+             classes.index(b["tracking_name"]), int(b["tracking_id"][len("trk"):]), b["tracking_score"])
+            for t in frames.sample_index for b in pred["results"][t]]
+    return tuple(np.array(column) for column in zip(*rows, strict=True))
+
+
+def test_array_entry_point_matches_the_dict_one():
+    pred, gt = make_case(21, 3, 12, 8, 0.6)
+    for result in pred["results"].values():  # arrays carry no num_pts: drop the field on both sides
+        for box in result:
+            box.pop("num_pts", None)
+    prepared = prepare_gt(gt)
+    assert evaluate_arrays(prepared, *_as_arrays(pred, prepared)).to_json() == evaluate(pred, gt).to_json()
+    scene, frame, xy, cls, track_id, score = _as_arrays(pred, prepared)
+    with pytest.raises(InputError, match="finite"):
+        evaluate_arrays(prepared, scene, frame, xy, cls, track_id, np.where(score > 0.5, np.nan, score))
+    with pytest.raises(InputError, match="out of range"):
+        evaluate_arrays(prepared, scene, frame + 100, xy, cls, track_id, score)

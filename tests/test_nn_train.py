@@ -11,7 +11,7 @@ import pytest
 from mmot_jax.errors import InputError
 from mmot_jax.nn import checkpoint, losses, train
 from mmot_jax.nn import modules as mod
-from mmot_jax.nn.pairs import PairDataset, take
+from mmot_jax.nn.pairs import PairDataset, pair_list_size, take
 
 CFG = mod.ModelConfig(
     mode="2d3d", f3d_channels=4, f3d_size=3, f2d_dim=6, g1_hidden=8, conv_channels=6, mlp_hidden=5
@@ -46,7 +46,7 @@ def test_one_step_decreases_loss(stage):
     ds, latents = random_data()
     latents = (None, jax.tree.map(jnp.asarray, latents))
     params = mod.init_params(jax.random.key(0), CFG)
-    batch = take(ds, np.arange(E))
+    batch = take(ds, np.arange(E), pair_list_size(ds, E))
     if stage == train.STAGE1:
         aux = jax.tree.map(jnp.float32, train.class_weights(ds, TCFG))
         loss = lambda p: train.stage1_loss(p, batch, latents, aux, CFG, train.RawFeatures())[0]
@@ -132,3 +132,26 @@ def test_checkpoint_round_trip_bit_exact_and_errors(tmp_path):
     shutil.rmtree(part / "3" / "meta")
     with pytest.raises(InputError, match="partial"):
         checkpoint.restore(part, abstract)
+
+
+def test_pair_list_losses_equal_dense_forms():
+    ds, latents = random_data(seed=3)
+    lat = (None, jax.tree.map(jnp.asarray, latents))
+    params = mod.init_params(jax.random.key(2), CFG)
+    batch = take(ds, np.arange(E), pair_list_size(ds, E))
+    weights = {"pair": jnp.float32(2.5), "init": jnp.float32(1.5)}
+    _, parts = train.stage1_loss(params, batch, lat, weights, CFG, train.RawFeatures())
+    margins = losses.CoefficientMargins.create(11.0, 6.0, 3.0, 3.0)
+    _, parts2 = train.stage2_loss(params, batch, lat, margins, CFG, train.RawFeatures())
+    # Dense reference: every (n, m) of every example through the module's broadcasting __call__.
+    (f3d_d, f2d_d), (f3d_t, f2d_t) = train._gather_features(lat, train.RawFeatures(), batch)
+    fd, ft = mod.fuse(params, CFG, f3d_d, f2d_d), mod.fuse(params, CFG, f3d_t, f2d_t)
+    m = mod.build_modules(CFG)
+    logits = m["g2"].apply({"params": params["g2"]}, fd, ft)
+    want = losses.feature_distance_loss(logits, batch["positive"], batch["pair_mask"], weights["pair"])
+    assert float(parts["feat"]) == pytest.approx(float(want), rel=1e-5)
+    alpha, beta = m["g3"].apply({"params": params["g3"]}, fd, ft)
+    d = mod.combined_distance(batch["d_mah"], jax.nn.sigmoid(logits), alpha, beta)
+    want2 = losses.coefficient_loss(d, batch["positive"], batch["pair_mask"], margins)
+    for k in ("contr", "pos", "neg"):
+        assert float(parts2[k]) == pytest.approx(float(want2[k]), rel=1e-5, abs=1e-6)

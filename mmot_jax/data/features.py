@@ -90,7 +90,13 @@ class SyntheticFeatureSource:
         return self.w2d.shape[1] + self.cameras
 
     def expand(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
-        """F3D [..., C3, K, K] and F2D [..., F2 + cams] from latent3d [..., L3], latent2d [..., L2], camera [...]."""
+        """F3D [..., C3, K, K] and F2D [..., F2 + cams] from the latents.
+
+        Args:
+          inputs: latent3d [..., L3], latent2d [..., L2], camera [...] int (-1: no camera).
+        Returns:
+          (F3D, F2D) float32; F2D is zero (one-hot included) where no camera sees the box.
+        """
         z3 = jnp.asarray(inputs["latent3d"], jnp.float32)
         z2 = jnp.asarray(inputs["latent2d"], jnp.float32)
         camera = jnp.asarray(inputs["camera"], jnp.int32)
@@ -208,7 +214,8 @@ def align(data: dict[str, np.ndarray], metas: Sequence[SceneMeta], num_frames: i
         if bad.any():
             i = int(np.argmax(bad))
             tok = meta.frame_tokens[t_idx[i]]
-            why = "no rows for this sample" if tok in missing_tok else f"no row with box_index {src[t_idx[i], n_idx[i]]}"
+            box = src[t_idx[i], n_idx[i]]
+            why = "no rows for this sample" if tok in missing_tok else f"no row with box_index {box}"
             raise InputError(f"{path}: scene {meta.name}: sample {tok}: {why}")
         rows = order[pos]
         for k in keys:
@@ -230,7 +237,8 @@ def load_inputs(path: str | os.PathLike, metas: Sequence[SceneMeta], num_frames:
     """
     data = read_feature_file(path)
     if "latent3d" in data:
-        source = SyntheticFeatureSource.from_model_file(model_path or Path(path).with_suffix(".json"), **sizes)
+        model = model_path or Path(path).with_suffix(".json")
+        source = SyntheticFeatureSource.from_model_file(model, **sizes)
     else:
         source = NpzFeatureSource(f3d_shape=tuple(int(v) for v in data["f3d"].shape[1:]),
                                   f2d_dim=int(data["f2d"].shape[1]))

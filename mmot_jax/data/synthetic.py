@@ -195,11 +195,15 @@ def _lanes(rng, cfg, t, dt, labels, lanes, profiles, reserved):
         parts.append((x[ok], y[ok], heading[ok]))
         keep.append(idx[ok])
     if not keep:
-        empty = np.zeros((0, len(t)))
-        return _Agents(empty, empty, empty, np.zeros((0, 3)), np.zeros(0, np.int32))
+        return _no_agents(len(t))
     keep = np.concatenate(keep)
     x, y, h = (np.concatenate(p) for p in zip(*parts, strict=True))
     return _Agents(x, y, h, sizes[keep], labels[keep])
+
+
+def _no_agents(k: int) -> _Agents:
+    empty = np.zeros((0, k))
+    return _Agents(empty, empty, empty, np.zeros((0, 3)), np.zeros(0, np.int32))
 
 
 def _static(x, y, yaw, sizes, labels, k):
@@ -209,6 +213,8 @@ def _static(x, y, yaw, sizes, labels, k):
 
 def _parked(rng, cfg, labels, span, kerb, k):
     """Kerb rows either side (facing the traffic direction of that side)."""
+    if len(labels) == 0:
+        return _no_agents(k)
     sizes = sample_sizes(rng, cfg, labels)
     side = rng.choice([-1.0, 1.0], len(labels))
     x = np.zeros(len(labels))
@@ -221,6 +227,8 @@ def _parked(rng, cfg, labels, span, kerb, k):
 
 def _lot(rng, cfg, labels, span, k):
     """Parking-lot slots (no two agents share one), vehicles perpendicular to the road."""
+    if len(labels) == 0:
+        return _no_agents(k)
     lay = cfg.layout
     sizes = sample_sizes(rng, cfg, labels)
     along = np.arange(span[0], span[1], lay.lot_slot_pitch)
@@ -234,6 +242,8 @@ def _lot(rng, cfg, labels, span, k):
 
 def _racks(rng, cfg, labels, span, sidewalk, k):
     """Clusters of parked two-wheelers on the sidewalk, side by side."""
+    if len(labels) == 0:
+        return _no_agents(k)
     m = cfg.motion
     n = len(labels)
     sizes = sample_sizes(rng, cfg, labels)
@@ -248,6 +258,8 @@ def _racks(rng, cfg, labels, span, sidewalk, k):
 
 def _bikes(rng, cfg, t, dt, labels, span, bike_y):
     """Two-wheelers in the bike lanes with sharp turns."""
+    if len(labels) == 0:
+        return _no_agents(len(t))
     m = cfg.motion
     n = len(labels)
     sizes = sample_sizes(rng, cfg, labels)

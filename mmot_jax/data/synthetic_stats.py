@@ -21,7 +21,13 @@ from mmot_jax.data import features as feat_lib
 from mmot_jax.data import nuscenes
 from mmot_jax.data.synthetic import class_range_array, wrap_angle
 from mmot_jax.data.synthetic_config import PT2020_R_STD, WorldConfig
-from mmot_jax.data.synthetic_detector import KIND_CLUTTER, KIND_CONFUSED, KIND_DUPLICATE, KIND_GHOST, KIND_TRUE
+from mmot_jax.data.synthetic_detector import (
+    KIND_CLUTTER,
+    KIND_CONFUSED,
+    KIND_DUPLICATE,
+    KIND_GHOST,
+    KIND_TRUE,
+)
 
 MATCH_DISTANCE = 2.0  # metres
 SCORE_THRESHOLDS = (0.0, 0.1, 0.3)
@@ -237,7 +243,7 @@ def feature_stats(split: _Split, rng: np.random.Generator) -> dict:
         ds = np.linalg.norm(f_a[k] - f_same[k], axis=1) / scale
         dd = np.linalg.norm(f_a[k] - f_diff[k], axis=1) / scale
 
-        def summary(m):
+        def summary(m, ok=ok, ds=ds, dd=dd):
             m = m & ok
             return {"n": int(m.sum()), "same_median": float(np.median(ds[m])) if m.any() else np.nan,
                     "same_p90": float(np.percentile(ds[m], 90)) if m.any() else np.nan,
@@ -290,8 +296,8 @@ def probe_stats(split: _Split, rng: np.random.Generator) -> dict:
     score = d.score[s_i, t_i, n_i]
     out["auc_score"] = _auc(score[y > 0], score[y == 0])
     kinds = kind[s_i, t_i, n_i]
-    out["fp_kinds"] = {n: int((kinds == k).sum()) for n, k in (("duplicate", KIND_DUPLICATE),
-                                                                ("ghost", KIND_GHOST), ("clutter", KIND_CLUTTER))}
+    fp_kinds = (("duplicate", KIND_DUPLICATE), ("ghost", KIND_GHOST), ("clutter", KIND_CLUTTER))
+    out["fp_kinds"] = {n: int((kinds == k).sum()) for n, k in fp_kinds}
     return out
 
 
@@ -328,7 +334,8 @@ def markdown_report(stats: dict, title: str) -> str:
             f"({_f(r['yaw_err_std_configured'])} / {_f(r['yaw_err_std_pt2020_megvii'])}) | "
             f"{_f(r['yaw_flip_rate'])} | {_f(r['yaw_err_std_without_flips'])} | "
             f"{_f(r['frames_with_close_pair'])} |")
-    lines += ["", f"Overall: recall@0 {_f(det['recall@0.0'])}, recall@0.1 {_f(det['recall@0.1'])} / precision "
+    lines += ["", f"Overall: recall@0 {_f(det['recall@0.0'])}, recall@0.1 {_f(det['recall@0.1'])} / "
+              "precision "
               f"{_f(det['precision@0.1'])}, recall@0.3 {_f(det['recall@0.3'])} / precision "
               f"{_f(det['precision@0.3'])}.", "",
               "Position error std grows with range and occlusion (factor a + b r/range times "
@@ -342,7 +349,8 @@ def markdown_report(stats: dict, title: str) -> str:
         for gname, g in groups:
             a, b = g["f3d"], g["f2d"]
             lines.append(f"| {gname} (n={a['n']}) | {_f(a['same_median'])} | {_f(a['diff_median'])} | "
-                         f"{_f(a['auc'])} | {_f(b['same_median'])} | {_f(b['diff_median'])} | {_f(b['auc'])} |")
+                         f"{_f(a['auc'])} | {_f(b['same_median'])} | {_f(b['diff_median'])} | "
+                         f"{_f(b['auc'])} |")
     lines += ["", "## Real vs false-positive separability (linear probe, test AUC)", "",
               f"Rows {pr['rows']} (real share {_f(pr['real_share'])}; FP kinds {pr['fp_kinds']}): "
               f"F3D {_f(pr['auc_f3d'])}, F2D {_f(pr['auc_f2d'])}, F3D+F2D {_f(pr['auc_f3d+f2d'])}; "

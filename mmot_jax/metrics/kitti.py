@@ -216,7 +216,8 @@ def _check_unique_ids(tracks: SeqTracks, where: str) -> None:
 
 
 @functools.lru_cache(maxsize=64)
-def _load_labels_cached(path: str, category: str) -> SeqLabels:
+def _load_labels_cached(path: str, mtime_ns: int, category: str) -> SeqLabels:
+    del mtime_ns  # part of the cache key only: an edited label file is read again
     table, kinds = _parse_rows(Path(path), LABEL_COLUMNS, category)
     kinds_arr = np.asarray(kinds, dtype=object)
     obj = kinds_arr != DONTCARE
@@ -241,7 +242,7 @@ def load_labels(root: str | os.PathLike, seq: str, category: str) -> SeqLabels:
     path = Path(root) / "labels" / f"{seq}.txt"
     if not path.is_file():
         raise InputError(f"{path}: label file not found (sequence {seq})")
-    return _load_labels_cached(str(path.resolve()), _check_category(category))
+    return _load_labels_cached(str(path.resolve()), path.stat().st_mtime_ns, _check_category(category))
 
 
 @functools.lru_cache(maxsize=8)
@@ -412,6 +413,29 @@ def _inputs_at(flat: _Flat, threshold: float) -> KittiEvalInputs:
     )
 
 
+# Per-row trailing shape of each SeqTracks field.
+_TRACK_SHAPES = {
+    "frame": (), "track_id": (), "box2d": (4,), "hwl": (3,), "xyz": (3,), "rot_y": (), "score": (),
+    "neighbour": (),
+}
+
+
+def _checked_tracks(tracks: SeqTracks, seq: str) -> SeqTracks:
+    """In-memory tracks as NumPy arrays of consistent shapes (InputError naming the field otherwise)."""
+    where = f"in-memory results of sequence {seq}"
+    fields = {name: np.asarray(getattr(tracks, name)) for name in _TRACK_SHAPES}
+    num = fields["frame"].shape[0] if fields["frame"].ndim else -1
+    for name, tail in _TRACK_SHAPES.items():
+        if fields[name].shape != (num, *tail):
+            raise InputError(f"{where}: field {name} has shape {fields[name].shape}, expected {(num, *tail)}")
+    fields["frame"] = fields["frame"].astype(np.int64)
+    fields["track_id"] = fields["track_id"].astype(np.int64)
+    fields["neighbour"] = fields["neighbour"].astype(bool)
+    out = SeqTracks(**fields)
+    _check_unique_ids(out, where)
+    return out
+
+
 def load_results(
     results_dir: str | os.PathLike, seqs: Sequence[str], category: str, allow_missing: bool = True
 ) -> tuple[dict[str, SeqTracks], list[str]]:
@@ -473,9 +497,7 @@ def evaluate(
         missing = [s for s in seq_list if s not in results]
         if missing and not allow_missing:
             raise InputError(f"in-memory results: no tracks for sequences {missing}")
-        tracks = {s: results.get(s, SeqTracks.empty()) for s in seq_list}
-        for seq, trk in tracks.items():
-            _check_unique_ids(trk, f"in-memory results of sequence {seq}")
+        tracks = {s: _checked_tracks(results.get(s, SeqTracks.empty()), s) for s in seq_list}
     else:
         tracks, missing = load_results(results, seq_list, category, allow_missing)
     if missing:

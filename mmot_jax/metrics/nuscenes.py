@@ -2,8 +2,11 @@
 
 ``evaluate(pred, gt)`` takes a tracking submission dict and the project's GT JSON dict and returns the
 devkit's per-class and overall AMOTA, AMOTP, RECALL, MOTAR, GT, MOTA, MOTP, MT, ML, FAF, TP, FP, FN,
-IDS, FRAG, TID, LGD. The pipeline is the devkit's (see ``nuscenes_prep`` for the pre-processing and
-``nuscenes_clear`` for the motmetrics events), vectorised over classes, scenes and thresholds:
+IDS, FRAG, TID, LGD. Entry points: ``evaluate`` (dicts), ``evaluate_files`` (JSON paths),
+``prepare_gt`` + ``evaluate`` / ``evaluate_arrays`` (sweeps: GT parsed once, predictions as arrays).
+The pipeline is the devkit's (``nuscenes_parse``: input validation; ``nuscenes_prep``: configuration
+and pre-processing; ``nuscenes_clear``: the motmetrics events), vectorised over classes, scenes and
+thresholds:
 
 1. one accumulation with every prediction gives the scores of the MATCH events, from which each class's
    40 score thresholds are interpolated at recalls ``linspace(min_recall, 1, 40)`` (unreachable recalls
@@ -16,7 +19,10 @@ IDS, FRAG, TID, LGD. The pipeline is the devkit's (see ``nuscenes_prep`` for the
 
 A class without GT gets NaN everywhere; a class with GT but no matched prediction gets the devkit's
 worst values (FP, IDS, FRAG NaN). Not replicated: bike-rack filtering (needs the map annotations).
-Bad input raises ``mmot_jax.errors.InputError`` (see ``nuscenes_prep.parse_predictions``).
+Bad input raises ``mmot_jax.errors.InputError`` (see ``nuscenes_parse.parse_predictions``); where the
+devkit silently accepts undefined input (one tracking_id twice with one class in one sample) this
+code raises instead. A submission without any box is evaluated (worst values) where the devkit
+crashes in ``filter_eval_boxes``.
 """
 
 from __future__ import annotations
@@ -31,22 +37,25 @@ import numpy as np
 
 from mmot_jax.errors import InputError
 from mmot_jax.metrics.nuscenes_clear import ClearEvents, accumulate, object_metrics
+from mmot_jax.metrics.nuscenes_parse import (
+    FrameIndex,
+    index_frames,
+    parse_gt,
+    parse_predictions,
+    predictions_from_arrays,
+)
 from mmot_jax.metrics.nuscenes_prep import (
     MOSTLY_LOST_RATIO,
     MOSTLY_TRACKED_RATIO,
     SAMPLE_PERIOD_S,
     BoxArrays,
-    FrameIndex,
     TrackingMetricsConfig,
     create_tracks,
-    index_frames,
-    parse_gt,
-    parse_predictions,
 )
 
 __all__ = [
-    "METRIC_NAMES", "MetricsTable", "PreparedGT", "TrackingMetricsConfig", "evaluate", "evaluate_boxes",
-    "evaluate_files", "prepare_gt",
+    "METRIC_NAMES", "MetricsTable", "PreparedGT", "TrackingMetricsConfig", "evaluate", "evaluate_arrays",
+    "evaluate_boxes", "evaluate_files", "prepare_gt",
 ]
 
 # The devkit's TRACKING_METRICS order.
@@ -317,7 +326,7 @@ def evaluate(
       MetricsTable (``.overall``, ``.per_class``, ``.details``, ``.to_json()``).
 
     Raises:
-      InputError: malformed input (see ``nuscenes_prep.parse_predictions``).
+      InputError: malformed input (see ``nuscenes_parse.parse_predictions``).
     """
     if isinstance(gt, PreparedGT):
         if config is not None and config != gt.config:
@@ -356,3 +365,28 @@ def evaluate_files(
         return evaluate(pred, gt, config)
     except InputError as err:
         raise InputError(f"{results_path} / {gt_path}: {err}") from None
+
+
+def evaluate_arrays(
+    gt: PreparedGT,
+    scene: np.ndarray,
+    frame: np.ndarray,
+    xy: np.ndarray,
+    cls: np.ndarray,
+    track_id: np.ndarray,
+    score: np.ndarray,
+) -> MetricsTable:
+    """``evaluate`` on predictions given as flat arrays (sweeps: no submission dict, GT parsed once).
+
+    Args:
+      gt: ``prepare_gt`` output.
+      scene: [n] scene index into ``gt.frames.scene_tokens``; frame: [n] frame position (time order).
+      xy: [n, 2] global BEV centres; cls: [n] class index into ``gt.config.class_names``.
+      track_id: [n] int ids (unique per scene and class within a frame); score: [n] scores.
+
+    Returns:
+      MetricsTable, identical to ``evaluate`` on the equivalent submission.
+    """
+    parsed = predictions_from_arrays(gt.frames, scene, frame, xy, cls, track_id, score, gt.config)
+    pred_boxes = create_tracks(parsed, gt.frames.timestamps, gt.config, gt=False)
+    return evaluate_boxes(gt.boxes, pred_boxes, gt.config)

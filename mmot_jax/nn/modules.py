@@ -11,6 +11,9 @@ and a track half, so  conv([F_det ; F_trk]) = W_det * F_det + W_trk * F_trk + b.
 [M, K] once and add them by broadcasting to [N, M, K]; the N x M x 2C x S x S pair tensor is never
 materialised. ``tests/test_nn_modules.py`` checks this against a naive ``nn.Conv`` over the pairs.
 
+Training evaluates the head on a padded list of the recorded pairs only (``head_rows``), never on the
+dense N x M grid of mostly empty track slots.
+
 Tracks store the track-side projections of their last matched detection (:class:`TrackEncoding`),
 never the raw [C, S, S] feature, so a frame costs one [N, M, K] add + the small MLP.
 """
@@ -112,9 +115,12 @@ class PairwiseTrunk(nn.Module):
     def project_trk(self, f: jax.Array) -> jax.Array:
         return jnp.einsum("...chw,hwck->...k", f, self._half(TRK_HALF))
 
+    def head_rows(self, det_rows: jax.Array, trk_rows: jax.Array) -> jax.Array:
+        """Head on matching rows: det_rows [..., K] + trk_rows [..., K] -> [..., out_dim] (pair lists)."""
+        return self.out(nn.relu(self.hidden(nn.relu(det_rows + trk_rows))))
+
     def head(self, det_proj: jax.Array, trk_proj: jax.Array) -> jax.Array:
-        pre = det_proj[..., :, None, :] + trk_proj[..., None, :, :]
-        return self.out(nn.relu(self.hidden(nn.relu(pre))))
+        return self.head_rows(det_proj[..., :, None, :], trk_proj[..., None, :, :])
 
     def __call__(self, f_det: jax.Array, f_trk: jax.Array) -> jax.Array:
         return self.head(self.project_det(f_det), self.project_trk(f_trk))
@@ -143,6 +149,10 @@ class FeatureDistance(nn.Module):
     def logits(self, det_proj: jax.Array, trk_proj: jax.Array) -> jax.Array:
         return self.trunk.head(det_proj, trk_proj)[..., 0]
 
+    def pair_logits(self, det_rows: jax.Array, trk_rows: jax.Array) -> jax.Array:
+        """Logits [P] of a pair list: det_rows [P, K], trk_rows [P, K] (projections of each pair's sides)."""
+        return self.trunk.head_rows(det_rows, trk_rows)[..., 0]
+
     def __call__(self, f_det: jax.Array, f_trk: jax.Array) -> jax.Array:
         return self.logits(self.project_det(f_det), self.project_trk(f_trk))
 
@@ -170,6 +180,11 @@ class DistanceCoefficients(nn.Module):
 
     def coefficients(self, det_proj: jax.Array, trk_proj: jax.Array) -> tuple[jax.Array, jax.Array]:
         out = self.trunk.head(det_proj, trk_proj)
+        return out[..., 0], out[..., 1]
+
+    def pair_coefficients(self, det_rows: jax.Array, trk_rows: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(alpha [P], beta [P]) of a pair list (rows as :meth:`FeatureDistance.pair_logits`)."""
+        out = self.trunk.head_rows(det_rows, trk_rows)
         return out[..., 0], out[..., 1]
 
     def __call__(self, f_det: jax.Array, f_trk: jax.Array) -> tuple[jax.Array, jax.Array]:

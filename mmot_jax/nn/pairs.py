@@ -76,10 +76,47 @@ class PairDataset:
     def subset(self, index: np.ndarray) -> PairDataset:
         return PairDataset(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self)})
 
+    def max_pairs_per_example(self) -> int:
+        """The largest number of recorded pairs of one example (sizes the static pair lists)."""
+        return int(self.pair_mask.reshape(len(self), -1).sum(axis=1).max(initial=0))
 
-def take(ds: PairDataset, index: np.ndarray) -> dict:
-    """Device batch (dict of jnp arrays, leading B) of the examples ``index``."""
-    return {f.name: jnp.asarray(getattr(ds, f.name)[index]) for f in dataclasses.fields(ds)}
+
+PAIR_LIST_MULTIPLE = 64  # pair-list lengths are rounded up to this (fewer distinct compiled shapes)
+
+
+def pair_list_size(ds: PairDataset, batch_size: int) -> int:
+    """Static pair-list length P for batches of ``batch_size`` examples of ``ds``."""
+    need = max(1, ds.max_pairs_per_example() * batch_size)
+    return -(-need // PAIR_LIST_MULTIPLE) * PAIR_LIST_MULTIPLE
+
+
+def take(ds: PairDataset, index: np.ndarray, num_pairs: int, num_real: int | None = None) -> dict:
+    """Device batch (dict of jnp arrays, leading B) of the examples ``index``, with its pair list.
+
+    Args:
+      ds: the examples.
+      index: [B] example indices.
+      num_pairs: static length P of the pair list (:func:`pair_list_size`).
+      num_real: only the first ``num_real`` rows are real (the rest pad a short last batch and get
+        all-False masks); default all.
+    Returns:
+      dict of the PairDataset fields [B, ...] plus the pair list of the recorded pairs:
+      pair_b, pair_n, pair_m [P] int32 and pair_valid [P] bool (padding entries point at (0, 0, 0)).
+    """
+    batch = {f.name: getattr(ds, f.name)[index] for f in dataclasses.fields(ds)}
+    if num_real is not None and num_real < len(index):
+        real = np.arange(len(index)) < num_real
+        for k in ("pair_mask", "positive"):
+            batch[k] = batch[k] & real[:, None, None]
+        batch["init_mask"] = batch["init_mask"] & real[:, None]
+    b, n, m = np.nonzero(batch["pair_mask"])
+    if b.size > num_pairs:
+        raise ValueError(f"pair list of {b.size} pairs exceeds its static size {num_pairs}")
+    pad = num_pairs - b.size
+    batch["pair_valid"] = np.arange(num_pairs) < b.size
+    for k, v in (("pair_b", b), ("pair_n", n), ("pair_m", m)):
+        batch[k] = np.concatenate([v, np.zeros(pad, v.dtype)]).astype(np.int32)
+    return {k: jnp.asarray(v) for k, v in batch.items()}
 
 
 def pad_gt(gts: Sequence[SceneGT], num_frames: int) -> dict:
@@ -195,7 +232,7 @@ def record_pairs(
     gts: Sequence[SceneGT],
     config: TrackerConfig,
     pcfg: PairConfig = PairConfig(),
-    scene_chunk: int = 32,
+    scene_chunk: int = 4,
 ) -> PairDataset:
     """Run the baseline tracker over a padded batch of scenes and record the training examples.
 
@@ -205,12 +242,13 @@ def record_pairs(
       gts: S SceneGT records in the same tracking frame.
       config: static tracker config.
       pcfg: recording settings.
-      scene_chunk: scenes per compiled call (bounds memory; the last chunk is padded).
+      scene_chunk: scenes per compiled call (bounds memory; the last chunk is padded by wrapping).
     Returns:
       PairDataset of the frames that hold at least one recorded pair or G4 target.
     """
     num_s, num_t = np.asarray(dets.frame_valid).shape
     gt = pad_gt(gts, num_t)
+    scene_chunk = max(1, min(scene_chunk, num_s))
     chunks = []
     for lo in range(0, num_s, scene_chunk):
         idx = np.arange(lo, lo + scene_chunk) % num_s  # pad the last chunk by wrapping: one compile

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 from mmot_jax.errors import InputError
 from mmot_jax.nn import checkpoint, losses
 from mmot_jax.nn import modules as mod
-from mmot_jax.nn.pairs import PairDataset, take
+from mmot_jax.nn.pairs import PairDataset, pair_list_size, take
 
 STAGE1, STAGE2 = 1, 2
 STAGE1_MODULES = ("g1", "g2", "g4")
@@ -109,19 +109,42 @@ def _gather_features(latents: Any, feature_fn: Callable, batch: dict):
     return feature_fn(fparams, det), feature_fn(fparams, trk)
 
 
-def stage1_loss(
-    params: dict, batch: dict, latents: Any, weights: dict, cfg: mod.ModelConfig, feature_fn
-) -> tuple:
-    """Stage-1 loss: BCE of G2 (if use_dc) + BCE of G4 (if use_ti). Returns (total, dict of parts)."""
+def _pair_rows(det_proj: jax.Array, trk_proj: jax.Array, batch: dict) -> tuple[jax.Array, jax.Array]:
+    """The projections [P, K] of both sides of every listed pair (det [B, N, K], trk [B, M, K])."""
+    return det_proj[batch["pair_b"], batch["pair_n"]], trk_proj[batch["pair_b"], batch["pair_m"]]
+
+
+def _to_dense(values: jax.Array, batch: dict) -> jax.Array:
+    """Scatter per-pair values [P] into [B, N, M] (0 off the list; pairs are unique, padding adds 0)."""
+    dense = jnp.zeros(batch["pair_mask"].shape, values.dtype)
+    values = jnp.where(batch["pair_valid"], values, 0.0)
+    return dense.at[batch["pair_b"], batch["pair_n"], batch["pair_m"]].add(values)
+
+
+def _project(modules, params, name, fused_d, fused_t):
+    var = {"params": params[name]}
+    return (
+        modules[name].apply(var, fused_d, method="project_det"),
+        modules[name].apply(var, fused_t, method="project_trk"),
+    )
+
+
+def stage1_loss(params: dict, batch: dict, latents: Any, weights: dict, cfg: mod.ModelConfig, feature_fn):
+    """Stage-1 loss: BCE of G2 (if use_dc) + BCE of G4 (if use_ti). Returns (total, dict of parts).
+
+    The G2 head runs on the batch's pair list only; the logits are scattered back to [B, N, M] for the
+    masked loss (identical to the dense form on the recorded pairs).
+    """
     (f3d_d, f2d_d), (f3d_t, f2d_t) = _gather_features(latents, feature_fn, batch)
     modules = mod.build_modules(cfg)
     fused_d = mod.fuse(params, cfg, f3d_d, f2d_d)
     parts = {}
     if cfg.use_dc:
         fused_t = mod.fuse(params, cfg, f3d_t, f2d_t)
-        logits = modules["g2"].apply({"params": params["g2"]}, fused_d, fused_t)
+        rows = _pair_rows(*_project(modules, params, "g2", fused_d, fused_t), batch)
+        logits = modules["g2"].apply({"params": params["g2"]}, *rows, method="pair_logits")
         parts["feat"] = losses.feature_distance_loss(
-            logits, batch["positive"], batch["pair_mask"], weights["pair"]
+            _to_dense(logits, batch), batch["positive"], batch["pair_mask"], weights["pair"]
         )
     if cfg.use_ti:
         init_logits = modules["g4"].apply({"params": params["g4"]}, fused_d)
@@ -139,15 +162,18 @@ def stage2_loss(
     margins: losses.CoefficientMargins,
     cfg: mod.ModelConfig,
     feature_fn,
-) -> tuple:
+):
     """Stage-2 loss L_coef on the combined distance D = D_mah + alpha (D_feat - (0.5 + beta))."""
     (f3d_d, f2d_d), (f3d_t, f2d_t) = _gather_features(latents, feature_fn, batch)
     modules = mod.build_modules(cfg)
     fused_d = mod.fuse(params, cfg, f3d_d, f2d_d)
     fused_t = mod.fuse(params, cfg, f3d_t, f2d_t)
-    d_feat = jax.nn.sigmoid(modules["g2"].apply({"params": params["g2"]}, fused_d, fused_t))
-    alpha, beta = modules["g3"].apply({"params": params["g3"]}, fused_d, fused_t)
-    d = mod.combined_distance(batch["d_mah"], d_feat, alpha, beta)
+    rows2 = _pair_rows(*_project(modules, params, "g2", fused_d, fused_t), batch)
+    rows3 = _pair_rows(*_project(modules, params, "g3", fused_d, fused_t), batch)
+    d_feat = jax.nn.sigmoid(modules["g2"].apply({"params": params["g2"]}, *rows2, method="pair_logits"))
+    alpha, beta = modules["g3"].apply({"params": params["g3"]}, *rows3, method="pair_coefficients")
+    d_mah = batch["d_mah"][batch["pair_b"], batch["pair_n"], batch["pair_m"]]
+    d = _to_dense(mod.combined_distance(d_mah, d_feat, alpha, beta), batch)
     parts = losses.coefficient_loss(d, batch["positive"], batch["pair_mask"], margins)
     total = parts.pop("total")
     return total, parts
@@ -195,16 +221,8 @@ def _batches(num: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarra
     return out
 
 
-def _padded_batch(ds: PairDataset, idx: np.ndarray, batch_size: int) -> dict:
-    real = len(idx)
-    full = np.resize(idx, batch_size)
-    batch = take(ds, full)
-    if real < batch_size:
-        keep = jnp.arange(batch_size) < real
-        for k in ("pair_mask", "positive"):
-            batch[k] = batch[k] & keep[:, None, None]
-        batch["init_mask"] = batch["init_mask"] & keep[:, None]
-    return batch
+def _padded_batch(ds: PairDataset, idx: np.ndarray, batch_size: int, num_pairs: int) -> dict:
+    return take(ds, np.resize(idx, batch_size), num_pairs, num_real=len(idx))
 
 
 def abstract_state(model_cfg: mod.ModelConfig, train_cfg: TrainConfig, stage: int) -> dict:
@@ -260,6 +278,7 @@ def train(
     )
     aux = {STAGE1: jax.tree.map(jnp.float32, weights), STAGE2: margins}
     tx = make_optimizer(train_cfg)
+    num_pairs = pair_list_size(ds, train_cfg.batch_size)
     latents = (feature_params, jax.tree.map(jnp.asarray, latents))
 
     params = mod.init_params(jax.random.key(train_cfg.seed), model_cfg)
@@ -303,7 +322,7 @@ def train(
                 leave=False,
             )
             for i, idx in enumerate(bar):
-                batch = _padded_batch(ds, idx, train_cfg.batch_size)
+                batch = _padded_batch(ds, idx, train_cfg.batch_size, num_pairs)
                 t0 = time.perf_counter()
                 trainable, opt_state, total, parts = train_step(
                     trainable, opt_state, frozen, batch, latents, aux[stage], stage, model_cfg, feature_fn, tx

@@ -1,0 +1,70 @@
+# python experiments/ablation.py hydra.run.dir=OUT
+#   -> OUT/tables.json {"table1": {row: {"overall": amota, class: amota}}, "table4": {...}},
+#      OUT/table1.md, OUT/table4.md, OUT/table*.csv, OUT/config.yaml, OUT/figures/*.png, OUT/rows/<row>/
+# python experiments/ablation.py data=kitti hydra.run.dir=OUT
+#   -> OUT/tables.json {"table3": {row: {"sAMOTA", "MOTA", <category>: {"sAMOTA", "MOTA"}}}}, OUT/table3.md
+# python experiments/ablation.py data=nuscenes hydra.run.dir=OUT   (the nuScenes-sized world)
+#
+# Every row is conf/experiment/<row>.yaml (deltas only), composed on top of THIS config with the
+# command line's overrides, so a row equals `experiments/track.py` + `experiments/evaluate.py` run with
+# the same groups. Learned rows train through mmot_jax.nn.run.run_train, cached under cache_dir by a
+# hash of everything that determines the weights (data, covariance, baseline tracker, model, train, pairs).
+defaults:
+  - data: medium
+  - tracker: mahalanobis
+  - covariance: estimate
+  - model: learned
+  - train: paper
+  - _self_
+
+# Table layouts: rows (conf/experiment names), in print order. A row shared by two tables runs once.
+tables:
+  table1: [ab3dmot, pt_baseline, centerpoint, ours_3d, ours_2d3d]
+  table4: [pt_baseline, ours_3d_dc, ours_3d_ti, ours_3d, ours_2d3d_dc, ours_2d3d_ti, ours_2d3d]
+# data=kitti: the paper's Table III layout (KITTI val, trained / estimated on KITTI train only).
+kitti:
+  tables:
+    table3: [pt_baseline, ab3dmot, ours_2d3d]
+  categories: [Car, Pedestrian, Cyclist]
+  iou_threshold: "0.25"  # metrics/kitti.py key: 3D IoU of a true positive (AB3DMOT's sAMOTA/MOTA setting)
+
+# What a row may set (conf/experiment/<row>.yaml): a label, whether it tracks with the learned modules
+# of model.mode, and the tracking-time switches of those modules.
+row:
+  label: null  # null: the row's name
+  learned: false
+  use_dc: true
+  use_ti: true
+
+# Training examples recorded with the baseline tracker on the train split (as conf/train.yaml).
+pairs:
+  match_radius: 2.0  # metres: GT association radius of the pair labels and of the G4 targets
+  record_gate: 22.0  # record a pair iff its Mahalanobis distance < this (2 T)
+
+run:
+  batch_mode: map  # as conf/track.yaml: lax.map over scenes in the one compiled call (vmap: track_batch)
+format:
+  amota_decimals: 3  # AMOTA in [0, 1]
+  kitti_decimals: 2  # sAMOTA / MOTA in percent
+
+cache_dir: ${oc.env:MMOT_CACHE,.cache}/checkpoints  # <cache_dir>/<hash>/{checkpoints,train_metrics.json}
+progress: true  # tqdm over the rows (and the training bars)
+
+figures:
+  enabled: true
+  dir: figures  # inside the run dir
+  style: {width_in: 8.0, height_in: 5.0, dpi: 100}
+  bev:
+    scene: null  # scene index into the tracked split; null: the scene with most GT tracks of the class
+    class_name: car  # nuScenes class (KITTI: the first category)
+    baseline_row: pt_baseline
+    ours_row: ours_2d3d
+    kitti_class_name: Car
+  bars: [table1, table4, table3]  # one grouped bar chart (AMOTA / sAMOTA per class) per table present
+
+output:
+  dir: null  # null: the Hydra run dir (hydra.run.dir=OUT)
+  tables: tables.json
+  summary: ablation_summary.json
+  config: config.yaml
+  rows: rows  # per-row results, summary.json, metrics.json, resolved row config

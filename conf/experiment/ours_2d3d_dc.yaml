@@ -1,0 +1,11 @@
+# @package _global_
+# Ours, mode 2d3d, DC only: the learned modules of model.mode=2d3d tracking with use_dc=true, use_ti=false.
+# The modules are trained once per mode (both switches on) and switched at tracking time, so the DC-only
+# and TI-only rows reuse the DC+TI checkpoint (see mmot_jax/experiments_lib/ablation.py).
+model:
+  mode: 2d3d
+row:
+  label: Ours 2D+3D (DC only)
+  learned: true
+  use_dc: true
+  use_ti: false

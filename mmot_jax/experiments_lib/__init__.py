@@ -1,0 +1,1 @@
+"""Library code of the multi-run experiments (the ablation job); entry points live in experiments/."""

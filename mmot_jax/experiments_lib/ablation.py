@@ -1,0 +1,290 @@
+"""The one-command ablation job: the paper's Table I / IV (synthetic world, nuScenes format) or
+Table III (KITTI) from conf/ablation.yaml and one conf/experiment/<row>.yaml per row.
+
+For every distinct row (a row shared by two tables runs once; KITTI: once per category):
+compose the row's config -> load the tracked split and covariances (both cached in memory across rows
+with the same data / covariance config) -> for a learned row, the trained modules of its
+``model.mode`` from the checkpoint cache (:mod:`.ablation_cache`, training through
+:func:`mmot_jax.nn.run.run_train` on a miss) switched to the row's ``use_dc`` / ``use_ti`` -> one
+compiled tracking call -> results in the dataset's own format -> metrics (nuScenes AMOTA per class,
+or KITTI sAMOTA / MOTA) -> the tables, Markdown + CSV + ``tables.json``, and the figures.
+
+The DC-only and TI-only rows reuse the DC+TI checkpoint with a module switched off at tracking time
+(the modules are trained once per mode): G2/G4 train in stage 1 and G3 in stage 2 from the same
+recorded pairs either way, so only G1's shared training signal differs from separate trainings.
+
+The row functions use exactly the library calls of ``experiments/track.py`` (``mmot_jax.pipeline``)
+and ``experiments/evaluate.py`` (``mmot_jax.metrics``), so a row equals running those commands with
+the row's groups (tests/test_ablation.py checks one row that way).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from mmot_jax import covariance as cov_lib
+from mmot_jax import pipeline
+from mmot_jax.errors import InputError
+from mmot_jax.experiments_lib import ablation_cache as cache
+from mmot_jax.experiments_lib import ablation_tables as tables_lib
+from mmot_jax.io import atomic_write_json, atomic_write_text
+
+# compose_row(row name, extra overrides) -> the row's composed config (ablation.yaml + the row's file).
+ComposeRow = Callable[[str, Sequence[str]], DictConfig]
+
+TABLE_TITLES = {
+    "table1": "Table I: AMOTA on the {split} split (overall and per class)",
+    "table4": "Table IV: ablation of distance combination (DC) and track initialisation (TI), AMOTA",
+    "table3": "Table III: KITTI {split}, sAMOTA / MOTA (%) at 3D IoU {iou}",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class RowSpec:
+    """What a row's ``row`` block says (conf/ablation.yaml documents the keys)."""
+
+    name: str
+    label: str
+    learned: bool
+    use_dc: bool
+    use_ti: bool
+
+
+def row_spec(name: str, cfg: DictConfig) -> RowSpec:
+    node = cfg.row
+    return RowSpec(name, str(node.label or name), bool(node.learned), bool(node.use_dc), bool(node.use_ti))
+
+
+def is_kitti(cfg: DictConfig) -> bool:
+    return str(cfg.data.name) == pipeline.KITTI
+
+
+def table_layout(cfg: DictConfig) -> dict[str, list[str]]:
+    """{table: [row, ...]} of the dataset: ``kitti.tables`` for KITTI, else ``tables``."""
+    node = cfg.kitti.tables if is_kitti(cfg) else cfg.tables
+    layout = {str(t): [str(r) for r in rows] for t, rows in node.items()}
+    if not layout or not any(layout.values()):
+        raise InputError("ablation: no table rows configured (tables / kitti.tables)")
+    return layout
+
+
+def distinct_rows(layout: dict[str, list[str]]) -> list[str]:
+    """Every row once, in first-appearance order."""
+    seen: list[str] = []
+    for rows in layout.values():
+        seen.extend(r for r in rows if r not in seen)
+    return seen
+
+
+def _key(node: Any) -> str:
+    return json.dumps(OmegaConf.to_container(node, resolve=True), sort_keys=True, default=str)
+
+
+class Session:
+    """What rows share: loaded splits, covariances, prepared GT and restored models (in memory)."""
+
+    def __init__(self) -> None:
+        self._datasets: dict[str, pipeline.Dataset] = {}
+        self._covariances: dict[str, tuple[Any, dict]] = {}
+        self._gt: dict[str, Any] = {}
+        self._models: dict[str, Any] = {}
+
+    def dataset(self, data_cfg: DictConfig) -> pipeline.Dataset:
+        key = _key(data_cfg)
+        if key not in self._datasets:
+            ds = pipeline.load_data(data_cfg)
+            if not ds.metas:
+                raise InputError(f"{ds.split}: no scenes to track")
+            self._datasets[key] = ds
+        return self._datasets[key]
+
+    def covariances(self, cfg: DictConfig, classes: tuple[str, ...]) -> tuple[Any, dict]:
+        key = _key(cfg.data) + _key(cfg.covariance)
+        if key not in self._covariances:
+            self._covariances[key] = pipeline.resolve_covariances(cfg.covariance, cfg.data, classes)
+        return self._covariances[key]
+
+    def prepared_gt(self, gt_path: Path) -> Any:
+        from mmot_jax.metrics import nuscenes as nusc_metrics
+
+        key = str(gt_path)
+        if key not in self._gt:
+            self._gt[key] = nusc_metrics.prepare_gt(json.loads(Path(gt_path).read_text()))
+        return self._gt[key]
+
+    def model(self, checkpoint_dir: Path) -> Any:
+        from mmot_jax.nn import learned_tracker as lt
+
+        key = str(checkpoint_dir)
+        if key not in self._models:
+            self._models[key] = lt.load_for_tracking(checkpoint_dir)
+        return self._models[key]
+
+
+def _gt_path(data_cfg: DictConfig) -> Path:
+    """The GT JSON of the tracked split of a nuScenes-format dataset."""
+    if str(data_cfg.name) == pipeline.WORLD:
+        from mmot_jax.data import world
+
+        return Path(world.ensure_split(data_cfg, str(data_cfg.split))["gt"])
+    return Path(str(data_cfg.gt))
+
+
+def evaluate_row(cfg: DictConfig, ds: pipeline.Dataset, row_dir: Path, session: Session) -> tuple[dict, dict]:
+    """Metrics of the results written in ``row_dir`` (as experiments/evaluate.py computes them).
+
+    Returns:
+      (table entry, full metrics for ``metrics.json``). nuScenes layout: {"overall": amota, class:
+      amota}; KITTI: {"sAMOTA", "MOTA"} at ``kitti.iou_threshold``.
+    """
+    if ds.name == pipeline.KITTI:
+        from mmot_jax.metrics import kitti
+
+        metrics = kitti.evaluate(
+            row_dir / "results", root=cfg.data.get("root"), seqs=ds.extra["sequences"], category=ds.extra["category"]
+        )
+        at = metrics[str(cfg.kitti.iou_threshold)]
+        return {m: at[m] for m in tables_lib.KITTI_METRICS}, metrics
+    from mmot_jax.metrics import nuscenes as nusc_metrics
+
+    pred = json.loads((row_dir / "results.json").read_text())
+    table = nusc_metrics.evaluate(pred, session.prepared_gt(_gt_path(cfg.data)))
+    entry = {tables_lib.OVERALL: table.overall["amota"]}
+    entry.update({c: table.per_class[c]["amota"] for c in ds.classes})
+    return entry, table.to_json()
+
+
+def track_row(
+    cfg: DictConfig, spec: RowSpec, session: Session, progress: bool
+) -> tuple[pipeline.Dataset, Any, dict]:
+    """Track the row's split with its tracker (and trained modules): (dataset, TrackOutputs, info)."""
+    ds = session.dataset(cfg.data)
+    cov, cov_info = session.covariances(cfg, ds.classes)
+    config = pipeline.tracker_config(cfg.tracker, len(ds.classes))
+    params = cov_lib.make_params(cov, cfg.tracker)
+    info: dict = {"covariance": cov_info.get("source"), "tracker": OmegaConf.to_container(cfg.tracker, resolve=True)}
+    if spec.learned:
+        from mmot_jax.nn import run as nn_run
+
+        entry, hit = cache.ensure_trained(cfg, str(cfg.cache_dir), progress)
+        model = session.model(entry / cache.CHECKPOINTS).with_switches(spec.use_dc, spec.use_ti)
+        outputs, timing = nn_run.run_learned_tracker(model, cfg.data, ds, params, config)
+        info.update(checkpoint=str(entry / cache.CHECKPOINTS), checkpoint_cached=hit, mode=str(cfg.model.mode),
+                    use_dc=spec.use_dc, use_ti=spec.use_ti)
+    else:
+        outputs, timing = pipeline.run_tracker(params, ds.dets, config, str(cfg.run.batch_mode))
+    info.update(timing)
+    info["overflow"] = int(np.asarray(outputs.overflow).sum())
+    return ds, outputs, info
+
+
+@dataclasses.dataclass
+class RowResult:
+    spec: RowSpec
+    category: str | None
+    entry: dict
+    info: dict
+    dataset: pipeline.Dataset
+    outputs: Any
+
+
+def run_row(cfg: DictConfig, spec: RowSpec, session: Session, row_dir: Path, progress: bool) -> RowResult:
+    """One row: track, write results, evaluate, write ``summary.json`` / ``metrics.json`` / ``config.yaml``."""
+    t0 = time.perf_counter()
+    if spec.learned and str(cfg.tracker.distance) != "mahalanobis":
+        raise InputError(f"row {spec.name}: the learned rows track with tracker=mahalanobis")
+    ds, outputs, info = track_row(cfg, spec, session, progress)
+    info["written"] = pipeline.write_outputs(ds, outputs, row_dir)
+    entry, metrics = evaluate_row(cfg, ds, row_dir, session)
+    info["seconds"] = time.perf_counter() - t0
+    category = ds.extra.get("category")
+    atomic_write_json(row_dir / "metrics.json", metrics)
+    atomic_write_json(row_dir / "summary.json", {"row": spec.name, "label": spec.label, "category": category,
+                                                 "entry": entry, **info})
+    atomic_write_text(row_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    return RowResult(spec, category, entry, info, ds, outputs)
+
+
+def _title(table: str, cfg: DictConfig) -> str:
+    template = TABLE_TITLES.get(table, table)
+    return template.format(split=cfg.data.get("split", ""), iou=cfg.kitti.iou_threshold)
+
+
+def run_ablation(cfg: DictConfig, compose_row: ComposeRow, out_dir: str | Path) -> dict:
+    """The ablation job (see the module docstring).
+
+    Args:
+      cfg: composed conf/ablation.yaml.
+      compose_row: composes one row's config (ablation.yaml + the command line's overrides +
+        ``+experiment=<row>`` + the extra overrides given, e.g. ``data.category=Car``).
+      out_dir: the run directory.
+    Returns:
+      {"tables": tables.json's content, "markdown": {table: text}, "summary": ablation_summary.json}.
+    """
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    kitti = is_kitti(cfg)
+    layout = table_layout(cfg)
+    rows = distinct_rows(layout)
+    units = [(r, c) for r in rows for c in cfg.kitti.categories] if kitti else [(r, None) for r in rows]
+    session = Session()
+    results: dict[tuple[str, str | None], RowResult] = {}
+    bar = tqdm(units, desc="ablation rows", disable=not cfg.progress, unit="row")
+    for name, category in bar:
+        bar.set_postfix_str(name if category is None else f"{name} {category}")
+        extra = [] if category is None else [f"data.category={category}"]
+        row_cfg = compose_row(name, extra)
+        spec = row_spec(name, row_cfg)
+        row_dir = out_dir / str(cfg.output.rows) / (name if category is None else f"{name}/{category}")
+        results[(name, category)] = run_row(row_cfg, spec, session, row_dir, bool(cfg.progress))
+    bar.close()
+
+    labels = {r.spec.name: r.spec.label for r in results.values()}
+    tables: dict[str, dict] = {}
+    for table, table_rows in layout.items():
+        if kitti:
+            tables[table] = {
+                r: tables_lib.kitti_row({str(c): results[(r, str(c))].entry for c in cfg.kitti.categories})
+                for r in table_rows
+            }
+        else:
+            tables[table] = {r: results[(r, None)].entry for r in table_rows}
+    markdown = {}
+    decimals = int(cfg.format.kitti_decimals if kitti else cfg.format.amota_decimals)
+    for table, content in tables.items():
+        markdown[table] = tables_lib.to_markdown(content, labels, _title(table, cfg), decimals, kitti)
+        atomic_write_text(out_dir / f"{table}.md", markdown[table])
+        atomic_write_text(out_dir / f"{table}.csv", tables_lib.to_csv(content, labels, kitti))
+    atomic_write_json(out_dir / str(cfg.output.tables), tables)
+    atomic_write_text(out_dir / str(cfg.output.config), OmegaConf.to_yaml(cfg, resolve=True))
+
+    figures: list[str] = []
+    if cfg.figures.enabled:
+        from mmot_jax.experiments_lib import ablation_figures
+
+        figures = ablation_figures.make_figures(cfg, tables, labels, results, out_dir / str(cfg.figures.dir))
+    summary = {
+        "dataset": str(cfg.data.name),
+        "preset": cfg.data.get("preset"),
+        "tables": layout,
+        "labels": labels,
+        "rows": {
+            (n if c is None else f"{n}/{c}"): {k: v for k, v in r.info.items() if k != "tracker"}
+            for (n, c), r in results.items()
+        },
+        "figures": figures,
+        "total_s": time.perf_counter() - t_start,
+        "device": f"{jax.devices()[0].platform} x{jax.device_count()}",
+    }
+    atomic_write_json(out_dir / str(cfg.output.summary), summary)
+    return {"tables": tables, "markdown": markdown, "summary": summary}

@@ -1,0 +1,70 @@
+"""The train command's configs compose; config -> dataclass mapping; KITTI descriptors by hand."""
+
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+from mmot_jax.errors import InputError
+from mmot_jax.nn import descriptors, run
+from mmot_jax.nn import modules as mod
+
+CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [[], ["model.mode=3d"], ["data=kitti", "model.mode=2d3d"], ["train=quick", "model.use_ti=false"]],
+)
+def test_train_config_composes(overrides):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="train", overrides=overrides)
+    feats = run.FeatureInputs({}, None, None, (16, 3, 3), 38, "test")
+    m = run.model_config(cfg.model, feats)
+    assert (m.f3d_channels, m.f3d_size, m.f2d_dim) == (16, 3, 38)
+    assert m.mode == cfg.model.mode and m.g1_hidden == 1536
+    t = run.train_config(cfg.train)
+    assert t.learning_rate == pytest.approx(1e-3) and t.c_contr == 6.0
+    assert run.pair_config(cfg.pairs).match_radius == 2.0
+
+
+def test_model_none_is_baseline():
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["model=none"])
+    assert run.load_model(cfg.model) is None
+
+
+def test_model_size_mismatch_is_an_input_error():
+    feats = run.FeatureInputs({}, None, None, (16, 3, 3), 38, "test")
+    with pytest.raises(InputError, match="f3d_channels"):
+        run.model_config({"f3d_channels": 512}, feats)
+    with pytest.raises(InputError, match="mode"):
+        run.model_config({"mode": "2d"}, feats)
+
+
+def test_rrc_descriptor_hand_case():
+    dcfg = descriptors.DescriptorConfig()
+    proj = np.array([[0.0, 0.0, 10.0, 10.0], [100.0, 100.0, 110.0, 120.0]])
+    rrc = np.array([[5.0, 0.0, 15.0, 10.0], [0.0, 0.0, 10.0, 10.0], [300.0, 300.0, 310.0, 310.0]])
+    score = np.array([0.9, 0.7, 0.5])
+    out = descriptors.rrc_descriptor(proj, rrc, score, dcfg)
+    # Box 0: IoU 1/3 with rrc 0, 1 with rrc 1 -> best rrc 1, score 0.7, overlaps above 0.3: both (2 / 3).
+    np.testing.assert_allclose(out[0], [1.0, 0.7, 2 / 3, 1.0, 0.0, 0.0], atol=1e-6)
+    # Box 1 overlaps nothing: IoU 0, score 0, count 0, flag 1.
+    np.testing.assert_allclose(out[1], [0, 0, 0, 1, 0, 0], atol=1e-6)
+    none = descriptors.rrc_descriptor(proj, None, None, dcfg)
+    assert not none.any()
+    assert descriptors.geometric_descriptor(
+        np.array([[3.0, 4.0, 1.0, 0.0, 4.0, 2.0, 1.5]]), np.array([0.0]), np.array([0.0]), proj[:1], dcfg
+    ).shape == (1, descriptors.D3)
+    assert descriptors.iou_2d(proj[:1], rrc[:1])[0, 0] == pytest.approx(50 / 150)
+
+
+def test_paper_sizes_parameter_total():
+    shapes = jax.eval_shape(lambda: mod.init_params(jax.random.key(0), mod.ModelConfig()))
+    counts = {k: mod.count_params(v) for k, v in shapes.items()}
+    # Written out from the layer sizes: G1 1030-1536-4608; G2/G3 conv 3x3x1024->256, 256-128-{1,2}; G4
+    # conv 3x3x512->256, 256-128-1 (weights + biases).
+    assert counts == {"g1": 8_666_112, "g2": 2_392_577, "g3": 2_392_706, "g4": 1_212_929}
