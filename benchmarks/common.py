@@ -26,13 +26,12 @@ from typing import Any
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-# XLA CPU's multi-threaded Eigen intra-op pool wedged here: executions of the vmapped tracker
-# (8 x 40 x 128 x 256) never returned, every thread parked in futex_wait under block_until_ready
-# (4 of 4 default runs hung; 6 of 6 passed with the flag; the same symptom and fix are reported in
-# PyAutoLabs/PyAutoFit#1528). Benchmarks therefore run with it unless MMOT_BENCH_EIGEN_THREADS=1;
-# the flag is recorded in the machine description and the "xla_flags" suite times both settings.
+# ``MMOT_BENCH_EIGEN_THREADS=0`` switches XLA CPU's multi-threaded Eigen pool off (a reported cure for
+# hangs of vmapped graphs, PyAutoLabs/PyAutoFit#1528). Here the hang is the LAPACK one described under
+# "Linear-algebra variant" below and the flag did not cure it, so by default XLA's setting is kept; the
+# "xla_flags" suite times both settings.
 EIGEN_OFF_FLAG = "--xla_cpu_multi_thread_eigen=false"
-if os.environ.get("MMOT_BENCH_EIGEN_THREADS") != "1" and "xla_cpu_multi_thread_eigen" not in os.environ.get(
+if os.environ.get("MMOT_BENCH_EIGEN_THREADS") == "0" and "multi_thread_eigen" not in os.environ.get(
     "XLA_FLAGS", ""
 ):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + EIGEN_OFF_FLAG).strip()
@@ -111,6 +110,7 @@ def machine_description() -> dict[str, Any]:
         "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", ""),
         "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", ""),
+        "linalg": linalg_variant(),
     }
 
 
@@ -251,6 +251,7 @@ def record(name: str, rate: float | None, compile_s: float | None, reference: st
     if rate_key != "frames_per_s":
         rec[rate_key] = rate
     rec.update(extra)
+    rec.setdefault("linalg", linalg_variant())
     return _jsonable(rec)
 
 
@@ -354,8 +355,12 @@ LINALG_ENV = "MMOT_BENCH_LINALG"
 
 
 def linalg_variant() -> str:
-    """"lapack" (jax's own functions, as shipped) or "pure" (the harness's pure-XLA versions)."""
-    return os.environ.get(LINALG_ENV, "lapack")
+    """"pure" (default: the harness's pure-XLA versions) or "lapack" (jax's own functions, as shipped).
+
+    The default is "pure" because the shipped path hung in most runs of the benchmark sizes on this
+    2-core machine; the "linalg" suite times both (with timeouts) so the choice stays measured.
+    """
+    return os.environ.get(LINALG_ENV, "pure")
 
 
 def _pure_cholesky(a):

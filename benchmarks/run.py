@@ -530,12 +530,40 @@ def suite_xla_flags(ctx: Ctx) -> Iterator[dict]:
     Each arm is a fresh subprocess with a timeout: with the pool on, executions were seen to hang.
     """
     base = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "multi_thread_eigen" not in f)
-    arms = (("eigen_threads_off", {"XLA_FLAGS": (base + " " + common.EIGEN_OFF_FLAG).strip()}),
-            ("eigen_threads_on", {"XLA_FLAGS": base, "MMOT_BENCH_EIGEN_THREADS": "1"}))
+    arms = (("eigen_threads_on", {"XLA_FLAGS": base, "MMOT_BENCH_EIGEN_THREADS": "1"}),
+            ("eigen_threads_off", {"XLA_FLAGS": (base + " " + common.EIGEN_OFF_FLAG).strip()}))
     s_n = min(ctx.sizes.scenes, 32)
     for label, env in arms:
         yield from _run_worker("jax_point", ctx.mode, timeout=SUITE_TIMEOUT_S[ctx.mode] / 2,
                                extra=[f"--S={s_n}", f"--N={ctx.sizes.n}", f"--label={label}"], env=env)
+
+
+LINALG_TRIES = 3  # attempts per arm: the lapack hang is intermittent, so count how often it happens
+
+
+def suite_linalg(ctx: Ctx) -> Iterator[dict]:
+    """jax's LAPACK Cholesky/triangular solves (as shipped) vs the harness's pure-XLA versions.
+
+    Each attempt is a fresh subprocess with a timeout and no retry, so ``hangs`` counts the attempts of
+    the arm that never returned (jaxlib 0.10.2 ParallelBatchMap deadlock, see common.py).
+    """
+    s_n = min(ctx.sizes.scenes, 32)
+    timeout = SUITE_TIMEOUT_S[ctx.mode] / 4
+    for variant in ("lapack", "pure"):
+        done, hangs = [], 0
+        for _ in range(LINALG_TRIES):
+            recs = _run_worker("jax_point", ctx.mode, timeout=timeout, retries=0,
+                               extra=[f"--S={s_n}", f"--N={ctx.sizes.n}", f"--label={variant}"],
+                               env={common.LINALG_ENV: variant})
+            ok = [r for r in recs if r.get("frames_per_s")]
+            hangs += not ok
+            done += ok
+        if done:
+            best = sorted(done, key=lambda r: r["frames_per_s"])[len(done) // 2]
+            yield {**best, "name": f"linalg/{variant}", "hangs": hangs, "attempts": LINALG_TRIES}
+        else:
+            yield common.record(f"linalg/{variant}", None, None, hangs=hangs, attempts=LINALG_TRIES,
+                                status="every attempt hung or failed", linalg=variant)
 
 
 def worker_jax_point(ctx: Ctx, s_n: int, n: int, label: str) -> Iterator[dict]:
@@ -562,11 +590,14 @@ SUITES: dict[str, Callable[[Ctx], Iterator[dict]]] = {
     "memory": suite_memory,
     "sharding": suite_sharding,
     "xla_flags": suite_xla_flags,
+    "linalg": suite_linalg,
     "external": suite_external,
 }
 SUITE_ENV = {"dtype": {"JAX_ENABLE_X64": "1"}}
 # Suites that only orchestrate subprocesses themselves (no jax in the parent).
-ORCHESTRATING = {"memory", "sharding", "xla_flags", "external"}
+ORCHESTRATING = {"memory", "sharding", "xla_flags", "linalg", "external"}
+# --quick runs these by default (the hang studies and the slow external scripts are left to the full run).
+QUICK_SUITES = ("tracker_3d", "kitti_car", "scale_batch", "stages", "tsweep", "dtype", "learned", "sharding")
 SUITE_TIMEOUT_S = {"smoke": 300, "quick": 240, "full": 3600}
 
 
@@ -579,6 +610,7 @@ SUITE_TIMEOUT_S = {"smoke": 300, "quick": 240, "full": 3600}
 EXTERNAL_ARGS = {
     "bench_nuscenes_metrics.py": {"quick": ["--scenes", "10", "--devkit-scenes", "1", "--repeat", "1"],
                                   "full": []},
+    "bench_track_batch.py": {"quick": ["--scenes", "16", "--repeat", "1", "--skip-full"], "full": []},
 }
 EXTERNAL_TIMEOUT_S = {"smoke": 60, "quick": 120, "full": 5400}
 
@@ -653,6 +685,7 @@ def run_suite_inprocess(name: str, ctx: Ctx, **kwargs) -> list[dict]:
     workers = {"rss_point": worker_rss_point, "shard_point": worker_shard_point,
                "jax_point": worker_jax_point}
     fn = SUITES.get(name) or workers[name]
+    common.install_linalg_variant()
     out = []
     try:
         for rec in fn(ctx, **kwargs):
@@ -672,7 +705,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--list", action="store_true")
     parser.add_argument("--no-write", action="store_true", help="do not append to RESULTS.md")
     parser.add_argument("--results", default=str(common.RESULTS_MD))
+    parser.add_argument("--notes", default="", help="text (or @file) added to the RESULTS.md section")
     parser.add_argument("--inprocess", action="store_true", help="run suites in this process (no timeouts)")
+    parser.add_argument("--linalg", choices=("lapack", "pure"), default=None,
+                        help="lapack: jax's Cholesky/triangular solves as shipped (jaxlib 0.10.2 can hang); "
+                             "pure: the harness's pure-XLA small-matrix versions (see common.py)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--mode", help=argparse.SUPPRESS)
     parser.add_argument("--S", type=int, help=argparse.SUPPRESS)
@@ -680,6 +717,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--label", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     mode = args.mode or ("smoke" if args.smoke else "quick" if args.quick else "full")
+    if args.linalg:
+        os.environ[common.LINALG_ENV] = args.linalg  # inherited by every worker subprocess
     ctx = Ctx(mode, MODES[mode], [])
 
     if args.list:
@@ -696,7 +735,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
             kwargs = {"s_n": args.S, "n": args.N, "label": args.label}
         return run_suite_inprocess(args.worker, ctx, **kwargs)
 
-    names = [n for n in (args.only.split(",") if args.only else SUITES) if n]
+    default = QUICK_SUITES if mode in ("quick", "smoke") else tuple(SUITES)
+    names = [n for n in (args.only.split(",") if args.only else default) if n]
     names = [n for n in names if n not in set(args.skip.split(","))]
     unknown = [n for n in names if n not in SUITES]
     if unknown:
@@ -715,6 +755,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                  f"`OPENBLAS_NUM_THREADS=1 JAX_PLATFORMS=cpu .venv/bin/python benchmarks/run.py"
                  f"{' --' + mode if mode != 'full' else ''}`. frames/s = real scene-frames per steady second "
                  "(median of repeats, compile excluded).")
+        if args.notes:
+            extra = Path(args.notes[1:]).read_text() if args.notes.startswith("@") else args.notes
+            notes += "\n\n" + extra
         common.append_results(ctx.sink, machine, f"run.py {mode}", Path(args.results), notes)
     return ctx.sink
 

@@ -4,7 +4,7 @@
         -> OUT/tables.json {"table1": {row: {"overall": amota, class: amota}}, "table4": {...}},
            OUT/table1.md, OUT/table4.md, OUT/table*.csv, OUT/config.yaml, OUT/figures/*.png
     python experiments/ablation.py data=kitti hydra.run.dir=OUT
-        -> OUT/tables.json {"table3": {row: {"sAMOTA", "MOTA", Car: {...}, Pedestrian: {...}, Cyclist: {...}}}}
+        -> OUT/tables.json {"table3": {row: {"sAMOTA", "MOTA", <category>: {"sAMOTA", "MOTA"}}}}
     python experiments/ablation.py data=nuscenes hydra.run.dir=OUT      (the nuScenes-sized world)
 
 Rows are conf/experiment/<row>.yaml, composed on top of conf/ablation.yaml with this command line's

@@ -1,7 +1,7 @@
 """Estimate PT-2020 covariances on a dataset's train split and write a covariance config file.
 
-    python experiments/estimate_covariance.py data=kitti data.category=Car out=cov_car.yaml
-    python experiments/track.py data=kitti covariance=file covariance.path=cov_car.yaml hydra.run.dir=OUT
+python experiments/estimate_covariance.py data=kitti data.category=Car out=cov_car.yaml
+python experiments/track.py data=kitti covariance=file covariance.path=cov_car.yaml hydra.run.dir=OUT
 """
 
 from __future__ import annotations

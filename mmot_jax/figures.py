@@ -248,8 +248,9 @@ def loss_curves(
             terms = [k for k in rows[0] if k not in NON_LOSS_KEYS and isinstance(rows[0][k], int | float)]
             for term in terms:
                 values = [h.get(term) for h in rows]
-                style_kw = {"lw": 2 * style.line_width} if term == "loss" else {"lw": style.line_width, "ls": "--"}
-                ax.plot(epochs, values, marker="o", ms=style.marker_size / 2, label=f"{label}: {term}", **style_kw)
+                # the total bold and solid, its terms thin and dashed
+                kw = {"lw": 2 * style.line_width} if term == "loss" else {"lw": style.line_width, "ls": "--"}
+                ax.plot(epochs, values, marker="o", ms=style.marker_size / 2, label=f"{label}: {term}", **kw)
         ax.set_title(f"stage {stage}")
         ax.set_xlabel("epoch")
         ax.set_ylabel("loss")

@@ -100,7 +100,9 @@ def load_nuscenes_json(det_path: str, gt_path: str, name: str = NUSCENES_JSON) -
     dets, metas, gts = nuscenes.scenes_from_json(det_results, gt)
     classes = tuple(metas[0].classes) if metas else ()
     meta_header = det_results.get("meta") if isinstance(det_results, dict) else None
-    return Dataset(dets, metas, gts, classes, name, f"{det_path}", {"meta": meta_header, "detections": det_path})
+    return Dataset(
+        dets, metas, gts, classes, name, f"{det_path}", {"meta": meta_header, "detections": det_path}
+    )
 
 
 def load_data(data_cfg: Any, train: bool = False) -> Dataset | None:
@@ -175,7 +177,9 @@ def estimate_on(train: Dataset, cov_cfg: Any, velocity: bool) -> cov_lib.Covaria
         )
 
 
-def resolve_covariances(cov_cfg: Any, data_cfg: Any, classes: tuple[str, ...]) -> tuple[cov_lib.Covariances, dict]:
+def resolve_covariances(
+    cov_cfg: Any, data_cfg: Any, classes: tuple[str, ...]
+) -> tuple[cov_lib.Covariances, dict]:
     """Covariances for the tracked dataset from the ``covariance`` config group.
 
     ``source: preset`` builds them from the group itself, ``file`` loads ``covariance.path``,
@@ -322,7 +326,9 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
     written = write_outputs(ds, outputs, out_dir)
     cov_file = _get(cfg.output, "covariance")
     if cov_file:
-        cov_lib.write_file(out_dir / str(cov_file), cov, name="used", description=f"covariances used: {cov.source}")
+        cov_lib.write_file(
+            out_dir / str(cov_file), cov, name="used", description=f"covariances used: {cov.source}"
+        )
     frames = int(sum(m.num_frames for m in ds.metas))
     shape = np.asarray(ds.dets.box).shape
     summary = {
@@ -337,7 +343,9 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
         "compile_s": timing["compile_s"],
         "run_s": timing["run_s"],
         "frames_per_s": frames / timing["run_s"] if timing["run_s"] > 0 else math.inf,
-        "padded_scene_frames_per_s": shape[0] * shape[1] / timing["run_s"] if timing["run_s"] > 0 else math.inf,
+        "padded_scene_frames_per_s": shape[0] * shape[1] / timing["run_s"]
+        if timing["run_s"] > 0
+        else math.inf,
         "load_and_covariance_s": load_s,
         "device": f"{jax.devices()[0].platform} x{jax.device_count()}",
         "overflow": _overflow_summary(outputs, ds.metas),
@@ -372,9 +380,15 @@ def run_estimate(cfg: Any, out_path: str | Path) -> dict:
     if train is None:
         raise InputError("estimate_covariance needs a training split (data.train_detections / data.train_gt)")
     cov = estimate_on(train, cfg.covariance, has_velocity(cfg.data))
-    settings = {k: _get(cfg.covariance, k) for k in ("p0_velocity", "yaw_residual", "match_distance_m", "min_samples")}
+    settings = {
+        k: _get(cfg.covariance, k) for k in ("p0_velocity", "yaw_residual", "match_distance_m", "min_samples")
+    }
     extra = {
-        "estimated_on": {"dataset": train.name, "split": train.split, "scenes": [m.name for m in train.metas]},
+        "estimated_on": {
+            "dataset": train.name,
+            "split": train.split,
+            "scenes": [m.name for m in train.metas],
+        },
         "settings": settings,
         "counts": {k: dict(v) for k, v in cov.counts.items()},
         "fallbacks": list(cov.fallbacks),

@@ -411,3 +411,21 @@ def test_array_entry_point_matches_the_dict_one():
         evaluate_arrays(prepared, scene, frame, xy, cls, track_id, np.where(score > 0.5, np.nan, score))
     with pytest.raises(InputError, match="out of range"):
         evaluate_arrays(prepared, scene, frame + 100, xy, cls, track_id, score)
+
+
+def test_perfect_predictions_score_perfectly():
+    """GT copied as predictions (score 1, GT ids): AMOTA = MOTA = recall = 1, no errors."""
+    _, gt = make_case(31, 2, 10, 6, 0.3)
+    results: dict[str, list] = {fr["sample_token"]: [] for frames in gt["frames"].values() for fr in frames}
+    fields = ("sample_token", "translation", "size", "rotation", "velocity", "tracking_id", "tracking_name")
+    for boxes in gt["scenes"].values():
+        for b in boxes:
+            b["num_pts"] = 1  # no GT gaps: nothing interpolated
+            results[b["sample_token"]].append({**{k: b[k] for k in fields}, "tracking_score": 1.0})
+    table = evaluate({"meta": {}, "results": results}, gt)
+    for c, row in table.per_class.items():
+        if math.isnan(row["gt"]):
+            continue
+        assert (row["amota"], row["mota"], row["motar"], row["recall"]) == (1.0, 1.0, 1.0, 1.0), c
+        assert (row["amotp"], row["fp"], row["fn"], row["ids"], row["frag"]) == (0.0, 0.0, 0.0, 0.0, 0.0), c
+        assert row["tp"] == row["gt"] and row["tid"] == 0.0 and row["lgd"] == 0.0

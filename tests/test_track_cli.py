@@ -53,8 +53,14 @@ def _check_kitti_file(path: Path, num_frames: int) -> int:
 @pytest.mark.kitti
 def test_track_kitti_one_sequence(kitti_dir, tmp_path):
     out = tmp_path / "out"
-    proc = _run(TRACK, "data=kitti", "data.category=Car", "data.sequences=[0012]", f"data.root={kitti_dir}",
-                f"hydra.run.dir={out}")
+    proc = _run(
+        TRACK,
+        "data=kitti",
+        "data.category=Car",
+        "data.sequences=[0012]",
+        f"data.root={kitti_dir}",
+        f"hydra.run.dir={out}",
+    )
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in (out / "results").iterdir()) == ["0012.txt"]
     summary = json.loads((out / "summary.json").read_text())
@@ -75,8 +81,15 @@ def test_track_kitti_one_sequence(kitti_dir, tmp_path):
 def test_track_kitti_val_car_reaches_the_goal(kitti_dir, tmp_path):
     """Acceptance 2: all 11 val sequences; sAMOTA/MOTA of the issue's goal with the KITTI evaluator."""
     out = tmp_path / "out"
-    proc = _run(TRACK, "data=kitti", "data.split=val", "data.category=Car", f"data.root={kitti_dir}",
-                f"hydra.run.dir={out}", timeout=600)
+    proc = _run(
+        TRACK,
+        "data=kitti",
+        "data.split=val",
+        "data.category=Car",
+        f"data.root={kitti_dir}",
+        f"hydra.run.dir={out}",
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.stem for p in (out / "results").iterdir()) == list(KITTI_VAL)
     summary = json.loads((out / "summary.json").read_text())
@@ -91,15 +104,29 @@ def test_estimate_covariance_writes_a_loadable_file(kitti_dir, tmp_path):
     from mmot_jax import covariance
 
     path = tmp_path / "cov_cyc.yaml"
-    proc = _run(ESTIMATE, "data=kitti", "data.category=Cyclist", f"data.root={kitti_dir}", f"out={path}",
-                f"hydra.run.dir={tmp_path / 'h'}")
+    proc = _run(
+        ESTIMATE,
+        "data=kitti",
+        "data.category=Cyclist",
+        f"data.root={kitti_dir}",
+        f"out={path}",
+        f"hydra.run.dir={tmp_path / 'h'}",
+    )
     assert proc.returncode == 0, proc.stderr
     cov = covariance.load_file(path, ("Car", "Pedestrian", "Cyclist"))
     r = np.diag(cov.R[2])
     assert np.all(r[:7] > 0) and np.all(np.isfinite(cov.P0)) and cov.obs_mask.tolist()[7:] == [0, 0]
     out = tmp_path / "out"
-    proc = _run(TRACK, "data=kitti", "data.category=Cyclist", "data.sequences=[0012]", f"data.root={kitti_dir}",
-                "covariance=file", f"covariance.path={path}", f"hydra.run.dir={out}")
+    proc = _run(
+        TRACK,
+        "data=kitti",
+        "data.category=Cyclist",
+        "data.sequences=[0012]",
+        f"data.root={kitti_dir}",
+        "covariance=file",
+        f"covariance.path={path}",
+        f"hydra.run.dir={out}",
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["covariance"]["source"] == f"file {path}"
@@ -129,22 +156,45 @@ def _nusc_pair(tmp_path: Path, seed: int = 0) -> tuple[Path, Path, list[str]]:
             results[tok] = []
             for k, (x0, y0, v) in enumerate(((510.0, 1002.0, 4.0), (520.0, 995.0, -2.0))):
                 xyz = [x0 + v * 0.5 * t, y0, 1.0]
-                scenes[scene].append({
-                    "sample_token": tok, "timestamp": ts, "frame_index": t, "translation": xyz,
-                    "size": [1.9, 4.5, 1.6], "rotation": _quat(0.0 if v > 0 else math.pi), "velocity": [v, 0.0],
-                    "tracking_id": f"{scene}-car{k}", "tracking_name": "car", "num_pts": 20,
-                })
+                scenes[scene].append(
+                    {
+                        "sample_token": tok,
+                        "timestamp": ts,
+                        "frame_index": t,
+                        "translation": xyz,
+                        "size": [1.9, 4.5, 1.6],
+                        "rotation": _quat(0.0 if v > 0 else math.pi),
+                        "velocity": [v, 0.0],
+                        "tracking_id": f"{scene}-car{k}",
+                        "tracking_name": "car",
+                        "num_pts": 20,
+                    }
+                )
                 noisy = [xyz[0] + rng.normal(0, 0.2), xyz[1] + rng.normal(0, 0.2), xyz[2]]
-                results[tok].append({
-                    "sample_token": tok, "translation": noisy, "size": [1.9, 4.5, 1.6],
-                    "rotation": _quat(0.0 if v > 0 else math.pi), "velocity": [v + rng.normal(0, 0.3), 0.0],
-                    "detection_name": "car", "detection_score": 0.9, "attribute_name": "",
-                })
-            results[tok].append({
-                "sample_token": tok, "translation": [530.0 + 7 * t, 1010.0, 1.0], "size": [0.6, 0.7, 1.8],
-                "rotation": _quat(0.0), "velocity": [0.0, 0.0], "detection_name": "pedestrian",
-                "detection_score": 0.3, "attribute_name": "",
-            })
+                results[tok].append(
+                    {
+                        "sample_token": tok,
+                        "translation": noisy,
+                        "size": [1.9, 4.5, 1.6],
+                        "rotation": _quat(0.0 if v > 0 else math.pi),
+                        "velocity": [v + rng.normal(0, 0.3), 0.0],
+                        "detection_name": "car",
+                        "detection_score": 0.9,
+                        "attribute_name": "",
+                    }
+                )
+            results[tok].append(
+                {
+                    "sample_token": tok,
+                    "translation": [530.0 + 7 * t, 1010.0, 1.0],
+                    "size": [0.6, 0.7, 1.8],
+                    "rotation": _quat(0.0),
+                    "velocity": [0.0, 0.0],
+                    "detection_name": "pedestrian",
+                    "detection_score": 0.3,
+                    "attribute_name": "",
+                }
+            )
     det_path, gt_path = tmp_path / "det.json", tmp_path / "gt.json"
     det_path.write_text(json.dumps({"meta": META, "results": results}))
     gt_path.write_text(json.dumps({"scenes": scenes, "frames": frames, "ego_poses": ego}))
@@ -166,7 +216,9 @@ def _check_submission(path: Path, tokens: list[str]) -> dict:
 def test_track_nuscenes_json_fallback_preset(tmp_path):
     det, gt, tokens = _nusc_pair(tmp_path)
     out = tmp_path / "out"
-    proc = _run(TRACK, "data=nuscenes_json", f"data.detections={det}", f"data.gt={gt}", f"hydra.run.dir={out}")
+    proc = _run(
+        TRACK, "data=nuscenes_json", f"data.detections={det}", f"data.gt={gt}", f"hydra.run.dir={out}"
+    )
     assert proc.returncode == 0, proc.stderr
     sub = _check_submission(out / "results.json", tokens)
     summary = json.loads((out / "summary.json").read_text())
@@ -177,7 +229,12 @@ def test_track_nuscenes_json_fallback_preset(tmp_path):
     last = sub["results"]["scA-5"]
     cars = [b for b in last if b["tracking_name"] == "car"]
     assert len(cars) == 2 and len({b["tracking_id"] for b in cars}) == 2
-    ids_a = {b["tracking_id"] for t in range(3, 6) for b in sub["results"][f"scA-{t}"] if b["tracking_name"] == "car"}
+    ids_a = {
+        b["tracking_id"]
+        for t in range(3, 6)
+        for b in sub["results"][f"scA-{t}"]
+        if b["tracking_name"] == "car"
+    }
     assert len(ids_a) == 2
 
 
@@ -187,9 +244,16 @@ def test_track_nuscenes_json_estimated_on_train_files(tmp_path):
     train_dir.mkdir()
     tdet, tgt, _ = _nusc_pair(train_dir, seed=1)
     out = tmp_path / "out"
-    proc = _run(TRACK, "data=nuscenes_json", f"data.detections={det}", f"data.gt={gt}",
-                f"data.train_detections={tdet}", f"data.train_gt={tgt}", "covariance.min_samples=2",
-                f"hydra.run.dir={out}")
+    proc = _run(
+        TRACK,
+        "data=nuscenes_json",
+        f"data.detections={det}",
+        f"data.gt={gt}",
+        f"data.train_detections={tdet}",
+        f"data.train_gt={tgt}",
+        "covariance.min_samples=2",
+        f"hydra.run.dir={out}",
+    )
     assert proc.returncode == 0, proc.stderr
     _check_submission(out / "results.json", tokens)
     summary = json.loads((out / "summary.json").read_text())
@@ -201,8 +265,10 @@ def test_track_nuscenes_json_estimated_on_train_files(tmp_path):
 @pytest.mark.parametrize(
     "overrides, needle",
     [
-        (("data=nuscenes_json", "data.detections=/nonexistent/det.json", "data.gt=/nonexistent/gt.json"),
-         "/nonexistent/det.json"),
+        (
+            ("data=nuscenes_json", "data.detections=/nonexistent/det.json", "data.gt=/nonexistent/gt.json"),
+            "/nonexistent/det.json",
+        ),
         (("data=nuscenes_json",), "data.detections"),
         (("data=kitti", "data.category=Tram"), "Tram"),
         (("data=kitti", "covariance=file", "covariance.path=/nonexistent/cov.yaml"), "/nonexistent/cov.yaml"),

@@ -151,7 +151,10 @@ def evaluate_row(cfg: DictConfig, ds: pipeline.Dataset, row_dir: Path, session: 
         from mmot_jax.metrics import kitti
 
         metrics = kitti.evaluate(
-            row_dir / "results", root=cfg.data.get("root"), seqs=ds.extra["sequences"], category=ds.extra["category"]
+            row_dir / "results",
+            root=cfg.data.get("root"),
+            seqs=ds.extra["sequences"],
+            category=ds.extra["category"],
         )
         at = metrics[str(cfg.kitti.iou_threshold)]
         return {m: at[m] for m in tables_lib.KITTI_METRICS}, metrics
@@ -172,15 +175,23 @@ def track_row(
     cov, cov_info = session.covariances(cfg, ds.classes)
     config = pipeline.tracker_config(cfg.tracker, len(ds.classes))
     params = cov_lib.make_params(cov, cfg.tracker)
-    info: dict = {"covariance": cov_info.get("source"), "tracker": OmegaConf.to_container(cfg.tracker, resolve=True)}
+    info: dict = {
+        "covariance": cov_info.get("source"),
+        "tracker": OmegaConf.to_container(cfg.tracker, resolve=True),
+    }
     if spec.learned:
         from mmot_jax.nn import run as nn_run
 
         entry, hit = cache.ensure_trained(cfg, str(cfg.cache_dir), progress)
         model = session.model(entry / cache.CHECKPOINTS).with_switches(spec.use_dc, spec.use_ti)
         outputs, timing = nn_run.run_learned_tracker(model, cfg.data, ds, params, config)
-        info.update(checkpoint=str(entry / cache.CHECKPOINTS), checkpoint_cached=hit, mode=str(cfg.model.mode),
-                    use_dc=spec.use_dc, use_ti=spec.use_ti)
+        info.update(
+            checkpoint=str(entry / cache.CHECKPOINTS),
+            checkpoint_cached=hit,
+            mode=str(cfg.model.mode),
+            use_dc=spec.use_dc,
+            use_ti=spec.use_ti,
+        )
     else:
         outputs, timing = pipeline.run_tracker(params, ds.dets, config, str(cfg.run.batch_mode))
     info.update(timing)
@@ -199,7 +210,7 @@ class RowResult:
 
 
 def run_row(cfg: DictConfig, spec: RowSpec, session: Session, row_dir: Path, progress: bool) -> RowResult:
-    """One row: track, write results, evaluate, write ``summary.json`` / ``metrics.json`` / ``config.yaml``."""
+    """One row: track, write results, evaluate; writes summary.json, metrics.json, config.yaml."""
     t0 = time.perf_counter()
     if spec.learned and str(cfg.tracker.distance) != "mahalanobis":
         raise InputError(f"row {spec.name}: the learned rows track with tracker=mahalanobis")

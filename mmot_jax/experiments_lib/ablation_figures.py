@@ -56,8 +56,8 @@ def bev_figure(results: Mapping, cfg: DictConfig, labels: Mapping[str, str], fig
     }
     path = fig_dir / f"bev_{ds.metas[s].name}_{name}.png"
     title = f"scene {ds.metas[s].name}, class {name} (BEV, one colour per id; squares: last box)"
-    return figures.bev_track_plot(np.asarray(ds.dets.box[s]), np.asarray(ds.dets.score[s]), det_keep, gt_tracks,
-                                  track_sets, path, title, style)
+    det_box, det_score = np.asarray(ds.dets.box[s]), np.asarray(ds.dets.score[s])
+    return figures.bev_track_plot(det_box, det_score, det_keep, gt_tracks, track_sets, path, title, style)
 
 
 def loss_figure(results: Mapping, fig_dir: Path, style: figures.FigureStyle) -> Path | None:
@@ -74,7 +74,8 @@ def loss_figure(results: Mapping, fig_dir: Path, style: figures.FigureStyle) -> 
         histories[label] = metrics.get("epochs", [])
     if not histories:
         return None
-    return figures.loss_curves(histories, fig_dir / "train_loss.png", "training losses (train_metrics.json)", style)
+    title = "training losses (train_metrics.json)"
+    return figures.loss_curves(histories, fig_dir / "train_loss.png", title, style)
 
 
 def make_figures(cfg: DictConfig, tables: Mapping[str, Mapping], labels: Mapping[str, str],
@@ -89,7 +90,8 @@ def make_figures(cfg: DictConfig, tables: Mapping[str, Mapping], labels: Mapping
         groups, series = tables_lib.bar_series(tables[str(table)], kitti)
         named = {labels.get(r, r): v for r, v in series.items()}
         ylabel = "sAMOTA (%)" if kitti else "AMOTA"
-        written.append(figures.ablation_bars(groups, named, fig_dir / f"bars_{table}.png", ylabel, str(table), style))
+        path = fig_dir / f"bars_{table}.png"
+        written.append(figures.ablation_bars(groups, named, path, ylabel, str(table), style))
     for path in (bev_figure(results, cfg, labels, fig_dir, style), loss_figure(results, fig_dir, style)):
         if path is not None:
             written.append(path)

@@ -47,7 +47,10 @@ def _flat_rows(table: Mapping[str, Mapping], kitti: bool) -> tuple[list[str], li
         cats = kitti_categories(table)
         header = [f"{c} {m}" for c in cats for m in KITTI_METRICS] + [f"mean {m}" for m in KITTI_METRICS]
         rows = [
-            [*(entry.get(c, {}).get(m) for c in cats for m in KITTI_METRICS), *(entry.get(m) for m in KITTI_METRICS)]
+            [
+                *(entry.get(c, {}).get(m) for c in cats for m in KITTI_METRICS),
+                *(entry.get(m) for m in KITTI_METRICS),
+            ]
             for entry in table.values()
         ]
         return header, rows
@@ -86,7 +89,8 @@ def to_csv(table: Mapping[str, Mapping], labels: Mapping[str, str], kitti: bool 
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(["row", "method", *header])
     for key, values in zip(table, rows, strict=True):
-        writer.writerow([key, labels.get(key, key), *("" if _is_missing(v) else repr(float(v)) for v in values)])
+        cells = ("" if _is_missing(v) else repr(float(v)) for v in values)
+        writer.writerow([key, labels.get(key, key), *cells])
     return buf.getvalue()
 
 

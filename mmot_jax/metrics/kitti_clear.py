@@ -17,7 +17,11 @@ identified by a global frame key (sequence offset + frame).  The protocol (AB3DM
 * scores: each track's score is the mean of its boxes' scores; recall-sampled score thresholds come
   from the sorted scores of the matched boxes of a first pass with every track (41 sample points,
   the first dropped), sMOTA/MOTA/MOTP averaged over 40; MOTA, MOTP, IDS, FRAG, FP, FN reported at
-  the threshold with the best MOTA.
+  the threshold with the best MOTA;
+* the devkit writes each track's mean score back into its boxes and re-averages at every pass, so
+  the score of the track that defines a threshold drifts by rounding and that track may be dropped
+  at its own threshold.  This changes the official numbers (e.g. Car val IoU 0.25: FN 801 instead of
+  751) and is reproduced exactly (``_PassState``).
 
 Letters: G GT boxes, K tracker boxes, E allowed pairs, J GT trajectories.
 """

@@ -223,7 +223,9 @@ def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: Tra
 
 @functools.partial(jax.jit, static_argnames=("config", "pcfg"))
 def _record_batch(params, dets, gt, config, pcfg):
-    return jax.vmap(lambda d, g: _record_scene(params, d, g, config, pcfg))(dets, gt)
+    # lax.map, not vmap: scenes are independent sequential scans and batching them gains nothing on
+    # CPU (FACTS.md); a vmapped chunk of 4 long KITTI scenes (T = 837) also stalled XLA:CPU here.
+    return jax.lax.map(lambda xs: _record_scene(params, xs[0], xs[1], config, pcfg), (dets, gt))
 
 
 def record_pairs(
