@@ -32,10 +32,10 @@ from mmot_jax.data.synthetic_detector import (
 MATCH_DISTANCE = 2.0  # metres
 SCORE_THRESHOLDS = (0.0, 0.1, 0.3)
 RANGE_BANDS = ((0.0, 20.0), (20.0, 35.0), (35.0, 60.0))
+GAP_LAG = 4  # frames (2 s): re-association after an occlusion
 AMBIGUITY_DISTANCE = 2.0  # two same-class objects closer than this: motion alone is ambiguous
 PROBE_L2 = 1e-2  # ridge of the logistic probe
 PROBE_STEPS = 300
-PROBE_LR = 0.5
 MAX_FEATURE_ROWS = 40_000  # expanded features of at most this many detections (memory)
 
 
@@ -189,11 +189,12 @@ def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
 
 
-def feature_stats(split: _Split, rng: np.random.Generator) -> dict:
-    """Same-object vs different-object feature distances (consecutive frames), per class and range band.
+def feature_stats(split: _Split, rng: np.random.Generator, lag: int = 1) -> dict:
+    """Same-object vs different-object feature distances, per class and range band.
 
-    Pairs: a real object's detection at t with (same) its detection at t+1 and (different) the
-    detection at t+1 of the nearest other real object of the same class. Distances are Euclidean on
+    Pairs: a real object's detection at t with (same) its detection at t + lag and (different) the
+    detection at t + lag of the nearest other real object of the same class (lag > 1: re-association
+    after a gap, where identity drift matters). Distances are Euclidean on
     F3D and F2D, each divided by sqrt(dim). ``auc`` = P(d_same < d_different).
     """
     d = split.dets
@@ -202,23 +203,23 @@ def feature_stats(split: _Split, rng: np.random.Generator) -> dict:
     s_n, t_n = d.score.shape[:2]
     same, diff, cls, rng_band = [], [], [], []
     for s in range(s_n):
-        for t in range(t_n - 1):
+        for t in range(t_n - lag):
             a = np.flatnonzero(real[s, t])
-            b = np.flatnonzero(real[s, t + 1])
+            b = np.flatnonzero(real[s, t + lag])
             if len(a) == 0 or len(b) < 2:
                 continue
-            src_b = source[s, t + 1, b]
+            src_b = source[s, t + lag, b]
             for i in a:
                 j = b[src_b == source[s, t, i]]
                 if len(j) != 1:
                     continue
-                others = b[(src_b != source[s, t, i]) & (d.label[s, t + 1, b] == d.label[s, t, i])]
+                others = b[(src_b != source[s, t, i]) & (d.label[s, t + lag, b] == d.label[s, t, i])]
                 if len(others) == 0:
                     continue
-                dist = np.hypot(*(d.box[s, t + 1, others, :2] - d.box[s, t + 1, j[0], :2]).T)
+                dist = np.hypot(*(d.box[s, t + lag, others, :2] - d.box[s, t + lag, j[0], :2]).T)
                 k = others[np.argmin(dist)]
-                same.append((s, t, i, t + 1, j[0]))
-                diff.append((s, t, i, t + 1, k))
+                same.append((s, t, i, t + lag, j[0]))
+                diff.append((s, t, i, t + lag, k))
                 cls.append(d.label[s, t, i])
                 rng_band.append(split.det_range[s, t, i])
     if not same:
@@ -235,7 +236,7 @@ def feature_stats(split: _Split, rng: np.random.Generator) -> dict:
     f_a = _expanded(split, rows(same, 1, 2))
     f_same = _expanded(split, rows(same, 3, 4))
     f_diff = _expanded(split, rows(diff, 3, 4))
-    out = {"pairs": int(len(same)), "per_class": {}, "per_range": {}}
+    out = {"pairs": int(len(same)), "lag": lag, "per_class": {}, "per_range": {}}
     for name, k in (("f3d", 0), ("f2d", 1)):
         scale = np.sqrt(f_a[k].shape[1])
         # pairs where the image branch sees both boxes only
@@ -261,20 +262,24 @@ def feature_stats(split: _Split, rng: np.random.Generator) -> dict:
 
 
 def _logistic_probe(x_tr, y_tr, x_te, y_te) -> float:
-    """Test AUC of an L2-regularised logistic regression (full-batch gradient descent, standardised)."""
+    """Test AUC of a class-balanced, L2-regularised logistic regression (L-BFGS on standardised inputs)."""
+    from scipy.optimize import minimize
+
     mu, sd = x_tr.mean(0), x_tr.std(0) + 1e-6
     x_tr, x_te = (x_tr - mu) / sd, (x_te - mu) / sd
-    w = np.zeros(x_tr.shape[1])
-    b = 0.0
-    pos_w = 0.5 / max(y_tr.mean(), 1e-6)
-    neg_w = 0.5 / max(1 - y_tr.mean(), 1e-6)
-    wt = np.where(y_tr > 0, pos_w, neg_w)  # class-balanced
-    for _ in range(PROBE_STEPS):
-        p = 1.0 / (1.0 + np.exp(-(x_tr @ w + b)))
-        g = wt * (p - y_tr)
-        w -= PROBE_LR * (x_tr.T @ g / len(y_tr) + PROBE_L2 * w)
-        b -= PROBE_LR * g.mean()
-    z = x_te @ w + b
+    wt = np.where(y_tr > 0, 0.5 / max(y_tr.mean(), 1e-6), 0.5 / max(1 - y_tr.mean(), 1e-6))
+
+    def loss(theta):
+        w, b = theta[:-1], theta[-1]
+        z = x_tr @ w + b
+        nll = wt * (np.logaddexp(0.0, z) - y_tr * z)
+        g = wt * (1.0 / (1.0 + np.exp(-z)) - y_tr)
+        grad = np.concatenate([x_tr.T @ g / len(y_tr) + PROBE_L2 * w, [g.mean()]])
+        return nll.mean() + 0.5 * PROBE_L2 * w @ w, grad
+
+    theta = minimize(loss, np.zeros(x_tr.shape[1] + 1), jac=True, method="L-BFGS-B",
+                     options={"maxiter": PROBE_STEPS}).x
+    z = x_te @ theta[:-1] + theta[-1]
     return _auc(z[y_te > 0], z[y_te == 0])
 
 
@@ -306,7 +311,7 @@ def world_statistics(cfg: WorldConfig, files: dict, seed: int = 0) -> dict:
     split = load_split(files)
     rng = np.random.default_rng(seed)
     return {"detector": detector_stats(cfg, split), "features": feature_stats(split, rng),
-            "probe": probe_stats(split, rng)}
+            "features_lag": feature_stats(split, rng, lag=GAP_LAG), "probe": probe_stats(split, rng)}
 
 
 def _f(v, digits=3):
@@ -351,6 +356,15 @@ def markdown_report(stats: dict, title: str) -> str:
             lines.append(f"| {gname} (n={a['n']}) | {_f(a['same_median'])} | {_f(a['diff_median'])} | "
                          f"{_f(a['auc'])} | {_f(b['same_median'])} | {_f(b['diff_median'])} | "
                          f"{_f(b['auc'])} |")
+    lag = stats.get("features_lag")
+    if lag:
+        lines += ["", f"Same object {lag['lag']} frames apart (re-association after a gap), AUC per class:", "",
+                  "| class | F3D AUC (lag 1) | F3D AUC (lag %d) | F2D AUC (lag 1) | F2D AUC (lag %d) |"
+                  % (lag["lag"], lag["lag"]), "|---|---|---|---|---|"]
+        for cname, g in lag["per_class"].items():
+            one = fe["per_class"][cname]
+            lines.append(f"| {cname} | {_f(one['f3d']['auc'])} | {_f(g['f3d']['auc'])} | "
+                         f"{_f(one['f2d']['auc'])} | {_f(g['f2d']['auc'])} |")
     lines += ["", "## Real vs false-positive separability (linear probe, test AUC)", "",
               f"Rows {pr['rows']} (real share {_f(pr['real_share'])}; FP kinds {pr['fp_kinds']}): "
               f"F3D {_f(pr['auc_f3d'])}, F2D {_f(pr['auc_f2d'])}, F3D+F2D {_f(pr['auc_f3d+f2d'])}; "
