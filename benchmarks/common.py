@@ -27,9 +27,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 # ``MMOT_BENCH_EIGEN_THREADS=0`` switches XLA CPU's multi-threaded Eigen pool off (a reported cure for
-# hangs of vmapped graphs, PyAutoLabs/PyAutoFit#1528). Here the hang is the LAPACK one described under
-# "Linear-algebra variant" below and the flag did not cure it, so by default XLA's setting is kept; the
-# "xla_flags" suite times both settings.
+# hangs of vmapped graphs, PyAutoLabs/PyAutoFit#1528). The hang seen here was jaxlib 0.10.2's LAPACK
+# kernels deadlocking XLA's 2-thread pool (gdb: lapack_strsm_ffi -> ParallelBatchMap ->
+# BlockingCounter::Wait); the flag did not cure it, the unrolled Cholesky in mmot_jax.kalman did. So
+# XLA's default is kept; the "xla_flags" suite times both settings.
 EIGEN_OFF_FLAG = "--xla_cpu_multi_thread_eigen=false"
 if os.environ.get("MMOT_BENCH_EIGEN_THREADS") == "0" and "multi_thread_eigen" not in os.environ.get(
     "XLA_FLAGS", ""
@@ -110,7 +111,6 @@ def machine_description() -> dict[str, Any]:
         "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", ""),
         "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", ""),
-        "linalg": linalg_variant(),
     }
 
 
@@ -251,7 +251,6 @@ def record(name: str, rate: float | None, compile_s: float | None, reference: st
     if rate_key != "frames_per_s":
         rec[rate_key] = rate
     rec.update(extra)
-    rec.setdefault("linalg", linalg_variant())
     return _jsonable(rec)
 
 
@@ -338,87 +337,3 @@ def append_results(records: list[dict[str, Any]], machine: dict[str, Any], title
     atomic_write_text(path, text.rstrip("\n") + "\n" + "\n".join(section))
     return path
 
-
-# ---------------------------------------------------------------------------------------------
-# Linear-algebra variant (jaxlib 0.10.2 LAPACK deadlock)
-#
-# jaxlib 0.10.2's CPU LAPACK kernels (potrf / trsm behind jnp.linalg.cholesky, solve_triangular,
-# cho_solve) split their batch over XLA's intra-op pool with ParallelBatchMap and block on a counter;
-# when the thunk executor runs as many such calls concurrently as the pool has threads (2 here), every
-# worker waits for sub-tasks that no free thread can run: the call never returns (gdb: all threads in
-# futex_wait, one in lapack_strsm_ffi -> ParallelBatchMap -> BlockingCounter::Wait). jax 0.11.2 builds
-# drop that parallel path. ``MMOT_BENCH_LINALG=pure`` swaps the three functions for small-matrix
-# pure-XLA versions (unrolled Cholesky / substitution, d <= 11) before the tracker is traced: no custom
-# calls, so no deadlock. Records say which variant ran; outputs are still checked against the oracle.
-
-LINALG_ENV = "MMOT_BENCH_LINALG"
-
-
-def linalg_variant() -> str:
-    """"pure" (default: the harness's pure-XLA versions) or "lapack" (jax's own functions, as shipped).
-
-    The default is "pure" because the shipped path hung in most runs of the benchmark sizes on this
-    2-core machine; the "linalg" suite times both (with timeouts) so the choice stays measured.
-    """
-    return os.environ.get(LINALG_ENV, "pure")
-
-
-def _pure_cholesky(a):
-    """Lower Cholesky factor of [..., d, d] by the unrolled column algorithm (d static and small)."""
-    import jax.numpy as jnp
-
-    d = a.shape[-1]
-    factor = jnp.zeros_like(a)
-    for j in range(d):
-        row = factor[..., j, :j]
-        diag = jnp.sqrt(a[..., j, j] - jnp.sum(row * row, axis=-1))
-        factor = factor.at[..., j, j].set(diag)
-        if j + 1 < d:
-            below = a[..., j + 1 :, j] - jnp.einsum("...ik,...k->...i", factor[..., j + 1 :, :j], row)
-            factor = factor.at[..., j + 1 :, j].set(below / diag[..., None])
-    return factor
-
-
-def _pure_solve_lower(factor, b, transpose: bool = False):
-    """Solve L X = B (or L^T X = B) by unrolled substitution; B is [..., d] or [..., d, k]."""
-    import jax.numpy as jnp
-
-    vector = b.ndim == factor.ndim - 1
-    x = b[..., None] if vector else b
-    mat = jnp.swapaxes(factor, -1, -2) if transpose else factor
-    d = factor.shape[-1]
-    order = range(d - 1, -1, -1) if transpose else range(d)
-    out = jnp.zeros_like(x)
-    for i in order:
-        done = slice(i + 1, d) if transpose else slice(0, i)
-        acc = jnp.einsum("...k,...kj->...j", mat[..., i, done], out[..., done, :])
-        out = out.at[..., i, :].set((x[..., i, :] - acc) / mat[..., i, i][..., None])
-    return out[..., 0] if vector else out
-
-
-def install_linalg_variant() -> str:
-    """Apply ``MMOT_BENCH_LINALG`` (call before the tracker is traced); returns the variant name."""
-    variant = linalg_variant()
-    if variant != "pure":
-        return variant
-    import jax.numpy as jnp
-    import jax.scipy.linalg as jsl
-
-    def cholesky(a, *args, **kwargs):
-        return _pure_cholesky(a)
-
-    def solve_triangular(a, b, trans=0, lower=False, *args, **kwargs):
-        if not lower:
-            raise NotImplementedError("pure solve_triangular: lower=True only")
-        return _pure_solve_lower(a, b, transpose=trans in (1, "T", "C"))
-
-    def cho_solve(c_and_lower, b, *args, **kwargs):
-        factor, lower = c_and_lower
-        if not lower:
-            raise NotImplementedError("pure cho_solve: lower factor only")
-        return _pure_solve_lower(factor, _pure_solve_lower(factor, b), transpose=True)
-
-    jnp.linalg.cholesky = cholesky
-    jsl.solve_triangular = solve_triangular
-    jsl.cho_solve = cho_solve
-    return variant

@@ -8,8 +8,9 @@ Usage (from the repository root)::
     .venv/bin/python benchmarks/run.py --list
 
 Each suite runs in its own subprocess with a timeout (a hung XLA call — FACTS.md reports deadlocked
-sharded scans, and one unsharded deadlock was seen here under heavy load — costs that suite, not the
-run) and prints one JSON object per line: ``name``, ``frames_per_s`` (or the relevant rate),
+sharded scans, and jaxlib 0.10.2's LAPACK kernels deadlocked the unsharded tracker here until
+mmot_jax.kalman switched to an unrolled Cholesky — costs that suite, not the run) and prints one JSON
+object per line: ``name``, ``frames_per_s`` (or the relevant rate),
 ``compile_s``, ``reference``, ``ratio`` and sizes. The other owners' ``benchmarks/bench_*.py`` scripts
 are run the same way and their JSON lines collected. The records are then appended as a dated section
 (machine description + one table per group) to ``benchmarks/RESULTS.md``.
@@ -538,34 +539,6 @@ def suite_xla_flags(ctx: Ctx) -> Iterator[dict]:
                                extra=[f"--S={s_n}", f"--N={ctx.sizes.n}", f"--label={label}"], env=env)
 
 
-LINALG_TRIES = 3  # attempts per arm: the lapack hang is intermittent, so count how often it happens
-
-
-def suite_linalg(ctx: Ctx) -> Iterator[dict]:
-    """jax's LAPACK Cholesky/triangular solves (as shipped) vs the harness's pure-XLA versions.
-
-    Each attempt is a fresh subprocess with a timeout and no retry, so ``hangs`` counts the attempts of
-    the arm that never returned (jaxlib 0.10.2 ParallelBatchMap deadlock, see common.py).
-    """
-    s_n = min(ctx.sizes.scenes, 32)
-    timeout = SUITE_TIMEOUT_S[ctx.mode] / 4
-    for variant in ("lapack", "pure"):
-        done, hangs = [], 0
-        for _ in range(LINALG_TRIES):
-            recs = _run_worker("jax_point", ctx.mode, timeout=timeout, retries=0,
-                               extra=[f"--S={s_n}", f"--N={ctx.sizes.n}", f"--label={variant}"],
-                               env={common.LINALG_ENV: variant})
-            ok = [r for r in recs if r.get("frames_per_s")]
-            hangs += not ok
-            done += ok
-        if done:
-            best = sorted(done, key=lambda r: r["frames_per_s"])[len(done) // 2]
-            yield {**best, "name": f"linalg/{variant}", "hangs": hangs, "attempts": LINALG_TRIES}
-        else:
-            yield common.record(f"linalg/{variant}", None, None, hangs=hangs, attempts=LINALG_TRIES,
-                                status="every attempt hung or failed", linalg=variant)
-
-
 def worker_jax_point(ctx: Ctx, s_n: int, n: int, label: str) -> Iterator[dict]:
     """One JAX tracker point (M = 2 N) in this process's XLA settings."""
     rec = _scaling_point(ctx, f"xla_flags/{label}", s_n, n, 2 * n, xla_flags=os.environ.get("XLA_FLAGS", ""))
@@ -590,12 +563,11 @@ SUITES: dict[str, Callable[[Ctx], Iterator[dict]]] = {
     "memory": suite_memory,
     "sharding": suite_sharding,
     "xla_flags": suite_xla_flags,
-    "linalg": suite_linalg,
     "external": suite_external,
 }
 SUITE_ENV = {"dtype": {"JAX_ENABLE_X64": "1"}}
 # Suites that only orchestrate subprocesses themselves (no jax in the parent).
-ORCHESTRATING = {"memory", "sharding", "xla_flags", "linalg", "external"}
+ORCHESTRATING = {"memory", "sharding", "xla_flags", "external"}
 # --quick runs these by default (the hang studies and the slow external scripts are left to the full run).
 QUICK_SUITES = ("tracker_3d", "kitti_car", "scale_batch", "stages", "tsweep", "dtype", "learned", "sharding")
 SUITE_TIMEOUT_S = {"smoke": 300, "quick": 240, "full": 3600}
@@ -610,6 +582,7 @@ SUITE_TIMEOUT_S = {"smoke": 300, "quick": 240, "full": 3600}
 EXTERNAL_ARGS = {
     "bench_nuscenes_metrics.py": {"quick": ["--scenes", "10", "--devkit-scenes", "1", "--repeat", "1"],
                                   "full": []},
+    "bench_core_tracker.py": {"quick": ["--scenes", "16", "--repeat", "1"], "full": []},
     "bench_track_batch.py": {"quick": ["--scenes", "16", "--repeat", "1", "--skip-full"], "full": []},
 }
 EXTERNAL_TIMEOUT_S = {"smoke": 60, "quick": 120, "full": 5400}
@@ -658,7 +631,7 @@ def _subprocess_records(label: str, cmd: list[str], timeout: float, env: dict) -
     return recs
 
 
-HANG_RETRIES = 2  # extra attempts of a worker that timed out (jaxlib 0.10.2 LAPACK pool deadlock)
+HANG_RETRIES = 1  # extra attempt of a worker that timed out (a hang, e.g. an XLA thread-pool deadlock)
 
 
 def _run_worker(suite: str, mode: str, timeout: float, extra: list[str] | None = None,
@@ -685,7 +658,6 @@ def run_suite_inprocess(name: str, ctx: Ctx, **kwargs) -> list[dict]:
     workers = {"rss_point": worker_rss_point, "shard_point": worker_shard_point,
                "jax_point": worker_jax_point}
     fn = SUITES.get(name) or workers[name]
-    common.install_linalg_variant()
     out = []
     try:
         for rec in fn(ctx, **kwargs):
@@ -707,9 +679,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--results", default=str(common.RESULTS_MD))
     parser.add_argument("--notes", default="", help="text (or @file) added to the RESULTS.md section")
     parser.add_argument("--inprocess", action="store_true", help="run suites in this process (no timeouts)")
-    parser.add_argument("--linalg", choices=("lapack", "pure"), default=None,
-                        help="lapack: jax's Cholesky/triangular solves as shipped (jaxlib 0.10.2 can hang); "
-                             "pure: the harness's pure-XLA small-matrix versions (see common.py)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--mode", help=argparse.SUPPRESS)
     parser.add_argument("--S", type=int, help=argparse.SUPPRESS)
@@ -717,8 +686,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--label", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     mode = args.mode or ("smoke" if args.smoke else "quick" if args.quick else "full")
-    if args.linalg:
-        os.environ[common.LINALG_ENV] = args.linalg  # inherited by every worker subprocess
     ctx = Ctx(mode, MODES[mode], [])
 
     if args.list:

@@ -247,7 +247,7 @@ def kitti_car_val(root: str | Path | None = None) -> tuple[Detections, dict] | N
     dets = Detections(**{f.name: np.asarray(getattr(dets, f.name)) for f in dataclasses.fields(dets)})
     frames = int(np.asarray(dets.frame_valid).sum())
     counts = dets.valid.sum(-1)[dets.frame_valid]
-    info = {"sequences": len(seqs), "frames": frames, "dets_per_frame_mean": float(counts.mean()),
+    info = {"sequences": len(seqs), "real_frames": frames, "dets_per_frame_mean": float(counts.mean()),
             "dets_per_frame_max": int(counts.max()), "classes": list(metas[0].classes) if metas else []}
     return dets, info
 

@@ -48,6 +48,8 @@ format:
   kitti_decimals: 2  # sAMOTA / MOTA in percent
 
 cache_dir: ${oc.env:MMOT_CACHE,.cache}/checkpoints  # <cache_dir>/<hash>/{checkpoints,train_metrics.json}
+# JAX's persistent compilation cache: a rerun skips the trackers' compiles (null: off).
+jax_cache_dir: ${oc.env:MMOT_CACHE,.cache}/jax
 progress: true  # tqdm over the rows (and the training bars)
 
 figures:

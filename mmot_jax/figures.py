@@ -171,7 +171,7 @@ def bev_track_plot(
     _draw_tracks(axes[-1], gt_tracks, style)
     axes[-1].set_title(f"ground truth ({len(gt_tracks)} ids)")
     for ax in axes:
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")  # "datalim" is refused on shared axes
         ax.set_xlabel("x [m]")
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel("y [m]")

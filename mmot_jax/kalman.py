@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 
 from mmot_jax.types import OBS_DIM, STATE_DIM
 
@@ -56,17 +55,87 @@ def symmetrise(a: jax.Array) -> jax.Array:
     return 0.5 * (a + jnp.swapaxes(a, -1, -2))
 
 
+def cholesky(a: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of small symmetric positive-definite matrices, unrolled in plain jnp ops.
+
+    Why not ``jnp.linalg.cholesky`` / ``solve_triangular``: on CPU they are LAPACK custom calls that
+    split their batch over XLA's own thread pool and wait for it; two of them running at once on a
+    2-thread pool deadlock (jaxlib 0.10.2, seen in the batched tracker). For the 9x9 / 11x11 matrices
+    of the filter the unrolled column loop is also faster than the per-matrix LAPACK calls.
+
+    Args:
+      a: [..., d, d] symmetric positive-definite (only the lower triangle is read).
+    Returns:
+      [..., d, d] lower-triangular L with L L^T = a.
+    """
+    d = a.shape[-1]
+    idx = jnp.arange(d)
+    cols: list[jax.Array] = []
+    for j in range(d):
+        s = a[..., :, j]
+        if j:
+            done = jnp.stack(cols, axis=-1)  # [..., d, j] the first j columns of L
+            s = s - jnp.sum(done * done[..., j : j + 1, :], axis=-1)
+        diag = jnp.sqrt(s[..., j])
+        col = jnp.where(idx > j, s / diag[..., None], 0.0)
+        cols.append(jnp.where(idx == j, diag[..., None], col))
+    return jnp.stack(cols, axis=-1)
+
+
+def solve_lower(factor: jax.Array, b: jax.Array) -> jax.Array:
+    """Forward substitution L X = B (unrolled; see :func:`cholesky` for why).
+
+    Args:
+      factor: [..., d, d] lower-triangular L.
+      b: [..., d, k] right-hand sides.
+    Returns:
+      [..., d, k] X.
+    """
+    d = factor.shape[-1]
+    rows: list[jax.Array] = []
+    for i in range(d):
+        r = b[..., i, :]
+        if i:
+            done = jnp.stack(rows, axis=-2)  # [..., i, k]
+            r = r - jnp.sum(factor[..., i, :i, None] * done, axis=-2)
+        rows.append(r / factor[..., i, i, None])
+    return jnp.stack(rows, axis=-2)
+
+
+def solve_lower_transpose(factor: jax.Array, b: jax.Array) -> jax.Array:
+    """Back substitution L^T X = B for a lower-triangular L (unrolled).
+
+    Args:
+      factor: [..., d, d] lower-triangular L.
+      b: [..., d, k] right-hand sides.
+    Returns:
+      [..., d, k] X.
+    """
+    d = factor.shape[-1]
+    rows: list[jax.Array] = [None] * d  # type: ignore[list-item]
+    for i in reversed(range(d)):
+        r = b[..., i, :]
+        if i < d - 1:
+            done = jnp.stack(rows[i + 1 :], axis=-2)  # [..., d-i-1, k]
+            r = r - jnp.sum(factor[..., i + 1 :, i, None] * done, axis=-2)
+        rows[i] = r / factor[..., i, i, None]
+    return jnp.stack(rows, axis=-2)
+
+
 def psd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     """Solve A X = B for a symmetric positive-definite A via symmetrisation + Cholesky.
 
     Args:
-      a: [d, d] symmetric positive-definite matrix.
-      b: [d, k] or [d] right-hand side.
+      a: [..., d, d] symmetric positive-definite matrix.
+      b: [..., d, k] or [..., d] right-hand side.
     Returns:
       X with the shape of b.
     """
-    factor = jnp.linalg.cholesky(symmetrise(a))
-    return jsl.cho_solve((factor, True), b)
+    vector = b.ndim == a.ndim - 1
+    rhs = b[..., None] if vector else b
+    factor = cholesky(symmetrise(a))
+    x = solve_lower_transpose(factor, solve_lower(factor, rhs))
+    return x[..., 0] if vector else x
 
 
 def mask_observation_cov(s: jax.Array, obs_mask: jax.Array) -> jax.Array:

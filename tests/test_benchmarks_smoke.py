@@ -100,3 +100,4 @@ def test_learned_flops_formula_counts_paper_sizes():
     flops = run.learned_flops_per_frame(ModelConfig(), n=128, m=256)
     # The pairwise MLPs of G2 and G3 dominate at N = 128, M = 256 (> 4 GFLOP per frame).
     assert flops["pairwise"] > 4e9 and flops["total"] > flops["pairwise"]
+

@@ -44,7 +44,7 @@ def test_mahalanobis_matches_scipy(n, m, masked):
     det[:, 3] = rng.uniform(-math.pi, math.pi, n)
     o_hat = rng.normal(size=(m, 9)) * 2
     o_hat[:, 3] = rng.uniform(-math.pi, math.pi, m)
-    S = np.stack([rand_spd(rng, 9) for _ in range(m)]).reshape(m, 9, 9)
+    S = np.array([rand_spd(rng, 9) for _ in range(m)]).reshape(m, 9, 9)
     mask = np.r_[np.ones(7), 0, 0] if masked else np.ones(9)
     rows = np.flatnonzero(mask)
     S_in = S.copy()

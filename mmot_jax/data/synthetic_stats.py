@@ -358,9 +358,10 @@ def markdown_report(stats: dict, title: str) -> str:
                          f"{_f(b['auc'])} |")
     lag = stats.get("features_lag")
     if lag:
-        lines += ["", f"Same object {lag['lag']} frames apart (re-association after a gap), AUC per class:", "",
-                  "| class | F3D AUC (lag 1) | F3D AUC (lag %d) | F2D AUC (lag 1) | F2D AUC (lag %d) |"
-                  % (lag["lag"], lag["lag"]), "|---|---|---|---|---|"]
+        k = lag["lag"]
+        lines += ["", f"Same object {k} frames apart (re-association after a gap), AUC per class:", "",
+                  f"| class | F3D AUC (lag 1) | F3D AUC (lag {k}) | F2D AUC (lag 1) | F2D AUC (lag {k}) |",
+                  "|---|---|---|---|---|"]
         for cname, g in lag["per_class"].items():
             one = fe["per_class"][cname]
             lines.append(f"| {cname} | {_f(one['f3d']['auc'])} | {_f(g['f3d']['auc'])} | "

@@ -167,6 +167,44 @@ def evaluate_row(cfg: DictConfig, ds: pipeline.Dataset, row_dir: Path, session: 
     return entry, table.to_json()
 
 
+def run_learned_map(model: Any, data_cfg: DictConfig, ds: pipeline.Dataset, params: Any, config: Any):
+    """:func:`mmot_jax.nn.run.run_learned_tracker` with scenes under ``lax.map`` instead of ``vmap``.
+
+    The same per-scene scan (:func:`mmot_jax.nn.learned_tracker.track_scene`) in one compiled call;
+    ``run.batch_mode=map`` (the default, as for the baselines) because the vmapped batch of long
+    KITTI sequences deadlocks on this XLA CPU build (see ``mmot_jax.pipeline.batched_tracker``).
+
+    Returns:
+      (TrackOutputs with NumPy leaves [S, T, M, ...], {"compile_s", "run_s"}).
+    """
+    from mmot_jax import tracker
+    from mmot_jax.nn import learned_tracker as lt
+    from mmot_jax.nn import run as nn_run
+
+    feats = nn_run.feature_inputs(data_cfg, ds, str(ds.split), train=False)
+    got = (feats.f3d_shape[0], feats.f3d_shape[1], feats.f2d_dim)
+    want = (model.cfg.f3d_channels, model.cfg.f3d_size, model.cfg.f2d_dim)
+    if got != want:
+        raise InputError(f"checkpoint: trained on features {want}, the data has {got}")
+    tracker.validate_detections(ds.dets, config)
+    dets = jax.tree.map(jax.numpy.asarray, ds.dets)
+    latents = jax.tree.map(jax.numpy.asarray, feats.latents)
+
+    def fn(p, d, mp, lat, fp):
+        def scene(xs):
+            return lt.track_scene(p, xs[0], config, model.cfg, mp, xs[1], feats.feature_fn, fp)
+
+        return jax.lax.map(scene, (d, lat))
+
+    args = (params, dets, model.params, latents, feats.feature_params)
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    t1 = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    t2 = time.perf_counter()
+    return jax.device_get(out), {"compile_s": t1 - t0, "run_s": t2 - t1}
+
+
 def track_row(
     cfg: DictConfig, spec: RowSpec, session: Session, progress: bool
 ) -> tuple[pipeline.Dataset, Any, dict]:
@@ -184,7 +222,10 @@ def track_row(
 
         entry, hit = cache.ensure_trained(cfg, str(cfg.cache_dir), progress)
         model = session.model(entry / cache.CHECKPOINTS).with_switches(spec.use_dc, spec.use_ti)
-        outputs, timing = nn_run.run_learned_tracker(model, cfg.data, ds, params, config)
+        if str(cfg.run.batch_mode) == "map":
+            outputs, timing = run_learned_map(model, cfg.data, ds, params, config)
+        else:
+            outputs, timing = nn_run.run_learned_tracker(model, cfg.data, ds, params, config)
         info.update(
             checkpoint=str(entry / cache.CHECKPOINTS),
             checkpoint_cached=hit,
@@ -231,6 +272,17 @@ def _title(table: str, cfg: DictConfig) -> str:
     return template.format(split=cfg.data.get("split", ""), iou=cfg.kitti.iou_threshold)
 
 
+def enable_compilation_cache(path: str | None) -> None:
+    """Turn on JAX's persistent compilation cache at ``path`` (None: leave JAX's setting alone).
+
+    Every row compiles its own tracker (the static config differs), ~2-20 s each on a loaded 2-core
+    machine; with the cache a rerun loads them instead.
+    """
+    if path:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(path))
+
+
 def run_ablation(cfg: DictConfig, compose_row: ComposeRow, out_dir: str | Path) -> dict:
     """The ablation job (see the module docstring).
 
@@ -244,6 +296,7 @@ def run_ablation(cfg: DictConfig, compose_row: ComposeRow, out_dir: str | Path) 
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
+    enable_compilation_cache(cfg.get("jax_cache_dir"))
     kitti = is_kitti(cfg)
     layout = table_layout(cfg)
     rows = distinct_rows(layout)

@@ -14,8 +14,9 @@ materialised. ``tests/test_nn_modules.py`` checks this against a naive ``nn.Conv
 Training evaluates the head on a padded list of the recorded pairs only (``head_rows``), never on the
 dense N x M grid of mostly empty track slots.
 
-Tracks store the track-side projections of their last matched detection (:class:`TrackEncoding`),
-never the raw [C, S, S] feature, so a frame costs one [N, M, K] add + the small MLP.
+Tracks keep the projections of their last matched detection, never the raw [C, S, S] feature: the
+core tracker stores the detection's :class:`DetectionEncoding` row (4K + 1 floats) and the cost uses
+its track-side halves (:func:`track_encoding`), so a frame costs one [N, M, K] add + the small MLP.
 """
 
 from __future__ import annotations

@@ -1,0 +1,35 @@
+# python experiments/sweep.py [sweep=threshold] [data=small] hydra.run.dir=OUT
+#   -> OUT/sweep.json (every grid point's metrics, the best point overall and per class, timings of the
+#      vmapped call vs the point-by-point loop, their equality), OUT/sweep.md, OUT/sweep.csv, OUT/sweep.png
+# python experiments/sweep.py -m sweep=margins train.c_contr=3,6,9 [hydra/launcher=joblib]
+#   -> one job per margin value, each retraining G3 and sweeping T with the learned modules
+# python experiments/sweep.py sweep=summarize sweep.dir=MULTIRUN_DIR hydra.run.dir=OUT
+#   -> OUT/summary.{json,md,csv}, OUT/summary_heatmap.png (e.g. T x C_contr -> AMOTA)
+# Options of the sweep group: conf/sweep/*.yaml (threshold, gate_score, centre_gates, margins,
+# summarize; optuna and the launchers in conf/hydra/launcher/ need their Hydra plugins).
+defaults:
+  - data: small
+  - tracker: mahalanobis
+  - covariance: estimate
+  - model: learned
+  - train: quick
+  - sweep: threshold
+  - _self_
+
+# Training examples for sweep.learned=true (as conf/train.yaml).
+pairs:
+  match_radius: 2.0  # metres: GT association radius of the pair labels and of the G4 targets
+  record_gate: 22.0  # record a pair iff its Mahalanobis distance < this (2 T)
+
+run:
+  batch_mode: map  # scenes inside each grid point: lax.map (as conf/track.yaml) | vmap
+progress: false  # tqdm over the grid points' evaluations
+
+output:
+  dir: null  # null: the Hydra run dir (hydra.run.dir=OUT)
+  decimals: 3  # AMOTA etc. in the Markdown tables
+  files: {json: sweep.json, markdown: sweep.md, csv: sweep.csv, figure: sweep.png}
+  summary_files: {json: summary.json, markdown: summary.md, csv: summary.csv, figure: summary_heatmap.png}
+  style: {width_in: 8.0, height_in: 5.0, dpi: 100}
+  checkpoints: checkpoints  # sweep.learned: OUT/<sweep.train_dir>/checkpoints (mmot_jax.nn.run.run_train)
+  metrics: train_metrics.json

@@ -1,0 +1,12 @@
+# A 2-D grid: threshold T x detection min score (both traced leaves), heatmap of AMOTA.
+mode: grid
+learned: false
+axes:
+  threshold: {start: 4.0, stop: 20.0, num: 9}
+  min_score: [0.0, 0.05, 0.1, 0.2, 0.3]
+chunk_size: null
+pointwise: true
+train_dir: train
+dir: null
+job_key: train.c_contr
+metric: amota

@@ -1,0 +1,11 @@
+# Collect the sweep.json of every job of a multirun into one table + heatmap (rows: job_key, columns:
+# the jobs' 1-D in-job grid, e.g. T).   python experiments/sweep.py sweep=summarize sweep.dir=MULTIRUN_DIR
+mode: summarize
+learned: false
+axes: {}
+chunk_size: null
+pointwise: false
+train_dir: train
+dir: ???  # the multirun folder (hydra.sweep.dir of the -m run)
+job_key: train.c_contr
+metric: amota

@@ -1,0 +1,13 @@
+# The Mahalanobis threshold T: 64 values, one compiled vmapped call over T x scenes, every point
+# evaluated (nuScenes AMOTA overall + per class), plus the same points one by one for the timing and
+# the equality check.
+mode: grid  # grid: track + evaluate a parameter grid | summarize: collect a multirun (conf/sweep/summarize.yaml)
+learned: false  # true: track with the learned modules (trained first unless model.checkpoint is set)
+axes:  # axis -> list of values or {start, stop, num} (inclusive); several axes = their Cartesian product
+  threshold: {start: 1.0, stop: 32.0, num: 64}
+chunk_size: null  # null: vmap the whole grid at once; k: lax.map over chunks of k points (less memory)
+pointwise: true  # also run the points one by one (timing + bitwise equality in sweep.json)
+train_dir: train  # learned: where the modules are trained, inside the run dir
+dir: null  # summarize only: the multirun folder
+job_key: train.c_contr  # summarize only: the multirun override along the heatmap's rows
+metric: amota  # summarize only: the overall metric of the cells

@@ -1,0 +1,184 @@
+"""The ablation job end to end on the tiny world (small modules, few epochs), as the command runs it.
+
+Independent checks: a baseline row equals running experiments/track.py + experiments/evaluate.py for
+that row's groups separately; a rerun with the same cache trains nothing and reproduces the tables.
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from mmot_jax.classes import NUSCENES_CLASSES
+from mmot_jax.experiments_lib import ablation, ablation_cache, ablation_tables
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = str(REPO / "conf")
+# The tiny world and JAX's compiled programs are shared with other test runs (repo .cache/, ignored
+# by git): neither decides what these tests check. The checkpoint cache is fresh per test session.
+SHARED_CACHE = REPO / ".cache"
+DATA = ["data=tiny", f"data.cache_dir={SHARED_CACHE / 'worlds'}"]
+# modules small enough to train in seconds, 2 + 2 epochs
+SMALL = ["train=quick", "model.g1_hidden=32", "model.conv_channels=16", "model.mlp_hidden=16"]
+# a cut-down layout: two baselines, one learned mode with two switch settings (one training)
+ROWS = ["tables.table1=[pt_baseline,centerpoint,ours_3d]", "tables.table4=[pt_baseline,ours_3d_dc,ours_3d]"]
+TABLE1_ROWS = ["ab3dmot", "pt_baseline", "centerpoint", "ours_3d", "ours_2d3d"]
+TABLE4_ROWS = [
+    "pt_baseline", "ours_3d_dc", "ours_3d_ti", "ours_3d", "ours_2d3d_dc", "ours_2d3d_ti", "ours_2d3d"
+]
+
+
+def _env(cache: Path) -> dict:
+    env = dict(os.environ, MMOT_CACHE=str(cache), JAX_PLATFORMS="cpu", OPENBLAS_NUM_THREADS="1")
+    # the separate track.py run below reuses the ablation's compiled trackers (same HLO, same code)
+    env["JAX_COMPILATION_CACHE_DIR"] = str(SHARED_CACHE / "jax")
+    return env
+
+
+def _run(script: str, args: list[str], env: dict) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, str(REPO / "experiments" / script), *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ablation")
+    cache = root / "cache"
+    env = _env(cache)
+    args = [*DATA, *SMALL, *ROWS, "progress=false", f"jax_cache_dir={SHARED_CACHE / 'jax'}"]
+    first = _run("ablation.py", [*args, f"hydra.run.dir={root / 'run1'}"], env)
+    second = _run("ablation.py", [*args, f"hydra.run.dir={root / 'run2'}"], env)
+    return {"root": root, "cache": cache, "env": env, "stdout": first.stdout, "rerun_stdout": second.stdout}
+
+
+def _tables(run_dir: Path) -> dict:
+    return json.loads((run_dir / "tables.json").read_text())
+
+
+def test_tables_json_schema_and_files(job):
+    run = job["root"] / "run1"
+    tables = _tables(run)
+    assert list(tables) == ["table1", "table4"]
+    assert list(tables["table1"]) == ["pt_baseline", "centerpoint", "ours_3d"]
+    assert list(tables["table4"]) == ["pt_baseline", "ours_3d_dc", "ours_3d"]
+    for table in tables.values():
+        for entry in table.values():
+            assert list(entry) == ["overall", *NUSCENES_CLASSES]
+            for value in entry.values():
+                assert value is None or 0.0 <= value <= 1.0
+            assert entry["overall"] is not None
+    # a row shared by both tables ran once: same numbers in both
+    assert tables["table1"]["ours_3d"] == tables["table4"]["ours_3d"]
+    for name in ("table1.md", "table4.md", "table1.csv", "table4.csv", "config.yaml", "ablation_summary.json",
+                 "tables.json"):
+        assert (run / name).stat().st_size > 0
+    md = (run / "table1.md").read_text()
+    assert "| Method | overall | bicycle" in md and "CenterPoint-style" in md and "Ours 3D (DC+TI)" in md
+    assert md in job["stdout"]  # the tables are printed at the end
+    csv_lines = (run / "table4.csv").read_text().splitlines()
+    assert len(csv_lines) == 1 + 3 and csv_lines[0].startswith("row,method,overall,bicycle")
+    summary = json.loads((run / "ablation_summary.json").read_text())
+    figs = [Path(p).name for p in summary["figures"]]
+    assert {"bars_table1.png", "bars_table4.png", "train_loss.png"} <= set(figs)
+    for p in summary["figures"]:
+        assert Path(p).stat().st_size > 0
+    # the learned rows' switches reached the tracker
+    assert summary["rows"]["ours_3d_dc"]["use_ti"] is False and summary["rows"]["ours_3d"]["use_ti"] is True
+
+
+def test_row_equals_separate_track_and_evaluate(job, tmp_path):
+    """centerpoint row == experiments/track.py tracker=centerpoint + experiments/evaluate.py."""
+    env = job["env"]
+    track_dir = tmp_path / "track"
+    _run("track.py", [*DATA, "tracker=centerpoint", f"hydra.run.dir={track_dir}"], env)
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="ablation", overrides=DATA)
+    gt = ablation._gt_path(cfg.data)
+    eval_dir = tmp_path / "eval"
+    _run("evaluate.py", ["data=nuscenes_json", f"data.gt={gt}", f"results={track_dir / 'results.json'}",
+                         f"hydra.run.dir={eval_dir}"], env)
+    metrics = json.loads((eval_dir / "metrics.json").read_text())
+    row = _tables(job["root"] / "run1")["table1"]["centerpoint"]
+    assert row["overall"] == pytest.approx(metrics["overall"]["amota"], abs=1e-9)
+    for c in NUSCENES_CLASSES:
+        want = metrics["per_class"][c]["amota"]
+        got = row[c]
+        assert (got is None and (want is None or math.isnan(want))) or got == pytest.approx(want, abs=1e-9)
+
+
+def test_rerun_uses_the_cached_checkpoint(job):
+    first = json.loads((job["root"] / "run1" / "ablation_summary.json").read_text())
+    second = json.loads((job["root"] / "run2" / "ablation_summary.json").read_text())
+    assert first["rows"]["ours_3d"]["checkpoint_cached"] is False
+    assert first["rows"]["ours_3d_dc"]["checkpoint_cached"] is True  # same mode, trained once
+    assert second["rows"]["ours_3d"]["checkpoint_cached"] is True
+    assert second["rows"]["ours_3d"]["checkpoint"] == first["rows"]["ours_3d"]["checkpoint"]
+    entries = [p for p in (job["cache"] / "checkpoints").iterdir() if not p.name.startswith(".")]
+    assert len(entries) == 1 and not entries[0].name.endswith(ablation_cache.PARTIAL_SUFFIX)
+    assert _tables(job["root"] / "run2") == _tables(job["root"] / "run1")
+
+
+def _compose(overrides):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(config_name="ablation", overrides=overrides)
+
+
+def test_default_layouts_and_every_row_composes():
+    cfg = _compose([])
+    assert cfg.data.preset == "medium"
+    assert ablation.table_layout(cfg) == {"table1": TABLE1_ROWS, "table4": TABLE4_ROWS}
+    kitti = _compose(["data=kitti"])
+    assert list(ablation.table_layout(kitti)) == ["table3"]
+    rows = {p.stem for p in (REPO / "conf" / "experiment").glob("*.yaml")}
+    assert set(TABLE1_ROWS + TABLE4_ROWS) <= rows
+    for row in sorted(rows):
+        for base in ([], ["data=kitti", "data.category=Cyclist"]):
+            c = _compose([*base, f"+experiment={row}"])
+            spec = ablation.row_spec(row, c)
+            assert spec.label and spec.label != row
+            if spec.learned:
+                assert c.tracker.distance == "mahalanobis" and c.model.mode in ("3d", "2d3d")
+    assert _compose(["+experiment=ab3dmot"]).tracker.distance == "iou"
+    ti = ablation.row_spec("ours_2d3d_ti", _compose(["+experiment=ours_2d3d_ti"]))
+    assert (ti.learned, ti.use_dc, ti.use_ti) == (True, False, True)
+
+
+def test_checkpoint_key_covers_what_determines_the_weights():
+    base = _compose(["+experiment=ours_3d"])
+    key = ablation_cache.checkpoint_key(ablation_cache.training_config(base, progress=False))
+
+    def key_of(overrides, progress=False):
+        cfg = _compose(["+experiment=ours_3d", *overrides])
+        return ablation_cache.checkpoint_key(ablation_cache.training_config(cfg, progress))
+
+    # tracking-only settings leave the key alone
+    assert key_of([], progress=True) == key
+    assert key_of(["data.split=test"]) == key
+    assert key_of(["+experiment=ours_3d_dc"]) == key  # switches act at tracking time
+    # the data, seed, model and training settings change it
+    for change in (["data=small"], ["data.seed=1"], ["train.seed=3"], ["train.c_contr=4.0"],
+                   ["model.mode=2d3d"], ["model.conv_channels=8"], ["covariance=pt2020"]):
+        assert key_of(change) != key, change
+
+
+def test_markdown_and_kitti_rows_by_hand():
+    table = {"a": {"overall": 0.5, "car": 0.25, "bus": None}, "b": {"overall": 0.125, "car": float("nan")}}
+    md = ablation_tables.to_markdown(table, {"a": "Method A"}, "T", 3)
+    assert md.splitlines()[2] == "| Method | overall | car | bus |"
+    assert "| Method A | 0.500 | 0.250 | – |" in md and "| b | 0.125 | – | – |" in md
+    per_category = {"Car": {"sAMOTA": 90.0, "MOTA": 80.0}, "Cyclist": {"sAMOTA": 70.0, "MOTA": None}}
+    row = ablation_tables.kitti_row(per_category)
+    assert row == {"sAMOTA": 80.0, "MOTA": 80.0, "Car": {"sAMOTA": 90.0, "MOTA": 80.0},
+                   "Cyclist": {"sAMOTA": 70.0, "MOTA": None}}
+    md3 = ablation_tables.to_markdown({"x": row}, {}, "III", 2, kitti=True)
+    assert "| x | 90.00 | 80.00 | 70.00 | – | 80.00 | 80.00 |" in md3
+    assert ablation.distinct_rows({"t1": ["a", "b"], "t4": ["b", "c", "a"]}) == ["a", "b", "c"]
+    assert OmegaConf.is_config(_compose([]).figures)
