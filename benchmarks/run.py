@@ -668,6 +668,11 @@ def run_suite_inprocess(name: str, ctx: Ctx, **kwargs) -> list[dict]:
     return out
 
 
+def _read_notes(arg: str) -> str:
+    """``--notes`` text, or the contents of the file after '@'."""
+    return Path(arg[1:]).read_text() if arg.startswith("@") else arg
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, <= ~2 minutes")
@@ -678,6 +683,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--no-write", action="store_true", help="do not append to RESULTS.md")
     parser.add_argument("--results", default=str(common.RESULTS_MD))
     parser.add_argument("--notes", default="", help="text (or @file) added to the RESULTS.md section")
+    parser.add_argument("--from-jsonl", default="",
+                        help="comma-separated saved JSON-line files: write them to RESULTS.md, run nothing")
     parser.add_argument("--inprocess", action="store_true", help="run suites in this process (no timeouts)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--mode", help=argparse.SUPPRESS)
@@ -702,6 +709,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
             kwargs = {"s_n": args.S, "n": args.N, "label": args.label}
         return run_suite_inprocess(args.worker, ctx, **kwargs)
 
+    if args.from_jsonl:
+        for path in args.from_jsonl.split(","):
+            for rec in common.parse_json_lines(Path(path).read_text()):
+                common.emit(rec, ctx.sink)
+        if not args.no_write:
+            notes = f"Records collected from saved runs ({args.from_jsonl}), mode `{mode}`."
+            if args.notes:
+                notes += "\n\n" + _read_notes(args.notes)
+            common.append_results(ctx.sink, common.machine_description(), f"run.py {mode} (collected)",
+                                  Path(args.results), notes)
+        return ctx.sink
     default = QUICK_SUITES if mode in ("quick", "smoke") else tuple(SUITES)
     names = [n for n in (args.only.split(",") if args.only else default) if n]
     names = [n for n in names if n not in set(args.skip.split(","))]
@@ -723,8 +741,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                  f"{' --' + mode if mode != 'full' else ''}`. frames/s = real scene-frames per steady second "
                  "(median of repeats, compile excluded).")
         if args.notes:
-            extra = Path(args.notes[1:]).read_text() if args.notes.startswith("@") else args.notes
-            notes += "\n\n" + extra
+            notes += "\n\n" + _read_notes(args.notes)
         common.append_results(ctx.sink, machine, f"run.py {mode}", Path(args.results), notes)
     return ctx.sink
 

@@ -133,10 +133,9 @@ def _hand_case():
 
 def test_estimate_hand_computed():
     dets, gts, metas = _hand_case()
-    with pytest.warns(UserWarning, match="pooled"):
-        cov = covariance.estimate(
-            dets, gts, metas, ("car", "bus"), has_velocity=True, p0_velocity="pt", min_samples=2
-        )
+    cov = covariance.estimate(
+        dets, gts, metas, ("car", "bus"), has_velocity=True, p0_velocity="pt", min_samples=2
+    )
     r = np.diag(cov.R[0])
     # x errors [.1,-.1,.1,-.1,.2,.2,.2,.2]: mean .1, squared deviations sum .12 over 8
     assert r[0] == pytest.approx(0.015, abs=1e-7)
@@ -153,9 +152,9 @@ def test_estimate_hand_computed():
     # frame-to-frame change of the x error: A (-.2, .2, -.2), B (0, 0, 0): E[x^2] = .02, mean -.2/6
     assert p0[7] == pytest.approx(0.02 - (0.2 / 6) ** 2, rel=1e-5)
     assert cov.counts["car"]["err"] == 8
-    # class "bus" has no samples: every statistic is the pooled one (= car's here), counted
+    # class "bus" is absent (no detection, no GT): the pooled statistics (= car's here), no warning
     np.testing.assert_allclose(cov.R[1], cov.R[0])
-    assert {f.split(":")[0] for f in cov.fallbacks} == {"bus"}
+    assert cov.absent == ("bus",) and cov.fallbacks == ()
     np.testing.assert_array_equal(cov.obs_mask, np.ones(9))
 
 
@@ -184,13 +183,24 @@ def test_estimate_options_gt_motion_raw_yaw_no_velocity():
         covariance.estimate(dets, gts, metas, ("car",), has_velocity=False, yaw_residual="nope")
 
 
+def test_estimate_too_few_samples_warns_and_falls_back():
+    dets, gts, metas = _hand_case()
+    # car has 8 matched pairs < 100: pooled (car only, also < 100) -> default_variance, warned + counted
+    with pytest.warns(UserWarning, match="pooled"):
+        cov = covariance.estimate(
+            dets, gts, metas, ("car",), has_velocity=False, min_samples=100, default_variance=0.5
+        )
+    np.testing.assert_allclose(np.diag(cov.R[0])[:7], 0.5)
+    np.testing.assert_allclose(np.diag(cov.Q[0])[:4], 0.5)
+    assert "car:err" in cov.fallbacks and "car:accel" in cov.fallbacks and cov.absent == ()
+
+
 def test_estimate_empty_split_uses_default():
     dets, gts, metas = _hand_case()
     dets = dets.replace(valid=np.zeros_like(dets.valid))
     gts = [SceneGT(g.box, g.vel, g.track_id, g.label, np.zeros_like(g.valid)) for g in gts]
-    with pytest.warns(UserWarning):
-        cov = covariance.estimate(dets, gts, metas, ("car",), has_velocity=False, default_variance=0.5)
-    assert np.all(np.isfinite(cov.R)) and np.diag(cov.R[0])[0] == 0.5
+    cov = covariance.estimate(dets, gts, metas, ("car",), has_velocity=False, default_variance=0.5)
+    assert np.all(np.isfinite(cov.R)) and np.diag(cov.R[0])[0] == 0.5 and cov.absent == ("car",)
 
 
 def test_write_and_load_file_round_trip(tmp_path):

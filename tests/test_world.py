@@ -317,3 +317,50 @@ def test_ensure_split_caches_atomically(tmp_path):
     changed = world.ensure_split({**data, "world": {"detector": {"r_scale": 0.5}}})
     assert changed["dir"] not in (first["dir"], other["dir"])
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
+
+
+# ---------------------------------------------------------------------------------------------
+# Configs and the statistics report
+
+
+@pytest.mark.parametrize("preset", ["tiny", "small", "medium", "nuscenes"])
+def test_data_presets_compose(preset):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose(config_name="world_stats", overrides=[f"data={preset}"])
+        mw = compose(config_name="make_world", overrides=[f"preset={preset}"])
+    assert cfg.data.name == "world" and cfg.data.preset == preset and cfg.data.split == "val"
+    p, wcfg = world.preset_config(cfg.data.preset, dict(cfg.data.world))
+    assert set(p.scenes) == set(world.SPLITS) and wcfg.frames == 40
+    assert mw.preset == preset and list(mw.splits) == list(world.SPLITS)
+
+
+def test_auc_matches_pairwise_count():
+    from mmot_jax.data.synthetic_stats import _auc
+
+    rng = np.random.default_rng(0)
+    pos, neg = rng.integers(0, 5, 40).astype(float), rng.integers(0, 6, 30).astype(float)
+    brute = np.mean([(p > n) + 0.5 * (p == n) for p in pos for n in neg])
+    assert math.isclose(_auc(pos, neg), brute, rel_tol=1e-12)
+
+
+def test_world_stats_end_to_end(tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, str(REPO / "experiments" / "world_stats.py"), "data=tiny",
+                           f"data.cache_dir={tmp_path / 'cache'}", f"hydra.run.dir={tmp_path / 'out'}"],
+                          capture_output=True, text=True, timeout=600, env=env, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert (tmp_path / "out" / "stats.md").read_text().startswith("# World tiny / val")
+    det = stats["detector"]
+    assert 0 < det["recall@0.3"] <= det["recall@0.1"] <= det["recall@0.0"] <= 1
+    assert det["precision@0.0"] <= det["precision@0.3"]
+    car = det["per_class"]["car"]
+    # measured error std: at least the configured base, at most its range/occlusion growth
+    base = car["pos_err_std_configured_base"]
+    assert base <= car["pos_err_std"][0] <= 2.2 * base
+    assert abs(car["yaw_err_std_with_flips"] - car["yaw_err_std_configured"]) < 0.2
+    probe = stats["probe"]
+    assert 0.55 < probe["auc_f3d+f2d"] < 0.95  # informative, far from a trivial flag
+    assert stats["features"]["f3d"]["auc"] > 0.6

@@ -1,6 +1,8 @@
 # CenterPoint-style tracker: scale every per-class centre gate of conf/tracker/centerpoint.yaml.
 defaults:
+  - sweep_schema
   - override /tracker: centerpoint
+  - _self_
 mode: grid
 learned: false
 axes:

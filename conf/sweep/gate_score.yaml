@@ -1,4 +1,7 @@
 # A 2-D grid: threshold T x detection min score (both traced leaves), heatmap of AMOTA.
+defaults:
+  - sweep_schema
+  - _self_
 mode: grid
 learned: false
 axes:

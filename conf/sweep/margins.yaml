@@ -2,6 +2,9 @@
 # train.c_pos / train.c_neg, then sweep T with them (vmapped) on the val split.
 #   python experiments/sweep.py -m sweep=margins train.c_contr=3,6,9 [hydra/launcher=joblib]
 #   python experiments/sweep.py sweep=summarize sweep.dir=<the multirun dir>
+defaults:
+  - sweep_schema
+  - _self_
 mode: grid
 learned: true
 axes:

@@ -1,6 +1,9 @@
 # The Mahalanobis threshold T: 64 values, one compiled vmapped call over T x scenes, every point
 # evaluated (nuScenes AMOTA overall + per class), plus the same points one by one for the timing and
 # the equality check.
+defaults:
+  - sweep_schema
+  - _self_
 mode: grid  # grid: track + evaluate a parameter grid | summarize: collect a multirun (conf/sweep/summarize.yaml)
 learned: false  # true: track with the learned modules (trained first unless model.checkpoint is set)
 axes:  # axis -> list of values or {start, stop, num} (inclusive); several axes = their Cartesian product

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -297,6 +298,9 @@ def run_ablation(cfg: DictConfig, compose_row: ComposeRow, out_dir: str | Path) 
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     enable_compilation_cache(cfg.get("jax_cache_dir"))
+    # orbax logs every checkpoint save at INFO through absl: dozens of lines per training that would
+    # bury the progress bar and the tables
+    logging.getLogger("absl").setLevel(logging.WARNING)
     kitti = is_kitti(cfg)
     layout = table_layout(cfg)
     rows = distinct_rows(layout)

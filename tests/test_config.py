@@ -1,0 +1,230 @@
+"""The Hydra config tree: every config composes, and the schemas (mmot_jax.config) reject bad input.
+
+- every entry point's primary config x every option of each of its groups composes (real conf/);
+- every group file validates against its schema (OmegaConf merge onto the structured schema);
+- a typo'd key and a wrong type fail at composition with Hydra's error, both for a group file with a
+  typo and for a command-line override;
+- the launcher / sweeper configs compose (submitit local + Slurm with the installed plugin; Ray and
+  Optuna only where their plugins are installed, skipped otherwise).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+from hydra import compose, initialize_config_dir
+from hydra.errors import HydraException
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from mmot_jax import config as schemas
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+PRIMARIES = sorted(p.stem for p in CONF.glob("*.yaml"))
+# Group files that need an optional Hydra plugin to compose, with the plugin's module.
+NEEDS_PLUGIN = {("sweep", "optuna"): "hydra_plugins.hydra_optuna_sweeper"}
+LAUNCHERS = {  # hydra/launcher option -> plugin module (None: Hydra's own)
+    "basic": None,
+    "joblib": "hydra_plugins.hydra_joblib_launcher",
+    "local_parallel": "hydra_plugins.hydra_joblib_launcher",
+    "submitit_local": "hydra_plugins.hydra_submitit_launcher",
+    "submitit_slurm": "hydra_plugins.hydra_submitit_launcher",
+    "slurm_example": "hydra_plugins.hydra_submitit_launcher",
+    "ray_local": "hydra_plugins.hydra_ray_launcher",
+}
+COMPOSE_ERRORS = (HydraException, OmegaConfBaseException)
+
+# Which schema describes which group file (every group file of a schema'd group must be listed).
+FILE_SCHEMAS = {
+    "tracker": {name: schemas.TrackerSchema for name in ("mahalanobis", "centerpoint", "iou", "giou")},
+    "covariance": {"estimate": schemas.CovarianceEstimateSchema, "file": schemas.CovarianceFileSchema,
+                   "pt2020": schemas.CovariancePresetSchema},
+    "data": {**{n: schemas.DataWorldSchema for n in ("tiny", "small", "medium", "nuscenes")},
+             "kitti": schemas.DataKittiSchema, "nuscenes_json": schemas.DataNuscenesJsonSchema},
+    "model": {"learned": schemas.ModelLearnedSchema, "none": schemas.ModelNoneSchema},
+    "train": {"paper": schemas.TrainSchema, "quick": schemas.TrainSchema},
+    "sweep": {n: schemas.SweepSchema for n in ("threshold", "gate_score", "centre_gates", "margins",
+                                                 "summarize")},
+}
+GLOBAL_FILES = {("sweep", "optuna")}  # @package _global_: validated through the file it includes
+
+
+def _has(module: str | None) -> bool:
+    return module is None or importlib.util.find_spec(module) is not None
+
+
+def _groups(primary: str) -> list[str]:
+    """Config groups named in a primary config's defaults list."""
+    defaults = yaml.safe_load((CONF / f"{primary}.yaml").read_text()).get("defaults", [])
+    return [next(iter(d)) for d in defaults if isinstance(d, dict) and not next(iter(d)).startswith("override")]
+
+
+def _options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+def _cases() -> list[tuple[str, str, str]]:
+    cases = []
+    for primary in PRIMARIES:
+        for group in _groups(primary):
+            cases += [(primary, group, option) for option in _options(group)]
+    return cases
+
+
+@pytest.mark.parametrize(("primary", "group", "option"), _cases())
+def test_every_config_composes(primary: str, group: str, option: str) -> None:
+    plugin = NEEDS_PLUGIN.get((group, option))
+    if plugin and not _has(plugin):
+        pytest.skip(f"{group}={option} needs {plugin}")
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name=primary, overrides=[f"{group}={option}"])
+    assert group in cfg
+
+
+@pytest.mark.parametrize("row", _options("experiment"))
+def test_ablation_rows_compose(row: str) -> None:
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="ablation", overrides=[f"+experiment={row}"])
+    assert "row" in cfg and "tracker" in cfg
+
+
+@pytest.mark.parametrize("launcher", sorted(LAUNCHERS))
+def test_launchers_compose(launcher: str) -> None:
+    if not _has(LAUNCHERS[launcher]):
+        pytest.skip(f"hydra/launcher={launcher} needs {LAUNCHERS[launcher]}")
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="sweep", overrides=[f"hydra/launcher={launcher}", "sweep=margins"],
+                      return_hydra_config=True)
+    assert "_target_" in cfg.hydra.launcher
+    if launcher == "slurm_example":
+        assert cfg.hydra.launcher.cpus_per_task == 8 and "slurm" in cfg.hydra.launcher._target_.lower()
+
+
+def test_optuna_sweeper_composes() -> None:
+    if not _has(NEEDS_PLUGIN[("sweep", "optuna")]):
+        pytest.skip("hydra-optuna-sweeper is not installed (optional extra)")
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="sweep", overrides=["sweep=optuna"], return_hydra_config=True)
+    assert cfg.sweep.learned and "optuna" in cfg.hydra.sweeper._target_.lower()
+
+
+@pytest.mark.parametrize(("group", "option"), [(g, o) for g in FILE_SCHEMAS for o in _options(g)])
+def test_group_file_matches_schema(group: str, option: str) -> None:
+    if (group, option) in GLOBAL_FILES:
+        pytest.skip("a _global_ file: composed in test_optuna_sweeper_composes")
+    assert option in FILE_SCHEMAS[group], f"conf/{group}/{option}.yaml has no schema in mmot_jax/config.py"
+    node = OmegaConf.load(CONF / group / f"{option}.yaml")
+    node.pop("defaults", None)
+    if group == "train" and option == "quick":  # its own defaults pull in paper.yaml
+        node = OmegaConf.merge(OmegaConf.load(CONF / "train" / "paper.yaml"), node)
+    merged = OmegaConf.merge(OmegaConf.structured(FILE_SCHEMAS[group][option]), node)
+    assert set(node) <= set(merged)
+
+
+def test_schemas_are_registered() -> None:
+    from hydra.core.config_store import ConfigStore
+
+    repo = ConfigStore.instance().repo
+    for group, name, _ in schemas.SCHEMAS:
+        assert f"{name}.yaml" in repo[group], (group, name)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad keys and types fail at composition (a copy of conf/ with the schema lines in its group files,
+# so the test checks the schemas whether or not the real group files carry the lines yet).
+
+
+def _schema_name(cls: type) -> str:
+    return next(name for _, name, node in schemas.SCHEMAS if node is cls)
+
+
+@pytest.fixture(scope="module")
+def schema_conf(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("conf") / "conf"
+    shutil.copytree(CONF, root)
+    for group, files in FILE_SCHEMAS.items():
+        for option, cls in files.items():
+            path = root / group / f"{option}.yaml"
+            text = path.read_text()
+            line = f"  - {_schema_name(cls)}\n"
+            if line in text:
+                continue
+            if "defaults:\n" in text:
+                text = text.replace("defaults:\n", "defaults:\n" + line, 1)
+                if "- _self_" not in text:
+                    text = text.replace("defaults:\n" + line, "defaults:\n" + line + "  - _self_\n", 1)
+            else:
+                text = "defaults:\n" + line + "  - _self_\n" + text
+            path.write_text(text)
+    return root
+
+
+def _compose(conf: Path, primary: str, overrides: list[str]):
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        return compose(config_name=primary, overrides=overrides)
+
+
+@pytest.mark.parametrize(("primary", "group", "option"), [c for c in _cases() if (c[1], c[2]) not in GLOBAL_FILES])
+def test_every_config_composes_with_schemas(schema_conf: Path, primary: str, group: str, option: str) -> None:
+    cfg = _compose(schema_conf, primary, [f"{group}={option}"])
+    assert OmegaConf.get_type(cfg, group) is not dict or group not in FILE_SCHEMAS
+
+
+@pytest.mark.parametrize(
+    ("primary", "override", "word"),
+    [
+        ("track", "+tracker.thresold=3", "thresold"),
+        ("track", "+covariance.min_sample=3", "min_sample"),
+        ("track", "+data.categroy=Car", "categroy"),
+        ("train", "+model.g1_hiden=3", "g1_hiden"),
+        ("train", "+train.c_contra=3", "c_contra"),
+        ("sweep", "+sweep.chunk=3", "chunk"),
+    ],
+)
+def test_typo_key_fails(schema_conf: Path, primary: str, override: str, word: str) -> None:
+    with pytest.raises(COMPOSE_ERRORS, match=word):
+        _compose(schema_conf, primary, [override])
+
+
+@pytest.mark.parametrize(
+    ("primary", "override", "word"),
+    [
+        ("track", "tracker.threshold=eleven", "threshold"),
+        ("track", "tracker.max_age=2.5", "max_age"),
+        ("track", "data.has_velocity=maybe", "has_velocity"),
+        ("train", "train.c_contr=big", "c_contr"),
+        ("train", "train.stage1_epochs=many", "stage1_epochs"),
+        ("sweep", "sweep.pointwise=sometimes", "pointwise"),
+    ],
+)
+def test_wrong_type_fails(schema_conf: Path, primary: str, override: str, word: str) -> None:
+    with pytest.raises(COMPOSE_ERRORS, match=word):
+        _compose(schema_conf, primary, [override])
+
+
+def test_typo_in_a_group_file_fails(schema_conf: Path) -> None:
+    bad = schema_conf / "tracker" / "typo.yaml"
+    bad.write_text("defaults:\n  - tracker_schema\n  - _self_\ndistance: mahalanobis\nthresold: 9.0\n")
+    try:
+        with pytest.raises(COMPOSE_ERRORS, match="thresold"):
+            _compose(schema_conf, "track", ["tracker=typo"])
+    finally:
+        bad.unlink()
+
+
+def test_schema_converts_types(schema_conf: Path) -> None:
+    cfg = _compose(schema_conf, "track", ["tracker.threshold=9", "data=tiny"])
+    assert isinstance(cfg.tracker.threshold, float) and cfg.tracker.threshold == 9.0
+    assert cfg.data.preset == "tiny" and isinstance(cfg.data.seed, int)
+
+
+def test_sweep_group_carries_its_schema() -> None:
+    """The sweep files (owned with the schema) opt in already: a typo fails on the real conf."""
+    with pytest.raises(COMPOSE_ERRORS, match="chunk"):
+        _compose(CONF, "sweep", ["+sweep.chunk=3"])
+    with pytest.raises(COMPOSE_ERRORS, match="chunk_size"):
+        _compose(CONF, "sweep", ["sweep.chunk_size=lots"])
