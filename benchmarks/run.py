@@ -195,8 +195,11 @@ def suite_kitti_car(ctx: Ctx) -> Iterator[dict]:
     dets, info = loaded
     info = {k: v for k, v in info.items() if k != "classes"}
     s_n = dets.box.shape[0]
+    # Quick mode: the NumPy and per-track trackers see the first two sequences only (their rates do
+    # not depend on how many sequences run); the full run sends all 11 through every tracker.
+    sub = s_n if ctx.mode == "full" else min(2, s_n)
     yield from _side_by_side(ctx, "kitti_car", w.kitti_params(), dets, w.config_for(64, num_classes=3), info,
-                             s_n, s_n)
+                             sub, sub)
 
 
 def _scaling_point(ctx: Ctx, group: str, s_n: int, n: int, m: int, **extra) -> dict:
@@ -570,7 +573,7 @@ SUITE_ENV = {"dtype": {"JAX_ENABLE_X64": "1"}}
 ORCHESTRATING = {"memory", "sharding", "xla_flags", "external"}
 # --quick runs these by default (the hang studies and the slow external scripts are left to the full run).
 QUICK_SUITES = ("tracker_3d", "kitti_car", "scale_batch", "stages", "tsweep", "dtype", "learned", "sharding")
-SUITE_TIMEOUT_S = {"smoke": 300, "quick": 240, "full": 3600}
+SUITE_TIMEOUT_S = {"smoke": 300, "quick": 600, "full": 3600}  # hang guards, not budgets
 
 
 # ---------------------------------------------------------------------------------------------

@@ -189,6 +189,7 @@ class SweepSchema:
     axes: Dict[str, Any] = dataclasses.field(default_factory=dict)  # axis -> [values] | {start, stop, num}
     chunk_size: Optional[int] = None
     pointwise: bool = True
+    equality_atol: float = 1.0e-4  # metres
     train_dir: str = "train"
     dir: Optional[str] = None
     job_key: str = "train.c_contr"

@@ -27,6 +27,7 @@ import matplotlib
 matplotlib.use("Agg")  # no display on the machines this runs on; must precede pyplot
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 # History keys of train_metrics.json's "epochs" entries that are bookkeeping, not losses.
 NON_LOSS_KEYS = frozenset({"stage", "epoch", "steps", "examples", "examples_per_s"})
@@ -126,7 +127,6 @@ def _draw_tracks(ax: Any, tracks: Mapping[int, np.ndarray], style: FigureStyle) 
         colour = _id_colour(track_id, style)
         ax.plot(pts[:, 1], pts[:, 2], "-", color=colour, lw=style.line_width)
         ax.plot(pts[:, 1], pts[:, 2], "o", color=colour, ms=style.marker_size / 2)
-        ax.plot(pts[-1, 1], pts[-1, 2], "s", color=colour, ms=style.marker_size)  # where the track ends
 
 
 def bev_track_plot(
@@ -155,8 +155,14 @@ def bev_track_plot(
     """
     style = style or FigureStyle()
     panels = 2 + len(track_sets)
-    fig, axes = _new_figure(style, ncols=panels, sharex=True, sharey=True)
-    axes = np.atleast_1d(axes)
+    # a near-square grid: equal-aspect BEV panels in one row would be thin slivers
+    ncols = math.ceil(math.sqrt(panels))
+    nrows = math.ceil(panels / ncols)
+    fig, grid = _new_figure(style, ncols=ncols, nrows=nrows, sharex=True, sharey=True)
+    grid = np.atleast_1d(grid).ravel()
+    for ax in grid[panels:]:
+        ax.set_visible(False)
+    axes = grid[:panels]
     xy = det_box[..., :2][det_keep]
     order = np.argsort(det_score[det_keep])  # high scores drawn last, on top
     dots = axes[0].scatter(
@@ -164,17 +170,19 @@ def bev_track_plot(
         s=style.marker_size, vmin=0.0, vmax=1.0,
     )
     axes[0].set_title(f"detections ({int(det_keep.sum())})")
-    fig.colorbar(dots, ax=axes[0], location="bottom", label="score", shrink=0.8)
+    fig.colorbar(dots, ax=axes[0], location="right", label="score", shrink=0.8)
     for ax, (name, tracks) in zip(axes[1:-1], track_sets.items(), strict=True):
         _draw_tracks(ax, tracks, style)
         ax.set_title(f"{name} ({len(tracks)} ids)")
     _draw_tracks(axes[-1], gt_tracks, style)
     axes[-1].set_title(f"ground truth ({len(gt_tracks)} ids)")
-    for ax in axes:
+    for i, ax in enumerate(axes):
         ax.set_aspect("equal", adjustable="box")  # "datalim" is refused on shared axes
-        ax.set_xlabel("x [m]")
         ax.grid(True, alpha=0.3)
-    axes[0].set_ylabel("y [m]")
+        if i % ncols == 0:
+            ax.set_ylabel("y [m]")
+        if i + ncols >= panels:
+            ax.set_xlabel("x [m]")
     if title:
         fig.suptitle(title)
     return _save(fig, path, style)
@@ -214,7 +222,8 @@ def ablation_bars(
     ax.set_xticks(x, list(groups))
     ax.set_ylabel(ylabel)
     ax.grid(True, axis="y", alpha=0.3)
-    ax.legend(fontsize="small", ncols=2)
+    # below the axes: inside, the legend of a 7-row table covers the bars
+    ax.legend(fontsize="small", ncols=3, loc="upper center", bbox_to_anchor=(0.5, -0.08))
     if title:
         ax.set_title(title)
     return _save(fig, path, style)
@@ -252,6 +261,7 @@ def loss_curves(
                 kw = {"lw": 2 * style.line_width} if term == "loss" else {"lw": style.line_width, "ls": "--"}
                 ax.plot(epochs, values, marker="o", ms=style.marker_size / 2, label=f"{label}: {term}", **kw)
         ax.set_title(f"stage {stage}")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("epoch")
         ax.set_ylabel("loss")
         ax.grid(True, alpha=0.3)

@@ -60,7 +60,8 @@ def _has(module: str | None) -> bool:
 def _groups(primary: str) -> list[str]:
     """Config groups named in a primary config's defaults list."""
     defaults = yaml.safe_load((CONF / f"{primary}.yaml").read_text()).get("defaults", [])
-    return [next(iter(d)) for d in defaults if isinstance(d, dict) and not next(iter(d)).startswith("override")]
+    keys = [next(iter(d)) for d in defaults if isinstance(d, dict)]
+    return [k for k in keys if not k.startswith("override")]
 
 
 def _options(group: str) -> list[str]:
@@ -117,8 +118,11 @@ def test_group_file_matches_schema(group: str, option: str) -> None:
     if (group, option) in GLOBAL_FILES:
         pytest.skip("a _global_ file: composed in test_optuna_sweeper_composes")
     assert option in FILE_SCHEMAS[group], f"conf/{group}/{option}.yaml has no schema in mmot_jax/config.py"
-    node = OmegaConf.load(CONF / group / f"{option}.yaml")
+    path = CONF / group / f"{option}.yaml"
+    node = OmegaConf.load(path)
     node.pop("defaults", None)
+    if path.read_text().startswith("# @package _global_"):
+        node = node[group]  # the group's settings of a file that also sets other groups
     if group == "train" and option == "quick":  # its own defaults pull in paper.yaml
         node = OmegaConf.merge(OmegaConf.load(CONF / "train" / "paper.yaml"), node)
     merged = OmegaConf.merge(OmegaConf.structured(FILE_SCHEMAS[group][option]), node)
@@ -151,7 +155,7 @@ def schema_conf(tmp_path_factory: pytest.TempPathFactory) -> Path:
             path = root / group / f"{option}.yaml"
             text = path.read_text()
             line = f"  - {_schema_name(cls)}\n"
-            if line in text:
+            if _schema_name(cls) in text:  # opted in already (e.g. sweep_schema@sweep)
                 continue
             if "defaults:\n" in text:
                 text = text.replace("defaults:\n", "defaults:\n" + line, 1)
@@ -168,25 +172,41 @@ def _compose(conf: Path, primary: str, overrides: list[str]):
         return compose(config_name=primary, overrides=overrides)
 
 
-@pytest.mark.parametrize(("primary", "group", "option"), [c for c in _cases() if (c[1], c[2]) not in GLOBAL_FILES])
+@pytest.mark.parametrize(("primary", "group", "option"),
+                         [c for c in _cases() if (c[1], c[2]) not in GLOBAL_FILES])
 def test_every_config_composes_with_schemas(schema_conf: Path, primary: str, group: str, option: str) -> None:
     cfg = _compose(schema_conf, primary, [f"{group}={option}"])
     assert OmegaConf.get_type(cfg, group) is not dict or group not in FILE_SCHEMAS
 
 
 @pytest.mark.parametrize(
-    ("primary", "override", "word"),
+    ("primary", "group", "key"),
     [
-        ("track", "+tracker.thresold=3", "thresold"),
-        ("track", "+covariance.min_sample=3", "min_sample"),
-        ("track", "+data.categroy=Car", "categroy"),
-        ("train", "+model.g1_hiden=3", "g1_hiden"),
-        ("train", "+train.c_contra=3", "c_contra"),
-        ("sweep", "+sweep.chunk=3", "chunk"),
+        ("ablation", "tracker", "thresold"),
+        ("ablation", "covariance", "min_sample"),
+        ("ablation", "data", "categroy"),
+        ("ablation", "model", "g1_hiden"),
+        ("ablation", "train", "c_contra"),
+        ("sweep", "sweep", "chunk"),
     ],
 )
-def test_typo_key_fails(schema_conf: Path, primary: str, override: str, word: str) -> None:
-    with pytest.raises(COMPOSE_ERRORS, match=word):
+def test_typo_key_in_an_experiment_file_fails(schema_conf: Path, primary: str, group: str, key: str) -> None:
+    """A typo in a deltas-only file (conf/experiment/*.yaml) is caught: without the schema it would
+    silently add a key nobody reads."""
+    bad = schema_conf / "experiment" / "typo.yaml"
+    bad.write_text(f"# @package _global_\n{group}:\n  {key}: 3\n")
+    try:
+        with pytest.raises(COMPOSE_ERRORS, match=key):
+            _compose(schema_conf, primary, ["+experiment=typo"])
+    finally:
+        bad.unlink()
+
+
+@pytest.mark.parametrize(
+    ("primary", "override"), [("track", "tracker.thresold=3"), ("train", "train.c_contra=1")]
+)
+def test_typo_key_override_fails(schema_conf: Path, primary: str, override: str) -> None:
+    with pytest.raises(COMPOSE_ERRORS, match=override.split("=")[0].split(".")[-1]):
         _compose(schema_conf, primary, [override])
 
 
@@ -225,6 +245,6 @@ def test_schema_converts_types(schema_conf: Path) -> None:
 def test_sweep_group_carries_its_schema() -> None:
     """The sweep files (owned with the schema) opt in already: a typo fails on the real conf."""
     with pytest.raises(COMPOSE_ERRORS, match="chunk"):
-        _compose(CONF, "sweep", ["+sweep.chunk=3"])
+        _compose(CONF, "sweep", ["sweep.chunk=3"])
     with pytest.raises(COMPOSE_ERRORS, match="chunk_size"):
         _compose(CONF, "sweep", ["sweep.chunk_size=lots"])

@@ -9,6 +9,7 @@ axes:
   min_score: [0.0, 0.05, 0.1, 0.2, 0.3]
 chunk_size: null
 pointwise: true
+equality_atol: 1.0e-4  # metres: box / velocity tolerance of the pointwise check (decisions: bitwise)
 train_dir: train
 dir: null
 job_key: train.c_contr

@@ -8,6 +8,7 @@ learned: false
 axes: {}
 chunk_size: null
 pointwise: false
+equality_atol: 1.0e-4  # metres: box / velocity tolerance of the pointwise check (decisions: bitwise)
 train_dir: train
 dir: ???  # the multirun folder (hydra.sweep.dir of the -m run)
 job_key: train.c_contr

@@ -10,6 +10,7 @@ axes:  # axis -> list of values or {start, stop, num} (inclusive); several axes 
   threshold: {start: 1.0, stop: 32.0, num: 64}
 chunk_size: null  # null: vmap the whole grid at once; k: lax.map over chunks of k points (less memory)
 pointwise: true  # also run the points one by one (timing + bitwise equality in sweep.json)
+equality_atol: 1.0e-4  # metres: box / velocity tolerance of the pointwise check (decisions: bitwise)
 train_dir: train  # learned: where the modules are trained, inside the run dir
 dir: null  # summarize only: the multirun folder
 job_key: train.c_contr  # summarize only: the multirun override along the heatmap's rows

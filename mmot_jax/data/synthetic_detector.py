@@ -195,19 +195,18 @@ def _false_positive_boxes(rng, cfg, truth, frame, labels, centre_xy):
     return box, vel
 
 
-def detect_scene(cfg: WorldConfig, truth: SceneTruth, seed: int, split_rng: np.random.Generator,
+def detect_scene(cfg: WorldConfig, truth: SceneTruth, rng: np.random.Generator,
                  basis: FeatureBasis) -> SceneDetections:
     """Run the detector model on one scene.
 
     Args:
-      cfg: world parameters. truth: the scene. seed: world seed (unused beyond ``basis``).
-      split_rng: the scene's generator (continues the stream that built ``truth``).
-      basis: ``feature_basis(cfg, seed)``.
+      cfg: world parameters. truth: the scene.
+      rng: the scene's detector stream (``np.random.default_rng([seed, split_id, index, 1])``).
+      basis: ``feature_basis(cfg, seed)`` (world-wide latent constants).
     Returns:
       SceneDetections sorted by frame then score (descending), at most max_boxes_per_sample per frame.
     """
-    del seed
-    rng, det, lat = split_rng, cfg.detector, cfg.latent
+    det, lat = cfg.detector, cfg.latent
     a, t = truth.visibility.shape
     labels = truth.label
     frames = np.broadcast_to(np.arange(t), (a, t))

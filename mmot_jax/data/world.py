@@ -255,7 +255,7 @@ def generate_scene_with_detections(cfg: WorldConfig, seed: int, split: str, inde
     truth = generate_scene(cfg, seed, split, index)
     # A child stream of (seed, split, index): detections stay reproducible per scene.
     det_rng = np.random.default_rng([seed, SPLIT_IDS[split], index, DETECTOR_STREAM])
-    return truth, detect_scene(cfg, truth, seed, det_rng, basis or feature_basis(cfg, seed))
+    return truth, detect_scene(cfg, truth, det_rng, basis or feature_basis(cfg, seed))
 
 
 def split_files(split_dir: str | os.PathLike) -> dict[str, Path]:

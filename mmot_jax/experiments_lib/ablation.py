@@ -314,7 +314,10 @@ def run_ablation(cfg: DictConfig, compose_row: ComposeRow, out_dir: str | Path) 
         row_cfg = compose_row(name, extra)
         spec = row_spec(name, row_cfg)
         row_dir = out_dir / str(cfg.output.rows) / (name if category is None else f"{name}/{category}")
-        results[(name, category)] = run_row(row_cfg, spec, session, row_dir, bool(cfg.progress))
+        result = run_row(row_cfg, spec, session, row_dir, bool(cfg.progress))
+        if name not in (str(cfg.figures.bev.baseline_row), str(cfg.figures.bev.ours_row)):
+            result.outputs = None  # only the BEV figure's rows need their tracks after evaluation
+        results[(name, category)] = result
     bar.close()
 
     labels = {r.spec.name: r.spec.label for r in results.values()}

@@ -15,6 +15,8 @@ from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import ablation_cache as cache
 from mmot_jax.experiments_lib import ablation_tables as tables_lib
 
+SCENE_NAME_CHARS = 8  # nuScenes scene tokens are 32 hex digits: a prefix identifies them in a title
+
 
 def pick_scene(gts: list, class_index: int, scene: int | None) -> int:
     """``scene`` if given, else the scene with the most ground-truth ids of the class (ties: first)."""
@@ -55,7 +57,7 @@ def bev_figure(results: Mapping, cfg: DictConfig, labels: Mapping[str, str], fig
         labels.get(ours.spec.name, ours.spec.name): reported_tracks(ours.outputs, s, c),
     }
     path = fig_dir / f"bev_{ds.metas[s].name}_{name}.png"
-    title = f"scene {ds.metas[s].name}, class {name} (BEV, one colour per id; squares: last box)"
+    title = f"scene {s} ({ds.metas[s].name[:SCENE_NAME_CHARS]}), {name}: BEV tracks, one colour per id"
     det_box, det_score = np.asarray(ds.dets.box[s]), np.asarray(ds.dets.score[s])
     return figures.bev_track_plot(det_box, det_score, det_keep, gt_tracks, track_sets, path, title, style)
 

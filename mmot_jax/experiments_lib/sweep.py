@@ -565,13 +565,29 @@ def gt_path(data_cfg: Any) -> Path:
                      "data=nuscenes_json)")
 
 
-def outputs_equal(a: TrackOutputs, b: TrackOutputs) -> dict:
-    """{"equal": bool, "mismatched_leaves": [...]}: bitwise comparison leaf by leaf."""
-    bad = [
-        f.name for f in dataclasses.fields(a)
-        if not np.array_equal(np.asarray(getattr(a, f.name)), np.asarray(getattr(b, f.name)), equal_nan=True)
-    ]
-    return {"equal": not bad, "mismatched_leaves": bad}
+# Leaves that carry the tracker's decisions (compared bitwise) and the continuous state (compared to
+# float32 rounding: XLA vectorises a batched grid axis with other kernels than the scalar call, which
+# moves the Kalman algebra by an ulp, measured <= 1e-5 m on the tiny preset).
+DISCRETE_LEAVES = ("track_id", "score", "label", "reported", "det_index", "overflow")
+CONTINUOUS_LEAVES = ("box", "vel")
+
+
+def compare_outputs(a: TrackOutputs, b: TrackOutputs, atol: float) -> dict:
+    """Compare two TrackOutputs: decisions bitwise, boxes / velocities within ``atol``.
+
+    Returns:
+      {"equal": bool, "decisions_identical": bool, "mismatched_leaves": [...],
+       "max_abs_diff": {leaf: float} (continuous leaves)}.
+    """
+    def leaf(tree: TrackOutputs, name: str, dtype: Any = None) -> np.ndarray:
+        return np.asarray(getattr(tree, name), dtype)
+
+    bad = [n for n in DISCRETE_LEAVES if not np.array_equal(leaf(a, n), leaf(b, n))]
+    diff = {n: float(np.max(np.abs(leaf(a, n, np.float64) - leaf(b, n, np.float64)), initial=0.0))
+            for n in CONTINUOUS_LEAVES}
+    close = [n for n in CONTINUOUS_LEAVES if not diff[n] <= atol]
+    return {"equal": not bad and not close, "decisions_identical": not bad, "mismatched_leaves": bad + close,
+            "max_abs_diff": diff}
 
 
 def _learned_inputs(cfg: Any, ds: Any, out_dir: Path, config: Any) -> tuple[TrackerFn, Any, dict]:
@@ -646,9 +662,15 @@ def run_grid_command(cfg: Any, out_dir: str | Path, job_overrides: Mapping[str, 
         timing["pointwise"] = loop_timing
         run_s = sweep_timing["run_s"]
         timing["speedup_run"] = loop_timing["run_s"] / run_s if run_s > 0 else math.inf
-        checks = [outputs_equal(take_point(outputs, g), o) for g, o in enumerate(singles)]
-        equality = {"equal": all(c["equal"] for c in checks),
-                    "mismatched_points": [g for g, c in enumerate(checks) if not c["equal"]]}
+        atol = float(sweep_cfg.equality_atol)
+        checks = [compare_outputs(take_point(outputs, g), o, atol) for g, o in enumerate(singles)]
+        equality = {
+            "equal": all(c["equal"] for c in checks),
+            "decisions_identical": all(c["decisions_identical"] for c in checks),
+            "mismatched_points": [g for g, c in enumerate(checks) if not c["equal"]],
+            "max_abs_diff": {n: max(c["max_abs_diff"][n] for c in checks) for n in CONTINUOUS_LEAVES},
+            "atol": atol,
+        }
     prepared = nusc_metrics.prepare_gt(json.loads(gt_file.read_text()))
     t1 = time.perf_counter()
     records, _ = evaluate_grid(lambda g: take_point(outputs, g), grid.size, ds.metas, prepared, ds.classes,

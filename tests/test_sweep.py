@@ -1,0 +1,213 @@
+"""Sweeps (mmot_jax.experiments_lib.sweep, experiments/sweep.py).
+
+- the vmapped grid call equals the grid points run one by one (separate tracker calls with the scalar
+  params, which equal the config path ``covariance.make_params``): identical decisions (ids, reported,
+  matches, scores) and metrics, boxes within float32 rounding; also when the grid axis is chunked;
+- the direct array conversion gives the same metrics as the JSON submission path;
+- grid construction, best point, the multirun summary;
+- the command end to end (tiny preset) and a 2-value multirun over C_contr with the basic and the
+  joblib launchers, collected by ``sweep=summarize``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from mmot_jax import covariance as cov_lib
+from mmot_jax import pipeline
+from mmot_jax.errors import InputError
+from mmot_jax.experiments_lib import sweep as sweep_lib
+from mmot_jax.metrics import nuscenes as nusc_metrics
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = REPO / "conf"
+THRESHOLDS = [4.0, 11.0, 16.0]  # three points: a batch XLA vectorises differently from one point
+ATOL_M = 1.0e-4
+
+
+def _data_cfg():
+    return OmegaConf.load(CONF / "data" / "tiny.yaml")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """Tiny val split, PT-2020 covariances, the Mahalanobis tracker; the grid run vmapped, chunked and
+    point by point (each compiled once)."""
+    data_cfg = _data_cfg()
+    tracker_cfg = OmegaConf.load(CONF / "tracker" / "mahalanobis.yaml")
+    ds = pipeline.load_data(data_cfg)
+    cov = cov_lib.preset(OmegaConf.load(CONF / "covariance" / "pt2020.yaml"), ds.classes)
+    config = pipeline.tracker_config(tracker_cfg, len(ds.classes))
+    base = cov_lib.make_params(cov, tracker_cfg)
+    grid = sweep_lib.make_grid({"threshold": THRESHOLDS})
+    fn = sweep_lib.baseline_tracker_fn(config, "map")
+    stacked = sweep_lib.stack_params(base, grid)
+    vmapped, _ = sweep_lib.run_sweep(fn, stacked, ds.dets)
+    chunked, _ = sweep_lib.run_sweep(fn, stacked, ds.dets, chunk_size=2)
+    points = [sweep_lib.point_params(base, p) for p in grid.points()]
+    singles, _ = sweep_lib.run_pointwise(fn, points, ds.dets)
+    gt_file = sweep_lib.gt_path(data_cfg)
+    prepared = nusc_metrics.prepare_gt(json.loads(gt_file.read_text()))
+    return dict(ds=ds, cov=cov, tracker_cfg=tracker_cfg, base=base, grid=grid, vmapped=vmapped,
+                chunked=chunked, singles=singles, prepared=prepared, gt_file=gt_file, config=config)
+
+
+def test_point_params_equal_the_config_path(tiny) -> None:
+    for value in THRESHOLDS:
+        cfg = OmegaConf.merge(tiny["tracker_cfg"], {"threshold": value})
+        want = cov_lib.make_params(tiny["cov"], cfg)
+        got = sweep_lib.point_params(tiny["base"], {"threshold": value})
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("which", ["vmapped", "chunked"])
+def test_grid_call_equals_pointwise_outputs(tiny, which: str) -> None:
+    for g, single in enumerate(tiny["singles"]):
+        check = sweep_lib.compare_outputs(sweep_lib.take_point(tiny[which], g), single, ATOL_M)
+        assert check["decisions_identical"], (g, check)
+        assert check["equal"], (g, check)
+    # the points differ from each other: the sweep is not trivially constant
+    assert not np.array_equal(tiny["singles"][0].track_id, tiny["singles"][-1].track_id)
+
+
+def test_grid_metrics_equal_pointwise_metrics(tiny) -> None:
+    ds, prepared, n = tiny["ds"], tiny["prepared"], tiny["grid"].size
+    grid_rec, _ = sweep_lib.evaluate_grid(lambda g: sweep_lib.take_point(tiny["vmapped"], g), n, ds.metas,
+                                          prepared, ds.classes)
+    point_rec, _ = sweep_lib.evaluate_grid(lambda g: tiny["singles"][g], n, ds.metas, prepared, ds.classes)
+    assert json.dumps(grid_rec) == json.dumps(point_rec)
+    amota = [r["overall"]["amota"] for r in grid_rec]
+    assert all(np.isfinite(amota)) and len(set(amota)) > 1
+
+
+def test_arrays_equal_the_json_submission_path(tiny, tmp_path: Path) -> None:
+    """prediction_arrays + evaluate_arrays == write_submission + evaluate (the devkit-equal path)."""
+    from mmot_jax.data import nuscenes
+
+    ds, prepared, out = tiny["ds"], tiny["prepared"], tiny["singles"][1]
+    nuscenes.write_submission(tmp_path / "results.json", out, ds.metas, ds.extra.get("meta"))
+    want = nusc_metrics.evaluate(json.loads((tmp_path / "results.json").read_text()), prepared)
+    arr = sweep_lib.prediction_arrays(out, ds.metas, prepared)
+    got = nusc_metrics.evaluate_arrays(prepared, arr["scene"], arr["frame"], arr["xy"], arr["cls"],
+                                       arr["track_id"], arr["score"])
+    assert json.dumps(got.to_json()) == json.dumps(want.to_json())
+    assert len(arr["scene"]) == int(np.asarray(out.reported).sum())
+
+
+# ---------------------------------------------------------------------------------------------
+# Grid, best point, summary (no tracker)
+
+
+def test_make_grid_and_stack() -> None:
+    grid = sweep_lib.make_grid({"threshold": {"start": 2.0, "stop": 8.0, "num": 4}, "max_age": [1, 3]})
+    assert grid.shape == (4, 2) and grid.size == 8
+    assert grid.points()[1] == {"threshold": 2.0, "max_age": 3}
+    from mmot_jax.types import TrackerParams
+
+    c = 7
+    base = TrackerParams(P0=np.zeros((c, 11, 11), np.float32), Q=np.zeros((c, 11, 11), np.float32),
+                         R=np.zeros((c, 9, 9), np.float32), obs_mask=np.ones(9, np.float32),
+                         threshold=np.float32(11), centre_gate=np.arange(c, dtype=np.float32),
+                         max_age=np.int32(2), min_hits=np.int32(3), min_score=np.float32(0))
+    stacked = sweep_lib.stack_params(base, grid)
+    assert stacked.P0.shape == (8, c, 11, 11) and stacked.max_age.dtype == np.int32
+    assert np.asarray(stacked.threshold).tolist() == [2.0, 2.0, 4.0, 4.0, 6.0, 6.0, 8.0, 8.0]
+    scaled = sweep_lib.point_params(base, {"centre_gate_scale": 2.0, "min_score": 0.25})
+    assert np.allclose(scaled.centre_gate, 2 * np.arange(c)) and float(scaled.min_score) == 0.25
+
+
+@pytest.mark.parametrize("axes", [{"thresh": [1.0]}, {"threshold": []}, {"max_age": [1.5]},
+                                  {"threshold": {"start": 1, "num": 3}}, {}])
+def test_bad_grid_is_an_input_error(axes) -> None:
+    with pytest.raises(InputError):
+        sweep_lib.make_grid(axes)
+
+
+def _record(amota: float, car: float) -> dict:
+    overall = {m: 0.0 for m in sweep_lib.POINT_METRICS} | {"amota": amota}
+    return {"overall": overall, "per_class": {"car": {"amota": car}}}
+
+
+def test_best_points_overall_and_per_class() -> None:
+    points = [{"threshold": t} for t in (1.0, 2.0, 3.0)]
+    records = [_record(0.1, 0.9), _record(float("nan"), 0.2), _record(0.5, 0.3)]
+    best = sweep_lib.best_points(points, records, ["car"])
+    assert best["overall"]["point"] == {"threshold": 3.0} and best["overall"]["index"] == 2
+    assert best["per_class"]["car"]["point"] == {"threshold": 1.0}
+
+
+def test_summarize_multirun(tmp_path: Path) -> None:
+    for job, c in enumerate([6.0, 3.0]):
+        rep = {"job": {"overrides": {"train.c_contr": c}},
+               "grid": {"names": ["threshold"], "values": [[5.0, 9.0]]},
+               "points": [_record(c / 10, 0.0), _record(c / 10 + 0.05, 0.0)]}
+        (tmp_path / str(job)).mkdir()
+        (tmp_path / str(job) / "sweep.json").write_text(json.dumps(rep))
+    reports = sweep_lib.load_job_reports(tmp_path, "sweep.json")
+    summary = sweep_lib.summarize_multirun(reports, "train.c_contr")
+    assert summary["row_values"] == [3.0, 6.0] and summary["col_values"] == [5.0, 9.0]
+    assert np.allclose(summary["grid"], [[0.3, 0.35], [0.6, 0.65]])
+    assert summary["best"] == {"train.c_contr": 6.0, "threshold": 9.0, "amota": 0.65}
+    files = {"json": "s.json", "markdown": "s.md", "csv": "s.csv", "figure": "s.png"}
+    written = sweep_lib.write_summary(tmp_path / "out", summary, files, 3)
+    assert all(Path(p).is_file() for p in written.values())
+    with pytest.raises(InputError):
+        sweep_lib.summarize_multirun(reports, "train.c_pos")
+
+
+# ---------------------------------------------------------------------------------------------
+# The command (subprocesses: Hydra owns the process)
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "OPENBLAS_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(REPO / "experiments" / "sweep.py"), *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return proc
+
+
+# small learned modules and a short schedule: the mechanism, not the paper's training
+LEARNED_TINY = ["data=tiny", "model.g1_hidden=16", "model.conv_channels=8", "model.mlp_hidden=16",
+                "train.stage1_epochs=1", "train.stage2_epochs=1", "train.progress=false",
+                "sweep.axes.threshold=[6.0,11.0]"]
+
+
+@pytest.mark.slow
+def test_threshold_command_tiny(tmp_path: Path) -> None:
+    _run(["data=tiny", "covariance=pt2020", "sweep.axes.threshold.num=3", f"hydra.run.dir={tmp_path}"], REPO)
+    report = json.loads((tmp_path / "sweep.json").read_text())
+    assert report["grid"]["size"] == 3 and report["equal_to_pointwise"]["equal"]
+    assert report["best"]["overall"]["amota"] == max(p["overall"]["amota"] for p in report["points"])
+    for name in ("sweep.md", "sweep.csv", "sweep.png"):
+        assert (tmp_path / name).is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_margins_multirun_two_values(tmp_path: Path, launcher: str) -> None:
+    """A 2-value multirun over C_contr (each job retrains G3 and sweeps T), then the summary heatmap."""
+    sweep_dir = tmp_path / "multirun"
+    _run(["-m", "sweep=margins", f"hydra/launcher={launcher}", "train.c_contr=3.0,6.0", *LEARNED_TINY,
+          f"hydra.sweep.dir={sweep_dir}"], REPO)
+    jobs = sorted(p.parent.name for p in sweep_dir.glob("*/sweep.json"))
+    assert jobs == ["0", "1"]
+    reports = [json.loads((sweep_dir / j / "sweep.json").read_text()) for j in jobs]
+    margins = {r["train"]["margins"]["c_contr"] for r in reports}
+    assert margins == {3.0, 6.0}
+    out = tmp_path / "summary"
+    _run(["sweep=summarize", f"sweep.dir={sweep_dir}", f"hydra.run.dir={out}"], REPO)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["row_values"] == [3.0, 6.0] and summary["col_values"] == [6.0, 11.0]
+    assert np.isfinite(np.asarray(summary["grid"], float)).all()
+    assert (out / "summary_heatmap.png").is_file() and (out / "summary.md").is_file()
