@@ -396,7 +396,9 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
     s_n = s.learned_scenes
     paper = mod.ModelConfig() if ctx.mode != "smoke" else mod.ModelConfig(
         f3d_channels=16, f2d_dim=38, g1_hidden=32, conv_channels=8, mlp_hidden=8)
-    dets, info = w.synthetic_nuscenes(s_n, s.frames, capacity=s.n, density=1.0 if s.n >= 64 else None, seed=6)
+    # ~8 GFLOP per frame at the paper's sizes: quick mode tracks 10 frames (the rate is per frame).
+    frames = s.frames if ctx.mode == "full" else min(s.frames, 10)
+    dets, info = w.synthetic_nuscenes(s_n, frames, capacity=s.n, density=1.0 if s.n >= 64 else None, seed=6)
     cfg = w.config_for(s.m)
     rng = np.random.default_rng(6)
     lead = dets.valid.shape
@@ -414,16 +416,18 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
     args = (w.to_device(w.nuscenes_params()), w.to_device(dets), model_params, w.to_device(latents), source)
     t = common.time_jitted(jax.jit(run), args, repeats=1)
     base = common.time_jitted(_jax_tracker(cfg), args[:2], repeats=1)
-    frames = w.valid_frames(dets)
-    fps, base_fps = frames / t["steady_s"], frames / base["steady_s"]
+    n_frames = w.valid_frames(dets)
+    fps, base_fps = n_frames / t["steady_s"], n_frames / base["steady_s"]
     try:
-        xla_flops = float(t["compiled"].cost_analysis()["flops"]) / (s_n * s.frames)
+        # XLA counts a while-loop body once, not per trip: the scan's flops are those of one frame
+        # of all S scenes (checked: 0.82 GFLOP "per frame" over 10 frames = 8.2 GFLOP = one step).
+        xla_flops = float(t["compiled"].cost_analysis()["flops"]) / s_n
     except Exception:  # noqa: BLE001  (cost analysis is best effort)
         xla_flops = None
     est = learned_flops_per_frame(paper, s.n, s.m)
     yield common.record(
         "learned/g1_g4_paper_sizes", fps, t["compile_s"], reference="3D path, same detections (same run)",
-        ratio=fps / base_fps, baseline_frames_per_s=base_fps, steady_s=t["steady_s"], S=s_n, T=s.frames,
+        ratio=fps / base_fps, baseline_frames_per_s=base_fps, steady_s=t["steady_s"], S=s_n, T=frames,
         N=s.n, M=s.m, device=common.device_name(), params=mod.count_params(model_params),
         gflop_per_frame_analytic=est["total"] / 1e9, gflop_per_frame_pairwise=est["pairwise"] / 1e9,
         gflop_per_frame_xla=None if xla_flops is None else xla_flops / 1e9,
@@ -494,7 +498,7 @@ def suite_sharding(ctx: Ctx) -> Iterator[dict]:
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     env = {"XLA_FLAGS": flags.strip()}
     for s_n in ctx.sizes.shard_scenes:
-        timeout = 120 if ctx.mode != "full" else 300
+        timeout = 400 if ctx.mode != "full" else 900  # a hang guard; compiles take minutes under load
         recs = _run_worker("shard_point", ctx.mode, timeout=timeout, extra=[f"--S={s_n}"], env=env)
         yield from recs
 

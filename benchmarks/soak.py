@@ -53,7 +53,8 @@ from mmot_jax.types import Detections, TrackerConfig, TrackerParams  # noqa: E40
 C = 3  # classes
 LATENT = (8, 8)  # latent3d, latent2d sizes expanded by the SyntheticFeatureSource
 SMALL = dict(f3d_channels=16, f3d_size=3, f2d_dim=32 + 6, g1_hidden=64, conv_channels=32, mlp_hidden=16)
-PAPER = dict(f3d_channels=512, f3d_size=3, f2d_dim=1024 + 6, g1_hidden=1536, conv_channels=256, mlp_hidden=128)
+PAPER = dict(f3d_channels=512, f3d_size=3, f2d_dim=1024 + 6, g1_hidden=1536, conv_channels=256,
+             mlp_hidden=128)
 RANGE_M = 50.0
 
 
@@ -167,7 +168,8 @@ def health(state, out) -> dict:
     eig = jnp.linalg.eigvalsh(jnp.where(live[:, None, None], cov, jnp.eye(cov.shape[-1], dtype=cov.dtype)))
     asym = jnp.abs(cov - jnp.swapaxes(cov, -1, -2)).max(axis=(-1, -2))
     finite = jnp.all(jnp.isfinite(state.mean)) & jnp.all(jnp.isfinite(cov))
-    finite &= jnp.all(jnp.isfinite(out.box)) & jnp.all(jnp.isfinite(out.vel)) & jnp.all(jnp.isfinite(out.score))
+    for leaf in (out.box, out.vel, out.score):
+        finite &= jnp.all(jnp.isfinite(leaf))
     return {
         "min_eig": jnp.where(live.any(), eig.min(), jnp.inf),
         "max_asym": jnp.where(live, asym, 0.0).max(),

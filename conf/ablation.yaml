@@ -36,6 +36,13 @@ row:
   use_dc: true
   use_ti: true
 
+# The ablation's training schedule: the paper's 10 stage-1 epochs, 3 (not 10) stage-2 epochs: a G3
+# epoch costs ~100x a stage-1 epoch on CPU and the full schedule does not fit the job's 15 minutes.
+# The paper's schedule: train.stage2_epochs=10 (a different checkpoint-cache key).
+train:
+  stage1_epochs: 10
+  stage2_epochs: 3
+
 # Training examples recorded with the baseline tracker on the train split (as conf/train.yaml).
 pairs:
   match_radius: 2.0  # metres: GT association radius of the pair labels and of the G4 targets

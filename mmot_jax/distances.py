@@ -71,6 +71,9 @@ def mahalanobis_matrix(det_obs: jax.Array, o_hat: jax.Array, s: jax.Array, obs_m
 
     The whitened form never expands the quadratic into products of large terms, which in float32 would
     flip gate decisions away from the origin (STYLE.md). Coordinates are per-scene centred upstream.
+    The residual channels and the triangular product are unrolled over the (static) observation size
+    so that XLA fuses the whole [N, M] computation into one elementwise loop: a batched 9x9 matmul
+    per track was ~10x slower on CPU (thousands of tiny GEMMs) and materialised y [N, M, 9].
 
     Args:
       det_obs: [N, 9] detection observations.
@@ -80,9 +83,21 @@ def mahalanobis_matrix(det_obs: jax.Array, o_hat: jax.Array, s: jax.Array, obs_m
     Returns:
       [N, M] distances (not gated).
     """
-    y = observation_residuals(det_obs, o_hat, obs_mask)
-    z = jnp.einsum("mij,nmj->nmi", inverse_cholesky(s), y)
-    return jnp.sqrt(jnp.sum(z * z, axis=-1))
+    linv = inverse_cholesky(s)  # [M, 9, 9] lower triangular
+    mask = obs_mask.astype(det_obs.dtype)
+    dim = det_obs.shape[-1]
+    resid = []
+    for j in range(dim):
+        det_j, trk_j = det_obs[:, None, j], o_hat[None, :, j]
+        y_j = yaw_residual_mod_pi(det_j, trk_j) if j == YAW else det_j - trk_j
+        resid.append(y_j * mask[j])  # [N, M]
+    sq = jnp.zeros(resid[0].shape, det_obs.dtype)
+    for i in range(dim):
+        z_i = linv[None, :, i, 0] * resid[0]
+        for j in range(1, i + 1):
+            z_i = z_i + linv[None, :, i, j] * resid[j]
+        sq = sq + z_i * z_i
+    return jnp.sqrt(sq)
 
 
 def centre_matrix(det_obs: jax.Array, prev_xy: jax.Array, obs_mask: jax.Array) -> jax.Array:

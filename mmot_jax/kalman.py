@@ -50,6 +50,17 @@ def observation_matrix(dtype=jnp.float32) -> jax.Array:
     return jnp.zeros((OBS_DIM, STATE_DIM), dtype).at[jnp.arange(OBS_DIM), jnp.array(OBS_STATE_INDEX)].set(1.0)
 
 
+def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Small-matrix product as broadcast multiply + sum: [..., i, k] x [..., k, j] -> [..., i, j].
+
+    Why: vmapped over thousands of tracks, XLA on CPU lowers ``@`` of 11x11 matrices to one tiny GEMM
+    per matrix, several times slower than this fused elementwise form. Also accepts a vector b [..., k].
+    """
+    if b.ndim == a.ndim - 1:
+        return jnp.sum(a * b[..., None, :], axis=-1)
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
 def symmetrise(a: jax.Array) -> jax.Array:
     """(A + A^T) / 2 over the last two axes: [..., d, d] -> [..., d, d]."""
     return 0.5 * (a + jnp.swapaxes(a, -1, -2))
@@ -162,9 +173,9 @@ def predict(mean: jax.Array, cov: jax.Array, A: jax.Array, Q: jax.Array) -> tupl
     Returns:
       (mean [11], cov [11, 11]) predicted.
     """
-    mean = A @ mean
+    mean = matmul(A, mean)
     mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
-    return mean, symmetrise(A @ cov @ A.T + Q)
+    return mean, symmetrise(matmul(matmul(A, cov), A.T) + Q)
 
 
 def innovation(
@@ -182,8 +193,8 @@ def innovation(
       (o_hat [9], S [9, 9]); S is symmetric positive-definite and block-diagonal between observed and
       switched-off rows (identity on the latter).
     """
-    s = H @ cov @ H.T + R
-    return H @ mean, mask_observation_cov(symmetrise(s), obs_mask)
+    s = matmul(matmul(H, cov), H.T) + R
+    return matmul(H, mean), mask_observation_cov(symmetrise(s), obs_mask)
 
 
 def align_yaw(trk_yaw: jax.Array, det_yaw: jax.Array) -> jax.Array:
@@ -235,13 +246,15 @@ def update(
     m = obs_mask.astype(mean.dtype)
     h = H * m[:, None]  # switched-off rows observe nothing
     r = mask_observation_cov(R, obs_mask)
-    s = h @ cov @ h.T + r
-    gain = psd_solve(s, h @ cov).T  # K = P H^T S^-1 (S, P symmetric); [11, 9], zero masked columns
-    resid = m * (obs - h @ mean)
-    mean = mean + gain @ resid
+    hp = matmul(h, cov)
+    s = matmul(hp, h.T) + r
+    gain = psd_solve(s, hp).T  # K = P H^T S^-1 (S, P symmetric); [11, 9], zero masked columns
+    resid = m * (obs - matmul(h, mean))
+    mean = mean + matmul(gain, resid)
     mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
-    i_kh = jnp.eye(mean.shape[-1], dtype=mean.dtype) - gain @ h
-    cov = i_kh @ cov @ i_kh.T + gain @ (r * (m[:, None] * m[None, :])) @ gain.T
+    i_kh = jnp.eye(mean.shape[-1], dtype=mean.dtype) - matmul(gain, h)
+    r_obs = r * (m[:, None] * m[None, :])
+    cov = matmul(matmul(i_kh, cov), i_kh.T) + matmul(matmul(gain, r_obs), gain.T)
     return mean, symmetrise(cov)
 
 

@@ -248,3 +248,15 @@ def test_sweep_group_carries_its_schema() -> None:
         _compose(CONF, "sweep", ["sweep.chunk=3"])
     with pytest.raises(COMPOSE_ERRORS, match="chunk_size"):
         _compose(CONF, "sweep", ["sweep.chunk_size=lots"])
+
+
+def test_optuna_file_structure_without_the_plugin(tmp_path: Path) -> None:
+    """conf/sweep/optuna.yaml minus its plugin parts composes: it pulls in the margins settings."""
+    root = tmp_path / "conf"
+    shutil.copytree(CONF, root)
+    path = root / "sweep" / "optuna.yaml"
+    text = path.read_text()
+    text = text.replace("  - override /hydra/sweeper: optuna\n", "").split("\nhydra:\n")[0] + "\n"
+    path.write_text(text)
+    cfg = _compose(root, "sweep", ["sweep=optuna"])
+    assert cfg.sweep.learned and cfg.sweep.mode == "grid" and "threshold" in cfg.sweep.axes

@@ -130,7 +130,8 @@ def tiny_training_data(seed=0):
     pair_mask = rng.random((e, n, m)) < 0.7
     ds = PairDataset(
         scene=rng.integers(0, s, e).astype(np.int32), frame=rng.integers(0, t, e).astype(np.int32),
-        trk_frame=rng.integers(0, t, (e, m)).astype(np.int32), trk_det=rng.integers(0, n, (e, m)).astype(np.int32),
+        trk_frame=rng.integers(0, t, (e, m)).astype(np.int32),
+        trk_det=rng.integers(0, n, (e, m)).astype(np.int32),
         positive=(rng.random((e, n, m)) < 0.3) & pair_mask, pair_mask=pair_mask,
         d_mah=(rng.random((e, n, m)) * 22).astype(np.float32),
         init_target=(rng.random((e, n)) < 0.5).astype(np.float32), init_mask=rng.random((e, n)) < 0.8,
@@ -147,7 +148,11 @@ def restore_step(d: Path, step: int):
     return checkpoint.restore(d, abstract, step)
 
 
-def test_training_checkpoints_bit_identical_across_runs(tmp_path):
+def test_training_checkpoints_bit_identical_across_runs(tmp_path, monkeypatch):
+    # One optax object for both runs: train_step takes it as a static argument, so a fresh
+    # optax.adam per train() call would recompile (same maths, only slower).
+    tx = train.make_optimizer(TCFG)
+    monkeypatch.setattr(train, "make_optimizer", lambda cfg: tx)
     ds, latents = tiny_training_data()
     runs = []
     for name in ("a", "b"):
@@ -162,4 +167,5 @@ def test_training_checkpoints_bit_identical_across_runs(tmp_path):
         # metadata equal except the measured throughput (known nondeterminism)
         strip = lambda meta: [{k: v for k, v in h.items() if k != "examples_per_s"} for h in meta["history"]]
         assert strip(ma) == strip(mb)
-        assert {k: v for k, v in ma.items() if k != "history"} == {k: v for k, v in mb.items() if k != "history"}
+        rest = lambda meta: {k: v for k, v in meta.items() if k != "history"}
+        assert rest(ma) == rest(mb)

@@ -282,7 +282,7 @@ def check_stream(dets: dict, frame_valid: np.ndarray, hp: dict, config: TrackerC
         for n in free_d:
             for s in free_t:
                 assert not cost[n, s] < gate[s] * (1 - GATE_RTOL) - GATE_ATOL, (
-                    f"{where}: det {n} and slot {s} left unmatched at recomputed cost {cost[n, s]} < {gate[s]}"
+                    f"{where}: det {n} and slot {s} left unmatched at cost {cost[n, s]} < {gate[s]}"
                 )
 
         # life cycle: survive iff matched or fewer than max_age consecutive misses
@@ -302,8 +302,8 @@ def check_stream(dets: dict, frame_valid: np.ndarray, hp: dict, config: TrackerC
         # overflow counted exactly, births in detection-index order
         wanted = sorted(free_d)
         expected_overflow = max(0, len(wanted) - (M - len(survivors)))
-        assert int(out.overflow) == expected_overflow, f"{where}: overflow {out.overflow} != {expected_overflow}"
-        assert sorted(born) == wanted[: len(wanted) - expected_overflow], f"{where}: births {born} vs {wanted}"
+        assert int(out.overflow) == expected_overflow, f"{where}: {out.overflow} vs {expected_overflow}"
+        assert sorted(born) == wanted[: len(wanted) - expected_overflow], f"{where}: births {born}, {wanted}"
         stats["matched"] += len(matched_det)
         stats["born"] += len(born)
         stats["overflow"] += expected_overflow

@@ -51,6 +51,7 @@ AXIS_NAMES = (*SCALAR_LEAVES, *CLASS_LEAVES, *SCALE_AXES)
 OVERALL = "overall"
 # Metrics kept per grid point (devkit names); AMOTA picks the best point.
 POINT_METRICS = ("amota", "amotp", "recall", "motar", "mota", "motp", "ids", "frag", "fp", "fn")
+COUNT_METRICS = frozenset({"ids", "frag", "fp", "fn"})  # printed as integers in the tables
 
 TrackerFn = Callable[[TrackerParams, Any, Any], TrackOutputs]  # (params, dets[S, ...], aux) -> outputs
 
@@ -367,13 +368,18 @@ def _cell(value: Any, decimals: int) -> str:
     return str(value)
 
 
+def _count(value: float) -> int | float:
+    return int(value) if math.isfinite(value) else value
+
+
 def table_rows(grid_names: Sequence[str], points: Sequence[Mapping], records: Sequence[Mapping],
                classes: Sequence[str]) -> tuple[list[str], list[list]]:
     """Header and rows (one per grid point): axis values, overall metrics, per-class AMOTA."""
     header = [*grid_names, *POINT_METRICS, *(f"amota_{c}" for c in classes)]
     rows = []
     for p, r in zip(points, records, strict=True):
-        rows.append([*(p[n] for n in grid_names), *(r[OVERALL][m] for m in POINT_METRICS),
+        overall = [_count(r[OVERALL][m]) if m in COUNT_METRICS else r[OVERALL][m] for m in POINT_METRICS]
+        rows.append([*(p[n] for n in grid_names), *overall,
                      *(r["per_class"][c]["amota"] for c in classes)])
     return header, rows
 
