@@ -533,7 +533,7 @@ def worker_shard_point(ctx: Ctx, s_n: int) -> Iterator[dict]:
 
 
 def suite_xla_flags(ctx: Ctx) -> Iterator[dict]:
-    """The tracker with XLA's multi-threaded Eigen pool on (XLA default) and off (harness default).
+    """The tracker with XLA's multi-threaded Eigen pool on (the default) and off (MMOT_BENCH_EIGEN_THREADS=0).
 
     Each arm is a fresh subprocess with a timeout: with the pool on, executions were seen to hang.
     """

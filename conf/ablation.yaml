@@ -43,6 +43,14 @@ train:
   stage1_epochs: 10
   stage2_epochs: 3
 
+# Module sizes of the default job, scaled to the medium world's 64 x 3 x 3 / 128 + 6 features so that
+# it fits the 15 minutes; the paper's sizes (conf/model/learned.yaml, e.g. with data=nuscenes):
+# model.g1_hidden=1536 model.conv_channels=256 model.mlp_hidden=128.
+model:
+  g1_hidden: 256
+  conv_channels: 64
+  mlp_hidden: 64
+
 # Training examples recorded with the baseline tracker on the train split (as conf/train.yaml).
 pairs:
   match_radius: 2.0  # metres: GT association radius of the pair labels and of the G4 targets

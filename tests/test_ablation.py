@@ -25,7 +25,9 @@ CONF = str(REPO / "conf")
 SHARED_CACHE = REPO / ".cache"
 DATA = ["data=tiny", f"data.cache_dir={SHARED_CACHE / 'worlds'}"]
 # modules small enough to train in seconds, 2 + 2 epochs
-SMALL = ["train=quick", "model.g1_hidden=32", "model.conv_channels=16", "model.mlp_hidden=16"]
+# (ablation.yaml sets its own epochs in its body, which a train=<group> choice does not override)
+SMALL = ["train.stage1_epochs=2", "train.stage2_epochs=2", "model.g1_hidden=32", "model.conv_channels=16",
+         "model.mlp_hidden=16"]
 # a cut-down layout: two baselines, one learned mode with two switch settings (one training)
 ROWS = ["tables.table1=[pt_baseline,centerpoint,ours_3d]", "tables.table4=[pt_baseline,ours_3d_dc,ours_3d]"]
 TABLE1_ROWS = ["ab3dmot", "pt_baseline", "centerpoint", "ours_3d", "ours_2d3d"]
@@ -155,14 +157,14 @@ def test_checkpoint_key_covers_what_determines_the_weights():
     base = _compose(["+experiment=ours_3d"])
     key = ablation_cache.checkpoint_key(ablation_cache.training_config(base, progress=False))
 
-    def key_of(overrides, progress=False):
-        cfg = _compose(["+experiment=ours_3d", *overrides])
+    def key_of(overrides, progress=False, row="ours_3d"):
+        cfg = _compose([f"+experiment={row}", *overrides])
         return ablation_cache.checkpoint_key(ablation_cache.training_config(cfg, progress))
 
     # tracking-only settings leave the key alone
     assert key_of([], progress=True) == key
     assert key_of(["data.split=test"]) == key
-    assert key_of(["+experiment=ours_3d_dc"]) == key  # switches act at tracking time
+    assert key_of([], row="ours_3d_dc") == key_of([], row="ours_3d_ti") == key  # switches act when tracking
     # the data, seed, model and training settings change it
     for change in (["data=small"], ["data.seed=1"], ["train.seed=3"], ["train.c_contr=4.0"],
                    ["model.mode=2d3d"], ["model.conv_channels=8"], ["covariance=pt2020"]):

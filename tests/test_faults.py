@@ -182,11 +182,10 @@ def damage(src: Path, dst: Path, how: str) -> Path:
             if f.is_file():
                 f.write_text("{not json")
     elif how == "shape_mismatch":  # the meta claims another size than the stored arrays
-        for f in (step / "meta").rglob("*"):
-            if f.is_file():
-                meta = json.loads(f.read_text())
-                meta["model"]["conv_channels"] += 3
-                f.write_text(json.dumps(meta))
+        f = step / "meta" / "metadata"  # orbax JsonSave's file (beside commit_success.txt)
+        meta = json.loads(f.read_text())
+        meta["model"]["conv_channels"] += 3
+        f.write_text(json.dumps(meta))
     elif how == "empty":
         shutil.rmtree(dst)
         dst.mkdir()
@@ -377,6 +376,8 @@ def cases(p: dict[str, Path]) -> list[dict]:
          str(p["det_nan"]), 2),
         ("track", "unknown_class", [*nus, f"data.detections={p['det_class']}", f"data.gt={p['gt']}"],
          "spaceship", 2),
+        ("track", "missing_checkpoint", [*nus, f"data.detections={p['det']}", f"data.gt={p['gt']}",
+                                         "model.checkpoint=/nonexistent/ckpt"], "/nonexistent/ckpt", 2),
         ("evaluate", "missing_data", [*nus, f"data.gt={nx}", f"results={nx}"], nx, 2),
         ("evaluate", "unreadable_data", [*nus, f"data.gt={p['gt']}", f"results={p['garbage']}"],
          str(p["garbage"]), 2),
@@ -473,3 +474,10 @@ def test_helper_matches_a_real_command_line(bad_input_runs, cid, tmp_path):
     check_clean_failure(case, real, run_dir)
     assert real["rc"] == results[cid]["rc"]
     assert real["stderr"] == results[cid]["stderr"]
+
+
+@pytest.mark.xfail(strict=True, reason="nn/train.py: make_optimizer builds a new optax object per call and "
+                   "train_step takes it as a static argument, so every train() call (a resume in the same "
+                   "process, each ablation row, each sweep point) recompiles both stage steps")
+def test_optimizer_is_a_stable_static_argument():
+    assert hash(REAL_MAKE_OPTIMIZER(TCFG)) == hash(REAL_MAKE_OPTIMIZER(TCFG))

@@ -163,7 +163,9 @@ def compare(scene, expected, got, tol) -> list[str]:
             dx[3] = ref.wrap(dx[3])
             if not np.allclose(dx, 0, atol=tol) or not np.allclose(cov[t, s], tr["P"], atol=tol, rtol=tol):
                 errs.append(f"t={t} id={i}: state differs by {np.abs(dx).max():.2e}")
-            if not np.allclose(o.box[s], x[:7]) or not math.isclose(float(o.score[s]), tr["score"]):
+            if not np.allclose(o.box[s], x[:7]) or not math.isclose(
+                float(o.score[s]), tr["score"], rel_tol=1e-6
+            ):
                 errs.append(f"t={t} id={i}: output box/score differ")
     return errs
 

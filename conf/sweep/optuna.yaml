@@ -4,7 +4,7 @@
 #   python experiments/sweep.py -m sweep=optuna
 # hydra-optuna-sweeper 1.3.0 pins optuna < 3; its sqlite storage needs sqlalchemy < 2 (in-memory works).
 defaults:
-  - margins
+  - margins@sweep  # the sweep settings of conf/sweep/margins.yaml
   - override /hydra/sweeper: optuna
 hydra:
   sweeper:

@@ -305,13 +305,14 @@ def run_ablation(cfg: DictConfig, compose_row: ComposeRow, out_dir: str | Path) 
     layout = table_layout(cfg)
     rows = distinct_rows(layout)
     units = [(r, c) for r in rows for c in cfg.kitti.categories] if kitti else [(r, None) for r in rows]
+    # every row composed up front: the run follows the config files as they were when it started
+    row_cfgs = {(n, c): compose_row(n, [] if c is None else [f"data.category={c}"]) for n, c in units}
     session = Session()
     results: dict[tuple[str, str | None], RowResult] = {}
     bar = tqdm(units, desc="ablation rows", disable=not cfg.progress, unit="row")
     for name, category in bar:
         bar.set_postfix_str(name if category is None else f"{name} {category}")
-        extra = [] if category is None else [f"data.category={category}"]
-        row_cfg = compose_row(name, extra)
+        row_cfg = row_cfgs[(name, category)]
         spec = row_spec(name, row_cfg)
         row_dir = out_dir / str(cfg.output.rows) / (name if category is None else f"{name}/{category}")
         result = run_row(row_cfg, spec, session, row_dir, bool(cfg.progress))
