@@ -3,25 +3,28 @@
 A group file opts in with a first defaults line naming its schema, e.g. conf/tracker/mahalanobis.yaml::
 
     defaults:
-      - tracker_schema
+      - optional /schema/tracker@_here_: tracker
       - _self_
 
-Hydra then merges the file onto the schema: a key the schema lacks (a typo in a file or a ``+key=``
-override) or a value of the wrong type (``tracker.threshold=abc``) fails at composition with Hydra's
-own error message, before any code runs. Values are converted to the declared type (YAML ``1`` for a
-float field becomes ``1.0``). Entry points import this module before ``hydra.main`` composes
-(``import mmot_jax.config``); importing it twice is harmless.
+Hydra then merges the file onto the schema: a key the schema lacks (a typo in a group file or in a
+deltas-only experiment file) or a value of the wrong type (``tracker.threshold=abc``) fails at
+composition with Hydra's own error message, before any code runs, and values are converted to the
+declared type (YAML ``1`` for a float field becomes ``1.0``).
 
-Schemas per group (name in the ConfigStore -> the group files it describes):
+The schemas live in their own groups ``schema/<group>`` (a schema stored in the group itself would be a
+second choice of that group, which Hydra refuses: "Multiple values for tracker"), placed at the file's
+own package by ``@_here_``. ``optional`` keeps a composition that never imported this module working
+(without validation); every entry point imports it before ``hydra.main`` composes
+(``import mmot_jax.config``), and tests/test_config.py checks that they do. Importing twice is harmless.
 
-- tracker: ``tracker_schema`` -> conf/tracker/*.yaml
-- covariance: ``covariance_estimate_schema`` (estimate.yaml), ``covariance_file_schema`` (file.yaml),
-  ``covariance_preset_schema`` (pt2020.yaml and other preset files)
-- data: ``data_world_schema`` (tiny, small, medium, nuscenes), ``data_kitti_schema`` (kitti),
-  ``data_nuscenes_json_schema`` (nuscenes_json)
-- model: ``model_learned_schema`` (learned), ``model_none_schema`` (none)
-- train: ``train_schema`` (paper, quick)
-- sweep: ``sweep_schema`` (conf/sweep/*.yaml except the _global_ optuna file)
+Schemas (``schema/<group>`` option -> the group files it describes: :data:`FILE_SCHEMAS`):
+
+- tracker: ``tracker`` -> conf/tracker/*.yaml
+- covariance: ``estimate`` (estimate.yaml), ``file`` (file.yaml), ``preset`` (pt2020.yaml, other presets)
+- data: ``world`` (tiny, small, medium, nuscenes), ``kitti`` (kitti), ``nuscenes_json`` (nuscenes_json)
+- model: ``learned`` (learned), ``none`` (none)
+- train: ``train`` (paper, quick)
+- sweep: ``sweep`` (conf/sweep/*.yaml)
 
 Fields and defaults mirror the group files; a field a file does not set takes the schema default.
 """
@@ -196,27 +199,51 @@ class SweepSchema:
     metric: str = "amota"
 
 
-# (group, name, schema) of every registered schema.
+SCHEMA_ROOT = "schema"  # schemas are stored in the groups schema/<group>
+
+# (config group, schema option, schema) of every registered schema.
 SCHEMAS: tuple[tuple[str, str, type], ...] = (
-    ("tracker", "tracker_schema", TrackerSchema),
-    ("covariance", "covariance_estimate_schema", CovarianceEstimateSchema),
-    ("covariance", "covariance_file_schema", CovarianceFileSchema),
-    ("covariance", "covariance_preset_schema", CovariancePresetSchema),
-    ("data", "data_world_schema", DataWorldSchema),
-    ("data", "data_kitti_schema", DataKittiSchema),
-    ("data", "data_nuscenes_json_schema", DataNuscenesJsonSchema),
-    ("model", "model_learned_schema", ModelLearnedSchema),
-    ("model", "model_none_schema", ModelNoneSchema),
-    ("train", "train_schema", TrainSchema),
-    ("sweep", "sweep_schema", SweepSchema),
+    ("tracker", "tracker", TrackerSchema),
+    ("covariance", "estimate", CovarianceEstimateSchema),
+    ("covariance", "file", CovarianceFileSchema),
+    ("covariance", "preset", CovariancePresetSchema),
+    ("data", "world", DataWorldSchema),
+    ("data", "kitti", DataKittiSchema),
+    ("data", "nuscenes_json", DataNuscenesJsonSchema),
+    ("model", "learned", ModelLearnedSchema),
+    ("model", "none", ModelNoneSchema),
+    ("train", "train", TrainSchema),
+    ("sweep", "sweep", SweepSchema),
 )
+
+# group -> {group file (conf/<group>/<file>.yaml) -> schema option}: which schema each file opts into.
+FILE_SCHEMAS: dict[str, dict[str, str]] = {
+    "tracker": {name: "tracker" for name in ("mahalanobis", "centerpoint", "iou", "giou")},
+    "covariance": {"estimate": "estimate", "file": "file", "pt2020": "preset"},
+    "data": {**{name: "world" for name in ("tiny", "small", "medium", "nuscenes")},
+             "kitti": "kitti", "nuscenes_json": "nuscenes_json"},
+    "model": {"learned": "learned", "none": "none"},
+    "train": {"paper": "train", "quick": "train"},
+    "sweep": {name: "sweep" for name in ("threshold", "gate_score", "centre_gates", "margins", "summarize",
+                                         "optuna")},
+}
+
+
+def schema_class(group: str, option: str) -> type:
+    """The dataclass registered as ``schema/<group>`` option ``option``."""
+    return next(node for g, name, node in SCHEMAS if g == group and name == option)
+
+
+def defaults_line(group: str, option: str, package: str = "_here_") -> str:
+    """The defaults-list entry a group file adds to opt into its schema (see the module docstring)."""
+    return f"optional /{SCHEMA_ROOT}/{group}@{package}: {option}"
 
 
 def register() -> ConfigStore:
     """Store every schema in Hydra's ConfigStore (idempotent: storing again replaces the entry)."""
     cs = ConfigStore.instance()
     for group, name, node in SCHEMAS:
-        cs.store(group=group, name=name, node=node)
+        cs.store(group=f"{SCHEMA_ROOT}/{group}", name=name, node=node)
     return cs
 
 

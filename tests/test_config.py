@@ -38,18 +38,7 @@ LAUNCHERS = {  # hydra/launcher option -> plugin module (None: Hydra's own)
 }
 COMPOSE_ERRORS = (HydraException, OmegaConfBaseException)
 
-# Which schema describes which group file (every group file of a schema'd group must be listed).
-FILE_SCHEMAS = {
-    "tracker": {name: schemas.TrackerSchema for name in ("mahalanobis", "centerpoint", "iou", "giou")},
-    "covariance": {"estimate": schemas.CovarianceEstimateSchema, "file": schemas.CovarianceFileSchema,
-                   "pt2020": schemas.CovariancePresetSchema},
-    "data": {**{n: schemas.DataWorldSchema for n in ("tiny", "small", "medium", "nuscenes")},
-             "kitti": schemas.DataKittiSchema, "nuscenes_json": schemas.DataNuscenesJsonSchema},
-    "model": {"learned": schemas.ModelLearnedSchema, "none": schemas.ModelNoneSchema},
-    "train": {"paper": schemas.TrainSchema, "quick": schemas.TrainSchema},
-    "sweep": {n: schemas.SweepSchema for n in ("threshold", "gate_score", "centre_gates", "margins",
-                                                 "summarize")},
-}
+FILE_SCHEMAS = schemas.FILE_SCHEMAS  # group -> {file: schema option}
 GLOBAL_FILES = {("sweep", "optuna")}  # @package _global_: validated through the file it includes
 
 
@@ -118,6 +107,7 @@ def test_group_file_matches_schema(group: str, option: str) -> None:
     if (group, option) in GLOBAL_FILES:
         pytest.skip("a _global_ file: composed in test_optuna_sweeper_composes")
     assert option in FILE_SCHEMAS[group], f"conf/{group}/{option}.yaml has no schema in mmot_jax/config.py"
+    schema = schemas.schema_class(group, FILE_SCHEMAS[group][option])
     path = CONF / group / f"{option}.yaml"
     node = OmegaConf.load(path)
     node.pop("defaults", None)
@@ -125,7 +115,7 @@ def test_group_file_matches_schema(group: str, option: str) -> None:
         node = node[group]  # the group's settings of a file that also sets other groups
     if group == "train" and option == "quick":  # its own defaults pull in paper.yaml
         node = OmegaConf.merge(OmegaConf.load(CONF / "train" / "paper.yaml"), node)
-    merged = OmegaConf.merge(OmegaConf.structured(FILE_SCHEMAS[group][option]), node)
+    merged = OmegaConf.merge(OmegaConf.structured(schema), node)
     assert set(node) <= set(merged)
 
 
@@ -134,7 +124,7 @@ def test_schemas_are_registered() -> None:
 
     repo = ConfigStore.instance().repo
     for group, name, _ in schemas.SCHEMAS:
-        assert f"{name}.yaml" in repo[group], (group, name)
+        assert f"{name}.yaml" in repo[schemas.SCHEMA_ROOT][group], (group, name)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -142,25 +132,19 @@ def test_schemas_are_registered() -> None:
 # so the test checks the schemas whether or not the real group files carry the lines yet).
 
 
-def _schema_name(cls: type) -> str:
-    return next(name for _, name, node in schemas.SCHEMAS if node is cls)
-
-
 @pytest.fixture(scope="module")
 def schema_conf(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("conf") / "conf"
     shutil.copytree(CONF, root)
     for group, files in FILE_SCHEMAS.items():
-        for option, cls in files.items():
+        for option, name in files.items():
             path = root / group / f"{option}.yaml"
             text = path.read_text()
-            line = f"  - {_schema_name(cls)}\n"
-            if _schema_name(cls) in text:  # opted in already (e.g. sweep_schema@sweep)
-                continue
+            if f"/{schemas.SCHEMA_ROOT}/" in text or text.startswith("# @package _global_"):
+                continue  # opted in already / a _global_ file that includes an opted-in one
+            line = f"  - {schemas.defaults_line(group, name)}\n"
             if "defaults:\n" in text:
                 text = text.replace("defaults:\n", "defaults:\n" + line, 1)
-                if "- _self_" not in text:
-                    text = text.replace("defaults:\n" + line, "defaults:\n" + line + "  - _self_\n", 1)
             else:
                 text = "defaults:\n" + line + "  - _self_\n" + text
             path.write_text(text)
@@ -228,7 +212,8 @@ def test_wrong_type_fails(schema_conf: Path, primary: str, override: str, word: 
 
 def test_typo_in_a_group_file_fails(schema_conf: Path) -> None:
     bad = schema_conf / "tracker" / "typo.yaml"
-    bad.write_text("defaults:\n  - tracker_schema\n  - _self_\ndistance: mahalanobis\nthresold: 9.0\n")
+    line = schemas.defaults_line("tracker", "tracker")
+    bad.write_text(f"defaults:\n  - {line}\n  - _self_\ndistance: mahalanobis\nthresold: 9.0\n")
     try:
         with pytest.raises(COMPOSE_ERRORS, match="thresold"):
             _compose(schema_conf, "track", ["tracker=typo"])

@@ -2,7 +2,7 @@
 # CenterPoint-style tracker: scale every per-class centre gate of conf/tracker/centerpoint.yaml.
 # (_global_ because it also switches the tracker group; the sweep settings live under ``sweep:``.)
 defaults:
-  - sweep_schema@sweep
+  - optional /schema/sweep@sweep: sweep
   - override /tracker: centerpoint
 sweep:
   mode: grid

@@ -1,6 +1,6 @@
 # A 2-D grid: threshold T x detection min score (both traced leaves), heatmap of AMOTA.
 defaults:
-  - sweep_schema
+  - optional /schema/sweep@_here_: sweep
   - _self_
 mode: grid
 learned: false

@@ -3,7 +3,7 @@
 #   python experiments/sweep.py -m sweep=margins train.c_contr=3,6,9 [hydra/launcher=joblib]
 #   python experiments/sweep.py sweep=summarize sweep.dir=<the multirun dir>
 defaults:
-  - sweep_schema
+  - optional /schema/sweep@_here_: sweep
   - _self_
 mode: grid
 learned: true

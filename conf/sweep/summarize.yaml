@@ -1,7 +1,7 @@
 # Collect the sweep.json of every job of a multirun into one table + heatmap (rows: job_key, columns:
 # the jobs' 1-D in-job grid, e.g. T).   python experiments/sweep.py sweep=summarize sweep.dir=MULTIRUN_DIR
 defaults:
-  - sweep_schema
+  - optional /schema/sweep@_here_: sweep
   - _self_
 mode: summarize
 learned: false

@@ -2,7 +2,7 @@
 # evaluated (nuScenes AMOTA overall + per class), plus the same points one by one for the timing and
 # the equality check.
 defaults:
-  - sweep_schema
+  - optional /schema/sweep@_here_: sweep
   - _self_
 mode: grid  # grid: track + evaluate a parameter grid | summarize: collect a multirun (conf/sweep/summarize.yaml)
 learned: false  # true: track with the learned modules (trained first unless model.checkpoint is set)
