@@ -14,8 +14,8 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import numpy as np  # noqa: F401  (host records)
 import jax.numpy as jnp
+import numpy as np  # noqa: F401  (host records)
 from flax import struct
 
 STATE_DIM = 11
@@ -121,8 +121,8 @@ class SceneMeta:
 class SceneGT:
     """Padded ground truth of one scene (NumPy), in the same tracking frame as the detections."""
 
-    box: "np.ndarray"  # [T, G, 7] float
-    vel: "np.ndarray"  # [T, G, 2] metres per frame (0 where unknown)
-    track_id: "np.ndarray"  # [T, G] int64 integer id, unique per object within the scene
-    label: "np.ndarray"  # [T, G] int32 class index
-    valid: "np.ndarray"  # [T, G] bool
+    box: np.ndarray  # [T, G, 7] float
+    vel: np.ndarray  # [T, G, 2] metres per frame (0 where unknown)
+    track_id: np.ndarray  # [T, G] int64 integer id, unique per object within the scene
+    label: np.ndarray  # [T, G] int32 class index
+    valid: np.ndarray  # [T, G] bool
