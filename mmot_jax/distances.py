@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mmot_jax.kalman import YAW, cholesky, solve_lower, symmetrise, wrap_angle
+from mmot_jax.kalman import YAW, inverse_cholesky_factor, wrap_angle
 
 INF_COST = 1.0e10  # cost of a non-admissible pair: above any real cost, exact in float32
 DISTANCES = ("mahalanobis", "centre", "iou", "giou")
@@ -61,9 +61,7 @@ def inverse_cholesky(s: jax.Array) -> jax.Array:
     Returns:
       [M, d, d] lower-triangular L^-1.
     """
-    factor = cholesky(symmetrise(s))
-    eye = jnp.broadcast_to(jnp.eye(s.shape[-1], dtype=s.dtype), s.shape)
-    return solve_lower(factor, eye)
+    return inverse_cholesky_factor(s)
 
 
 def mahalanobis_matrix(det_obs: jax.Array, o_hat: jax.Array, s: jax.Array, obs_mask: jax.Array) -> jax.Array:

@@ -66,35 +66,84 @@ def symmetrise(a: jax.Array) -> jax.Array:
     return 0.5 * (a + jnp.swapaxes(a, -1, -2))
 
 
+def _entries(a: jax.Array) -> list[list[jax.Array]]:
+    """[..., d, d] -> d x d nested list of [...] arrays (structure-of-arrays view of small matrices)."""
+    d = a.shape[-1]
+    return [[a[..., i, j] for j in range(d)] for i in range(d)]
+
+
+def _lower_from_entries(e: list[list[jax.Array | None]], like: jax.Array) -> jax.Array:
+    """Inverse of :func:`_entries` for a lower-triangular list (None above the diagonal)."""
+    zero = jnp.zeros(like.shape[:-2], like.dtype)
+    rows = [jnp.stack([zero if v is None else v for v in row], axis=-1) for row in e]
+    return jnp.stack(rows, axis=-2)
+
+
+def _cholesky_entries(a: jax.Array) -> list[list[jax.Array | None]]:
+    """Lower Cholesky factor as a nested list of [...] arrays (only the lower triangle of a is read).
+
+    Every entry is a scalar formula over the batch, so XLA fuses the whole factorisation into one
+    elementwise loop vectorised over the batch (the 9 / 11 matrix dims never sit in the SIMD lanes).
+    """
+    d = a.shape[-1]
+    e = _entries(a)
+    low: list[list[jax.Array | None]] = [[None] * d for _ in range(d)]
+    for j in range(d):
+        s = e[j][j]
+        if j:
+            s = s - sum((low[j][k] * low[j][k] for k in range(1, j)), low[j][0] * low[j][0])
+        diag = jnp.sqrt(s)
+        low[j][j] = diag
+        for i in range(j + 1, d):
+            t = e[i][j]
+            if j:
+                t = t - sum((low[i][k] * low[j][k] for k in range(1, j)), low[i][0] * low[j][0])
+            low[i][j] = t / diag
+    return low
+
+
+def _inverse_lower_entries(low: list[list[jax.Array | None]]) -> list[list[jax.Array | None]]:
+    """L^-1 of a lower-triangular nested list by forward substitution on the identity (scalar form)."""
+    d = len(low)
+    inv: list[list[jax.Array | None]] = [[None] * d for _ in range(d)]
+    for i in range(d):
+        rdiag = 1.0 / low[i][i]
+        inv[i][i] = rdiag
+        for j in range(i):
+            t = sum((low[i][k] * inv[k][j] for k in range(j + 1, i)), low[i][j] * inv[j][j])
+            inv[i][j] = -t * rdiag
+    return inv
+
+
 def cholesky(a: jax.Array) -> jax.Array:
     """Lower Cholesky factor of small symmetric positive-definite matrices, unrolled in plain jnp ops.
 
     Why not ``jnp.linalg.cholesky`` / ``solve_triangular``: on CPU they are LAPACK custom calls that
     split their batch over XLA's own thread pool and wait for it; two of them running at once on a
-    2-thread pool deadlock (jaxlib 0.10.2, seen in the batched tracker). For the 9x9 / 11x11 matrices
-    of the filter the unrolled column loop is also faster than the per-matrix LAPACK calls.
+    2-thread pool deadlock (jaxlib 0.10.2, seen in the batched tracker). The scalar (structure-of-arrays)
+    form used here fuses into one loop over the batch and is much faster than per-matrix calls.
 
     Args:
       a: [..., d, d] symmetric positive-definite (only the lower triangle is read).
     Returns:
       [..., d, d] lower-triangular L with L L^T = a.
     """
-    d = a.shape[-1]
-    idx = jnp.arange(d)
-    cols: list[jax.Array] = []
-    for j in range(d):
-        s = a[..., :, j]
-        if j:
-            done = jnp.stack(cols, axis=-1)  # [..., d, j] the first j columns of L
-            s = s - jnp.sum(done * done[..., j : j + 1, :], axis=-1)
-        diag = jnp.sqrt(s[..., j])
-        col = jnp.where(idx > j, s / diag[..., None], 0.0)
-        cols.append(jnp.where(idx == j, diag[..., None], col))
-    return jnp.stack(cols, axis=-1)
+    return _lower_from_entries(_cholesky_entries(a), a)
+
+
+def inverse_cholesky_factor(a: jax.Array) -> jax.Array:
+    """L^-1 for A = L L^T, A symmetric positive-definite (symmetrised first), in scalar form.
+
+    Args:
+      a: [..., d, d] symmetric positive-definite matrices.
+    Returns:
+      [..., d, d] lower-triangular L^-1 (so A^-1 = L^-T L^-1).
+    """
+    return _lower_from_entries(_inverse_lower_entries(_cholesky_entries(symmetrise(a))), a)
 
 
 def solve_lower(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """Forward substitution L X = B (unrolled; see :func:`cholesky` for why).
+    """Forward substitution L X = B (unrolled over rows; each row is a [..., k] vector op).
 
     Args:
       factor: [..., d, d] lower-triangular L.
@@ -106,15 +155,14 @@ def solve_lower(factor: jax.Array, b: jax.Array) -> jax.Array:
     rows: list[jax.Array] = []
     for i in range(d):
         r = b[..., i, :]
-        if i:
-            done = jnp.stack(rows, axis=-2)  # [..., i, k]
-            r = r - jnp.sum(factor[..., i, :i, None] * done, axis=-2)
+        for k in range(i):
+            r = r - factor[..., i, k, None] * rows[k]
         rows.append(r / factor[..., i, i, None])
     return jnp.stack(rows, axis=-2)
 
 
 def solve_lower_transpose(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """Back substitution L^T X = B for a lower-triangular L (unrolled).
+    """Back substitution L^T X = B for a lower-triangular L (unrolled over rows).
 
     Args:
       factor: [..., d, d] lower-triangular L.
@@ -126,9 +174,8 @@ def solve_lower_transpose(factor: jax.Array, b: jax.Array) -> jax.Array:
     rows: list[jax.Array] = [None] * d  # type: ignore[list-item]
     for i in reversed(range(d)):
         r = b[..., i, :]
-        if i < d - 1:
-            done = jnp.stack(rows[i + 1 :], axis=-2)  # [..., d-i-1, k]
-            r = r - jnp.sum(factor[..., i + 1 :, i, None] * done, axis=-2)
+        for k in range(i + 1, d):
+            r = r - factor[..., k, i, None] * rows[k]
         rows[i] = r / factor[..., i, i, None]
     return jnp.stack(rows, axis=-2)
 

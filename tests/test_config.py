@@ -39,6 +39,9 @@ LAUNCHERS = {  # hydra/launcher option -> plugin module (None: Hydra's own)
 COMPOSE_ERRORS = (HydraException, OmegaConfBaseException)
 
 FILE_SCHEMAS = schemas.FILE_SCHEMAS  # group -> {file: schema option}
+# Combinations the schemas reject on purpose: conf/ablation.yaml sizes the learned modules
+# (model.g1_hidden, ...), which model=none (the baseline) has no place for; the learned rows need them.
+REJECTED = {("ablation", "model", "none")}
 GLOBAL_FILES = {("sweep", "optuna")}  # @package _global_: validated through the file it includes
 
 
@@ -140,8 +143,9 @@ def schema_conf(tmp_path_factory: pytest.TempPathFactory) -> Path:
         for option, name in files.items():
             path = root / group / f"{option}.yaml"
             text = path.read_text()
-            if f"/{schemas.SCHEMA_ROOT}/" in text or text.startswith("# @package _global_"):
-                continue  # opted in already / a _global_ file that includes an opted-in one
+            inherits = [d for d in (yaml.safe_load(text) or {}).get("defaults", []) if isinstance(d, str) and d in files]
+            if f"/{schemas.SCHEMA_ROOT}/" in text or text.startswith("# @package _global_") or inherits:
+                continue  # opted in already / includes a file of its group that opts in (quick: paper)
             line = f"  - {schemas.defaults_line(group, name)}\n"
             if "defaults:\n" in text:
                 text = text.replace("defaults:\n", "defaults:\n" + line, 1)
@@ -157,7 +161,7 @@ def _compose(conf: Path, primary: str, overrides: list[str]):
 
 
 @pytest.mark.parametrize(("primary", "group", "option"),
-                         [c for c in _cases() if (c[1], c[2]) not in GLOBAL_FILES])
+                         [c for c in _cases() if (c[1], c[2]) not in GLOBAL_FILES and c not in REJECTED])
 def test_every_config_composes_with_schemas(schema_conf: Path, primary: str, group: str, option: str) -> None:
     cfg = _compose(schema_conf, primary, [f"{group}={option}"])
     assert OmegaConf.get_type(cfg, group) is not dict or group not in FILE_SCHEMAS
@@ -208,6 +212,13 @@ def test_typo_key_override_fails(schema_conf: Path, primary: str, override: str)
 def test_wrong_type_fails(schema_conf: Path, primary: str, override: str, word: str) -> None:
     with pytest.raises(COMPOSE_ERRORS, match=word):
         _compose(schema_conf, primary, [override])
+
+
+@pytest.mark.parametrize("case", sorted(REJECTED))
+def test_rejected_combinations(schema_conf: Path, case: tuple[str, str, str]) -> None:
+    primary, group, option = case
+    with pytest.raises(COMPOSE_ERRORS):
+        _compose(schema_conf, primary, [f"{group}={option}"])
 
 
 def test_typo_in_a_group_file_fails(schema_conf: Path) -> None:

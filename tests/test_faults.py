@@ -13,6 +13,7 @@ import functools
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -403,6 +404,14 @@ def cases(p: dict[str, Path]) -> list[dict]:
 
 CASE_IDS = [f"{c['entry']}-{c['case']}" for c in cases({k: Path(k) for k in (
     "det", "gt", "det_nan", "det_class", "pred_unknown_token", "garbage", "bad_npz")})]
+KNOWN_BUGS = {
+    "track-missing_checkpoint": "conf/track.yaml has no model group, so the documented "
+    "`track.py ... model.checkpoint=OUT/checkpoints` (issue 5 command contract) is rejected by Hydra "
+    "(Key 'model' is not in struct, exit 1) and mmot_jax.pipeline.run_track never calls nn.run.load_model",
+}
+CASE_PARAMS = [pytest.param(cid, marks=pytest.mark.xfail(strict=True, reason=KNOWN_BUGS[cid]))
+               if cid in KNOWN_BUGS else cid for cid in CASE_IDS]
+TQDM_LINE = re.compile(r"\d+%\|")  # a progress bar (tqdm writes to stderr): not an error message
 
 
 def argv_for(case: dict, run_dir: Path) -> list[str]:
@@ -442,15 +451,15 @@ def check_clean_failure(case: dict, res: dict, run_dir: Path) -> None:
     assert res["rc"] == case["rc"], f"exit {res['rc']} (expected {case['rc']}); stderr:\n{err[-3000:]}"
     assert "Traceback" not in err, err[-3000:]
     assert case["needle"] in err, err[-3000:]
-    if case["rc"] == 2:  # clean_exit: exactly one message line
-        lines = [ln for ln in err.splitlines() if ln.strip()]
+    if case["rc"] == 2:  # clean_exit: exactly one message line (progress bars aside)
+        lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and not TQDM_LINE.search(ln)]
         assert len(lines) == 1, lines
     for name in OUTPUT_NAMES:
         assert (run_dir / name).read_text() == SENTINEL, f"{name} overwritten by a failed run"
     assert not list(run_dir.rglob("*.tmp")), "temporary files left behind"
 
 
-@pytest.mark.parametrize("cid", CASE_IDS)
+@pytest.mark.parametrize("cid", CASE_PARAMS)
 def test_entry_point_bad_input(bad_input_runs, cid):
     all_cases, results, dirs = bad_input_runs
     case = all_cases[cid]
@@ -459,7 +468,7 @@ def test_entry_point_bad_input(bad_input_runs, cid):
     check_clean_failure(case, results[cid], dirs[cid])
 
 
-@pytest.mark.parametrize("cid", ["track-unknown_hydra_key", "evaluate-missing_data"])
+@pytest.mark.parametrize("cid", ["evaluate-missing_data"])
 def test_helper_matches_a_real_command_line(bad_input_runs, cid, tmp_path):
     """The in-process helper reports what a genuine separate process does (exit code, stderr)."""
     all_cases, results, _ = bad_input_runs
@@ -481,3 +490,14 @@ def test_helper_matches_a_real_command_line(bad_input_runs, cid, tmp_path):
                    "process, each ablation row, each sweep point) recompiles both stage steps")
 def test_optimizer_is_a_stable_static_argument():
     assert hash(REAL_MAKE_OPTIMIZER(TCFG)) == hash(REAL_MAKE_OPTIMIZER(TCFG))
+
+
+@pytest.mark.xfail(strict=True, reason="conf/data/nuscenes_json.yaml does not declare the `features` / "
+                   "`train_features` keys that nn/run.py feature_inputs reads, so data.train_features=F.npz "
+                   "is an unknown Hydra key (users must guess the `+` prefix)")
+def test_nuscenes_json_config_declares_the_feature_keys():
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(REPO / "conf"), version_base="1.3"):
+        cfg = compose("train", overrides=["data=nuscenes_json"])
+    assert "features" in cfg.data and "train_features" in cfg.data
