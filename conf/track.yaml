@@ -4,6 +4,7 @@ defaults:
   - data: kitti
   - tracker: mahalanobis
   - covariance: estimate
+  - model: none  # model=learned model.checkpoint=DIR tracks with G1-G4 (experiments/train.py)
   - _self_
 
 output:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mmot_jax.kalman import YAW, inverse_cholesky_factor, wrap_angle
+from mmot_jax.kalman import YAW, inverse_cholesky_factor
 
 INF_COST = 1.0e10  # cost of a non-admissible pair: above any real cost, exact in float32
 DISTANCES = ("mahalanobis", "centre", "iou", "giou")
@@ -31,8 +31,12 @@ def yaw_residual_mod_pi(det_yaw: jax.Array, trk_yaw: jax.Array) -> jax.Array:
     Returns:
       [...] residual d = wrap(det - trk), replaced by wrap(d + pi) when |d| > pi/2.
     """
-    d = wrap_angle(det_yaw - trk_yaw)
-    return jnp.where(jnp.abs(d) > 0.5 * PI, wrap_angle(d + PI), d)
+    # Equal to wrap(det - trk) followed by wrap(d + pi) when |d| > pi/2 (reduction modulo pi), written
+    # with round instead of two float mods: XLA CPU lowers mod to a scalar fmod call per pair, which
+    # was the most expensive op of the [N, M] distance loop.
+    d = det_yaw - trk_yaw
+    pi = jnp.asarray(PI, d.dtype)
+    return d - pi * jnp.round(d / pi)
 
 
 def observation_residuals(det_obs: jax.Array, o_hat: jax.Array, obs_mask: jax.Array) -> jax.Array:

@@ -303,6 +303,16 @@ def write_outputs(ds: Dataset, outputs: TrackOutputs, out_dir: Path) -> dict:
     return {"results": str(out_dir / "results.json"), **(info if isinstance(info, dict) else {})}
 
 
+def _learned_model(cfg: Any) -> Any:
+    """The trained G1-G4 of ``model.checkpoint`` (with its use_dc / use_ti switches), or None."""
+    model_node = _get(cfg, "model")
+    if model_node is None or not _get(model_node, "checkpoint"):
+        return None
+    from mmot_jax.nn.run import load_model
+
+    return load_model(model_node)
+
+
 def run_track(cfg: Any, out_dir: str | Path) -> dict:
     """The ``track`` command: load, covariances, one compiled tracking call, write results + summary.
 
@@ -322,7 +332,13 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
     config = tracker_config(cfg.tracker, len(ds.classes))
     params = cov_lib.make_params(cov, cfg.tracker)
     batch_mode = str(_get(_get(cfg, "run", {}), "batch_mode", "map"))
-    outputs, timing = run_tracker(params, ds.dets, config, batch_mode)
+    model = _learned_model(cfg)
+    if model is None:
+        outputs, timing = run_tracker(params, ds.dets, config, batch_mode)
+    else:
+        from mmot_jax.nn.run import run_learned_tracker
+
+        outputs, timing = run_learned_tracker(model, cfg.data, ds, params, config)
     written = write_outputs(ds, outputs, out_dir)
     cov_file = _get(cfg.output, "covariance")
     if cov_file:
@@ -360,6 +376,12 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
             "min_score": float(params.min_score),
             "capacity": config.capacity,
             "batch_mode": batch_mode,
+        },
+        "learned": None if model is None else {
+            "checkpoint": str(_get(cfg.model, "checkpoint")),
+            "mode": model.cfg.mode,
+            "use_dc": bool(model.cfg.use_dc),
+            "use_ti": bool(model.cfg.use_ti),
         },
         "written": written,
     }

@@ -143,7 +143,8 @@ def schema_conf(tmp_path_factory: pytest.TempPathFactory) -> Path:
         for option, name in files.items():
             path = root / group / f"{option}.yaml"
             text = path.read_text()
-            inherits = [d for d in (yaml.safe_load(text) or {}).get("defaults", []) if isinstance(d, str) and d in files]
+            defaults = (yaml.safe_load(text) or {}).get("defaults", [])
+            inherits = [d for d in defaults if isinstance(d, str) and d in files]
             if f"/{schemas.SCHEMA_ROOT}/" in text or text.startswith("# @package _global_") or inherits:
                 continue  # opted in already / includes a file of its group that opts in (quick: paper)
             line = f"  - {schemas.defaults_line(group, name)}\n"
