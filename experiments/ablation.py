@@ -21,6 +21,7 @@ from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib.ablation import run_ablation
 

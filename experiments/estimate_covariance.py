@@ -10,6 +10,7 @@ import hydra
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
+import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
 from mmot_jax.errors import clean_exit
 from mmot_jax.pipeline import run_estimate
 

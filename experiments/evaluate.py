@@ -18,6 +18,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
+import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
 from mmot_jax.errors import InputError, clean_exit
 from mmot_jax.io import atomic_write_json
 

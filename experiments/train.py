@@ -14,6 +14,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
 from mmot_jax.errors import clean_exit
 from mmot_jax.nn.run import run_train
 

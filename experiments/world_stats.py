@@ -14,6 +14,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
 from mmot_jax.data import world
 from mmot_jax.data.synthetic_stats import markdown_report, world_statistics
 from mmot_jax.errors import InputError, clean_exit

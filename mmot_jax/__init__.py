@@ -1,1 +1,55 @@
-"""mmot_jax: a JAX functional probabilistic multi-modal 3D multi-object tracker."""
+"""mmot_jax: a JAX functional probabilistic multi-modal 3D multi-object tracker.
+
+Chiu, Li, Ambrus, Bohg, "Probabilistic 3D Multi-Modal, Multi-Object Tracking for Autonomous Driving",
+ICRA 2021. The public API of the tracker core is re-exported here; the data formats
+(``mmot_jax.data``), metrics (``mmot_jax.metrics.nuscenes`` / ``.kitti``) and learned modules
+(``mmot_jax.nn``) are imported from their subpackages.
+"""
+
+from mmot_jax.covariance import Covariances, estimate, make_params, preset
+from mmot_jax.distances import mahalanobis_matrix
+from mmot_jax.errors import InputError
+from mmot_jax.geometry import giou_3d_matrix, iou_3d_matrix, iou_bev_matrix
+from mmot_jax.kalman import innovation, predict, update
+from mmot_jax.lifecycle import TrackState
+from mmot_jax.matching import greedy_match, hungarian_match
+from mmot_jax.tracker import Hooks, init_state, step, track_batch, track_scene
+from mmot_jax.types import (
+    Detections,
+    SceneGT,
+    SceneMeta,
+    TrackerConfig,
+    TrackerParams,
+    TrackOutputs,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Covariances",
+    "Detections",
+    "Hooks",
+    "InputError",
+    "SceneGT",
+    "SceneMeta",
+    "TrackOutputs",
+    "TrackState",
+    "TrackerConfig",
+    "TrackerParams",
+    "estimate",
+    "giou_3d_matrix",
+    "greedy_match",
+    "hungarian_match",
+    "init_state",
+    "innovation",
+    "iou_3d_matrix",
+    "iou_bev_matrix",
+    "mahalanobis_matrix",
+    "make_params",
+    "predict",
+    "preset",
+    "step",
+    "track_batch",
+    "track_scene",
+    "update",
+]

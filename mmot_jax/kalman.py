@@ -293,15 +293,19 @@ def update(
     m = obs_mask.astype(mean.dtype)
     h = H * m[:, None]  # switched-off rows observe nothing
     r = mask_observation_cov(R, obs_mask)
-    hp = matmul(h, cov)
-    s = matmul(hp, h.T) + r
-    gain = psd_solve(s, hp).T  # K = P H^T S^-1 (S, P symmetric); [11, 9], zero masked columns
+    hp = matmul(h, cov)  # [9, 11]
+    hpht = matmul(hp, h.T)  # [9, 9]
+    linv = inverse_cholesky_factor(hpht + r)  # S = L L^T, S block-diagonal (masked rows identity)
+    # K = P H^T S^-1 = (L^-1 H P)^T L^-1: [11, 9], zero masked columns (S, P symmetric).
+    gain = matmul(jnp.swapaxes(matmul(linv, hp), -1, -2), linv)
     resid = m * (obs - matmul(h, mean))
     mean = mean + matmul(gain, resid)
     mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
-    i_kh = jnp.eye(mean.shape[-1], dtype=mean.dtype) - matmul(gain, h)
+    # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded as P1 = P - K (H P), P1 - (P1 H^T) K^T:
+    # the same products with the inner dimension 9 instead of 11 (H P = hp, P1 H^T = P1[:, :9] m).
+    p1 = cov - matmul(gain, hp)
     r_obs = r * (m[:, None] * m[None, :])
-    cov = matmul(matmul(i_kh, cov), i_kh.T) + matmul(matmul(gain, r_obs), gain.T)
+    cov = p1 - matmul(matmul(p1, h.T), gain.T) + matmul(matmul(gain, r_obs), gain.T)
     return mean, symmetrise(cov)
 
 

@@ -257,3 +257,30 @@ def test_optuna_file_structure_without_the_plugin(tmp_path: Path) -> None:
     path.write_text(text)
     cfg = _compose(root, "sweep", ["sweep=optuna"])
     assert cfg.sweep.learned and cfg.sweep.mode == "grid" and "threshold" in cfg.sweep.axes
+
+
+@pytest.mark.parametrize(("group", "option"), [(g, o) for g in FILE_SCHEMAS for o in FILE_SCHEMAS[g]])
+def test_real_group_files_opt_into_their_schema(group: str, option: str) -> None:
+    text = (CONF / group / f"{option}.yaml").read_text()
+    defaults = (yaml.safe_load(text) or {}).get("defaults", [])
+    inherits = [d for d in defaults if isinstance(d, str) and d in FILE_SCHEMAS[group]]
+    includes_opted_in = text.startswith("# @package _global_") and "@sweep" in text
+    assert f"/{schemas.SCHEMA_ROOT}/{group}@" in text or inherits or includes_opted_in, (group, option)
+
+
+@pytest.mark.parametrize("primary", [p for p in PRIMARIES if _groups(p)])
+def test_entry_points_register_the_schemas(primary: str) -> None:
+    """``optional`` schema lines are skipped silently where nothing registered them: every entry point
+    that composes groups must import mmot_jax.config before hydra.main."""
+    source = (CONF.parent / "experiments" / f"{primary}.py").read_text()
+    assert "import mmot_jax.config" in source or "from mmot_jax import config" in source
+
+
+@pytest.mark.parametrize(
+    ("primary", "override", "word"),
+    [("track", "tracker.threshold=eleven", "threshold"), ("train", "train.c_contr=big", "c_contr"),
+     ("track", "data.has_velocity=maybe", "has_velocity"), ("ablation", "model.g1_hidden=wide", "g1_hidden")],
+)
+def test_wrong_type_fails_on_the_real_conf(primary: str, override: str, word: str) -> None:
+    with pytest.raises(COMPOSE_ERRORS, match=word):
+        _compose(CONF, primary, [override])

@@ -404,11 +404,7 @@ def cases(p: dict[str, Path]) -> list[dict]:
 
 CASE_IDS = [f"{c['entry']}-{c['case']}" for c in cases({k: Path(k) for k in (
     "det", "gt", "det_nan", "det_class", "pred_unknown_token", "garbage", "bad_npz")})]
-KNOWN_BUGS = {
-    "track-missing_checkpoint": "conf/track.yaml has no model group, so the documented "
-    "`track.py ... model.checkpoint=OUT/checkpoints` (issue 5 command contract) is rejected by Hydra "
-    "(Key 'model' is not in struct, exit 1) and mmot_jax.pipeline.run_track never calls nn.run.load_model",
-}
+KNOWN_BUGS: dict[str, str] = {}  # entry-point cases pinned as strict xfail while a bug is open
 CASE_PARAMS = [pytest.param(cid, marks=pytest.mark.xfail(strict=True, reason=KNOWN_BUGS[cid]))
                if cid in KNOWN_BUGS else cid for cid in CASE_IDS]
 TQDM_LINE = re.compile(r"\d+%\|")  # a progress bar (tqdm writes to stderr): not an error message
@@ -485,16 +481,10 @@ def test_helper_matches_a_real_command_line(bad_input_runs, cid, tmp_path):
     assert real["stderr"] == results[cid]["stderr"]
 
 
-@pytest.mark.xfail(strict=True, reason="nn/train.py: make_optimizer builds a new optax object per call and "
-                   "train_step takes it as a static argument, so every train() call (a resume in the same "
-                   "process, each ablation row, each sweep point) recompiles both stage steps")
 def test_optimizer_is_a_stable_static_argument():
     assert hash(REAL_MAKE_OPTIMIZER(TCFG)) == hash(REAL_MAKE_OPTIMIZER(TCFG))
 
 
-@pytest.mark.xfail(strict=True, reason="conf/data/nuscenes_json.yaml does not declare the `features` / "
-                   "`train_features` keys that nn/run.py feature_inputs reads, so data.train_features=F.npz "
-                   "is an unknown Hydra key (users must guess the `+` prefix)")
 def test_nuscenes_json_config_declares_the_feature_keys():
     from hydra import compose, initialize_config_dir
 

@@ -2,6 +2,9 @@
 # mmot_jax/covariance.py). KITTI: the 10 train sequences of data.train_split; nuscenes_json: the files
 # data.train_detections / data.train_gt (without them the run falls back to `fallback_preset` and
 # summary.json says so). Never estimated on the split that is tracked.
+defaults:
+  - optional /schema/covariance@_here_: estimate
+  - _self_
 source: estimate
 # P0 velocity block: gt_motion = mean square of the GT per-frame motion on train (the prior of a new
 # object's velocity; reaches AB3DMOT's level on KITTI Car), pt = variance of the frame-to-frame change

@@ -6,6 +6,9 @@
 # obs_mask switches the two velocity observation rows (dx, dy) off: the 2020 tracker ignored detector
 # velocity, so these values have no velocity R; observing velocity with an invented R would not be
 # this preset any more (estimate the two extra rows with covariance=estimate instead).
+defaults:
+  - optional /schema/covariance@_here_: preset
+  - _self_
 source: preset
 name: pt2020
 obs_mask: [1, 1, 1, 1, 1, 1, 1, 0, 0]

@@ -1,4 +1,7 @@
 # KITTI tracking, PointRCNN detections (read in place; MMOT_KITTI_ROOT or ../shared/data/kitti).
+defaults:
+  - optional /schema/data@_here_: kitti
+  - _self_
 name: kitti
 root: ${oc.env:MMOT_KITTI_ROOT,null}  # null: mmot_jax.data.kitti.default_root()
 split: val  # sequences tracked: splits/<split>.txt

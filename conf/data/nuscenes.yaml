@@ -1,6 +1,9 @@
 # Synthetic nuScenes-like world, preset "nuscenes" (700/150/150 scenes, ~40 GT boxes per frame in range, paper feature sizes 512x3x3 / 1024+6).
 # Generated on first use into cache_dir (keyed by a hash of preset, scene count, world config, seed,
 # generator version) by mmot_jax.data.world.ensure_split, then read through the nuScenes JSON path.
+defaults:
+  - optional /schema/data@_here_: world
+  - _self_
 name: world
 preset: nuscenes
 seed: 0

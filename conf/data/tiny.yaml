@@ -1,6 +1,9 @@
 # Synthetic nuScenes-like world, preset "tiny" (seconds: 6/4/2 scenes, few objects, small features (tests)).
 # Generated on first use into cache_dir (keyed by a hash of preset, scene count, world config, seed,
 # generator version) by mmot_jax.data.world.ensure_split, then read through the nuScenes JSON path.
+defaults:
+  - optional /schema/data@_here_: world
+  - _self_
 name: world
 preset: tiny
 seed: 0

@@ -1,5 +1,8 @@
 # The learned modules G1-G4 (Chiu et al. 2021, §III-B/C), paper sizes. Feature sizes null = taken from
 # the data's features (world: features.json; nuscenes_json: the .npz; kitti: the descriptor layout).
+defaults:
+  - optional /schema/model@_here_: learned
+  - _self_
 mode: 2d3d  # 3d (F_fused = F3D, no G1) | 2d3d (F_fused = G1(F2D) + F3D)
 use_dc: true  # distance combination: G2 (feature distance) + G3 (alpha, beta)
 use_ti: true  # track initialisation: G4 (birth iff P > 0.5)

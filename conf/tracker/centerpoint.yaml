@@ -1,6 +1,9 @@
 # CenterPoint-style baseline: velocity-compensated BEV centre distance with per-class gates (metres),
 # greedy matching. Gates from CenterPoint's nuScenes tracker (shared/reference, per 0.5 s keyframe);
 # KITTI's cyclist takes the bicycle gate. Life cycle kept as PT's so only the distance differs.
+defaults:
+  - optional /schema/tracker@_here_: tracker
+  - _self_
 distance: centre
 matcher: greedy
 threshold: 0.0  # unused by distance=centre (the per-class gate decides)

@@ -1,4 +1,7 @@
 # The paper's 3D baseline (PT-2020): Mahalanobis distance, greedy matching, threshold T = 11.
+defaults:
+  - optional /schema/tracker@_here_: tracker
+  - _self_
 distance: mahalanobis  # mahalanobis | centre | iou | giou
 matcher: greedy  # greedy | hungarian
 threshold: 11.0  # admissible iff Mahalanobis distance < T

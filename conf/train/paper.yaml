@@ -1,4 +1,7 @@
 # Two-stage training as in the paper (§III-D): Adam 1e-3, 10 epochs per stage.
+defaults:
+  - optional /schema/train@_here_: train
+  - _self_
 seed: 0
 learning_rate: 0.001
 stage1_epochs: 10

@@ -12,6 +12,7 @@ config or shape mismatch) surfaces as one :class:`mmot_jax.errors.InputError` na
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from mmot_jax.errors import InputError
+
+# orbax logs every save/finalize step at INFO through absl; Hydra's INFO root level would flood the
+# run log and the terminal with them.
+logging.getLogger("absl").setLevel(logging.WARNING)
 
 FORMAT = "mmot_jax.nn.checkpoint/1"
 

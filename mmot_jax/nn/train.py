@@ -179,8 +179,15 @@ def stage2_loss(
     return total, parts
 
 
+@functools.cache
+def _adam(learning_rate: float) -> optax.GradientTransformation:
+    return optax.adam(learning_rate)
+
+
 def make_optimizer(train_cfg: TrainConfig) -> optax.GradientTransformation:
-    return optax.adam(train_cfg.learning_rate)
+    """Adam at the configured rate. Cached per rate: the optimizer is a static argument of
+    :func:`train_step`, so a fresh object per ``train()`` call would recompile both stage steps."""
+    return _adam(float(train_cfg.learning_rate))
 
 
 @functools.partial(jax.jit, static_argnames=("stage", "cfg", "feature_fn", "tx"))
