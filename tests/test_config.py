@@ -37,11 +37,11 @@ LAUNCHERS = {  # hydra/launcher option -> plugin module (None: Hydra's own)
     "ray_local": "hydra_plugins.hydra_ray_launcher",
 }
 COMPOSE_ERRORS = (HydraException, OmegaConfBaseException)
-
-FILE_SCHEMAS = schemas.FILE_SCHEMAS  # group -> {file: schema option}
 # Combinations the schemas reject on purpose: conf/ablation.yaml sizes the learned modules
 # (model.g1_hidden, ...), which model=none (the baseline) has no place for; the learned rows need them.
 REJECTED = {("ablation", "model", "none")}
+
+FILE_SCHEMAS = schemas.FILE_SCHEMAS  # group -> {file: schema option}
 GLOBAL_FILES = {("sweep", "optuna")}  # @package _global_: validated through the file it includes
 
 
@@ -68,7 +68,7 @@ def _cases() -> list[tuple[str, str, str]]:
     return cases
 
 
-@pytest.mark.parametrize(("primary", "group", "option"), _cases())
+@pytest.mark.parametrize(("primary", "group", "option"), [c for c in _cases() if c not in REJECTED])
 def test_every_config_composes(primary: str, group: str, option: str) -> None:
     plugin = NEEDS_PLUGIN.get((group, option))
     if plugin and not _has(plugin):
@@ -117,7 +117,9 @@ def test_group_file_matches_schema(group: str, option: str) -> None:
     if path.read_text().startswith("# @package _global_"):
         node = node[group]  # the group's settings of a file that also sets other groups
     if group == "train" and option == "quick":  # its own defaults pull in paper.yaml
-        node = OmegaConf.merge(OmegaConf.load(CONF / "train" / "paper.yaml"), node)
+        paper = OmegaConf.load(CONF / "train" / "paper.yaml")
+        paper.pop("defaults", None)
+        node = OmegaConf.merge(paper, node)
     merged = OmegaConf.merge(OmegaConf.structured(schema), node)
     assert set(node) <= set(merged)
 
@@ -218,8 +220,9 @@ def test_wrong_type_fails(schema_conf: Path, primary: str, override: str, word: 
 @pytest.mark.parametrize("case", sorted(REJECTED))
 def test_rejected_combinations(schema_conf: Path, case: tuple[str, str, str]) -> None:
     primary, group, option = case
-    with pytest.raises(COMPOSE_ERRORS):
-        _compose(schema_conf, primary, [f"{group}={option}"])
+    for conf in (schema_conf, CONF):
+        with pytest.raises(COMPOSE_ERRORS):
+            _compose(conf, primary, [f"{group}={option}"])
 
 
 def test_typo_in_a_group_file_fails(schema_conf: Path) -> None:

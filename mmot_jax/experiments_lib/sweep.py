@@ -709,10 +709,13 @@ def run_grid_command(cfg: Any, out_dir: str | Path, job_overrides: Mapping[str, 
 
 def run_summarize_command(cfg: Any, out_dir: str | Path) -> dict:
     """``sweep=summarize sweep.dir=MULTIRUN_DIR``: collect the jobs' sweep.json into a table + heatmap."""
+    from omegaconf import OmegaConf
+
     from mmot_jax import figures
 
     sweep_cfg = cfg.sweep
-    multirun_dir = _get(sweep_cfg, "dir")
+    missing = OmegaConf.is_config(sweep_cfg) and OmegaConf.is_missing(sweep_cfg, "dir")
+    multirun_dir = None if missing else _get(sweep_cfg, "dir")
     if not multirun_dir:
         raise InputError("sweep.dir is required: the multirun folder "
                          "(e.g. sweep.dir=multirun/2026-01-01/00-00-00)")
