@@ -8,6 +8,7 @@ those of the float64 oracle; a float32 run is checked separately on its agreemen
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -170,14 +171,32 @@ def compare(scene, expected, got, tol) -> list[str]:
     return errs
 
 
+BATCH = 100  # every jitted oracle run is padded to this many scenes: one compiled shape per config/dtype
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def scan_batch(params, dets, config):
+    """Jitted vmap of :func:`scan_with_states`; params traced (not baked in) so compiles are shared."""
+    return jax.vmap(lambda d: scan_with_states(params, d, config))(dets)
+
+
+def run_scenes(params, scenes, config, dtype):
+    """Outputs and states of the scenes, run as one [BATCH]-scene batch (extra rows repeat scene 0)."""
+    pad = [scenes[0]] * (-len(scenes) % BATCH) if scenes else []
+    got = scan_batch(params, stack(scenes + pad, dtype), config)
+    return jax.tree.map(lambda x: np.asarray(x)[: len(scenes)], got)
+
+
 def run_case(seed: int, n_scenes: int, masked: bool, distance="mahalanobis", matcher="greedy", jit=True):
     rng = np.random.default_rng(seed)
     host, params = make_params(rng, masked)
     scenes = [make_scene(rng) for _ in range(n_scenes)]
     config = TrackerConfig(capacity=M, num_classes=C, distance=distance, matcher=matcher)
-    dets = stack(scenes, jnp.float64)
-    fn = jax.vmap(lambda d: scan_with_states(params, d, config))
-    got = jax.tree.map(np.asarray, jax.jit(fn)(dets) if jit else fn(dets))
+    if jit:
+        got = run_scenes(params, scenes, config, jnp.float64)
+    else:
+        fn = jax.vmap(lambda d: scan_with_states(params, d, config))
+        got = jax.tree.map(np.asarray, fn(stack(scenes, jnp.float64)))
     bad = {}
     for k, scene in enumerate(scenes):
         expected = ref.track_scene(host, scene, M, distance, matcher)
@@ -219,8 +238,7 @@ def test_float32_agreement_rate():
     host, params = make_params(rng, False, np.float32)
     scenes = [make_scene(rng) for _ in range(40)]
     config = TrackerConfig(capacity=M, num_classes=C)
-    got = jax.jit(jax.vmap(lambda d: scan_with_states(params, d, config)))(stack(scenes, jnp.float32))
-    got = jax.tree.map(np.asarray, got)
+    got = run_scenes(params, scenes, config, jnp.float32)
     bad = 0
     for k, scene in enumerate(scenes):
         exp = ref.track_scene(host, scene, M)

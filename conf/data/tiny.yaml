@@ -9,7 +9,7 @@ preset: tiny
 seed: 0
 split: val  # tracked split
 train_split: train  # split on which covariance=estimate estimates Q/R/P0 and the learned modules train
-cache_dir: ${oc.env:MMOT_CACHE,.cache/worlds}
+cache_dir: ${oc.env:MMOT_CACHE,.cache}/worlds
 has_velocity: true  # the synthetic CenterPoint-like detector reports velocity
 scenes: {}  # optional per-split scene counts overriding the preset, e.g. {val: 10}
 world: {}  # optional WorldConfig overrides (mmot_jax/data/synthetic_config.py), e.g. {detector: {r_scale: 0.5}}

@@ -313,7 +313,7 @@ def ensure_split(data_cfg, split: str | None = None, progress: bool = False) -> 
     scenes = dict(preset.scenes)
     scenes.update(_plain(_get(data_cfg, "scenes")) or {})
     num = int(scenes[split])
-    root = Path(_get(data_cfg, "cache_dir", None) or os.environ.get("MMOT_CACHE", ".cache/worlds"))
+    root = Path(_get(data_cfg, "cache_dir", None) or Path(os.environ.get("MMOT_CACHE", ".cache")) / "worlds")
     final = root / f"{preset_name}-s{seed}-{split}-{cache_key(preset_name, num, cfg, seed, split)}"
     files = split_files(final)
     if not all(p.exists() for p in files.values()):
