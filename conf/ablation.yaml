@@ -10,7 +10,7 @@
 # the same groups. Learned rows train through mmot_jax.nn.run.run_train, cached under cache_dir by a
 # hash of everything that determines the weights (data, covariance, baseline tracker, model, train, pairs).
 defaults:
-  - data: medium
+  - data: tiny  # the quick default (minutes); data=medium | small | nuscenes for larger worlds
   - tracker: mahalanobis
   - covariance: estimate
   - model: learned

@@ -43,6 +43,7 @@ def env() -> dict:
     return {**os.environ, "JAX_PLATFORMS": "cpu", "OPENBLAS_NUM_THREADS": "1", "HYDRA_FULL_ERROR": "0"}
 
 
+@pytest.mark.slow
 def test_two_processes_give_bit_identical_tracking_outputs():
     cmd = [sys.executable, str(SOAK), "--quick"]
     procs = [subprocess.Popen(cmd, cwd=REPO, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,

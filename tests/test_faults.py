@@ -117,6 +117,7 @@ CHILD = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sigkill_mid_epoch_resumes_to_the_same_weights(full_run, tmp_path):
     full = full_run[0]
     ds, latents = tiny_training_data()
