@@ -135,7 +135,7 @@ def _compose(overrides):
 
 def test_default_layouts_and_every_row_composes():
     cfg = _compose([])
-    assert cfg.data.preset == "medium"
+    assert cfg.data.name == "world" and (REPO / "conf" / "data" / f"{cfg.data.preset}.yaml").is_file()
     assert ablation.table_layout(cfg) == {"table1": TABLE1_ROWS, "table4": TABLE4_ROWS}
     kitti = _compose(["data=kitti"])
     assert list(ablation.table_layout(kitti)) == ["table3"]
