@@ -7,7 +7,9 @@ the innovation covariance S are replaced by the identity and its column of the g
 filter with rows 7, 8 masked is the 7-D filter of the KITTI setting. One code path for both.
 
 All functions are written for ONE track (mean [11], cov [11, 11]); ``jax.vmap`` them over tracks.
-All linear algebra goes through :func:`psd_solve` (symmetrise + Cholesky), never an explicit inverse.
+All linear algebra goes through one symmetrised Cholesky factor and its inverse L^-1
+(:func:`inverse_cholesky_factor`), written as plain jnp code: jaxlib 0.10.2's LAPACK kernels deadlock inside
+vmapped/scanned jit on CPU (docs/DESIGN.md).
 """
 
 from __future__ import annotations
@@ -140,60 +142,6 @@ def inverse_cholesky_factor(a: jax.Array) -> jax.Array:
       [..., d, d] lower-triangular L^-1 (so A^-1 = L^-T L^-1).
     """
     return _lower_from_entries(_inverse_lower_entries(_cholesky_entries(symmetrise(a))), a)
-
-
-def solve_lower(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """Forward substitution L X = B (unrolled over rows; each row is a [..., k] vector op).
-
-    Args:
-      factor: [..., d, d] lower-triangular L.
-      b: [..., d, k] right-hand sides.
-    Returns:
-      [..., d, k] X.
-    """
-    d = factor.shape[-1]
-    rows: list[jax.Array] = []
-    for i in range(d):
-        r = b[..., i, :]
-        for k in range(i):
-            r = r - factor[..., i, k, None] * rows[k]
-        rows.append(r / factor[..., i, i, None])
-    return jnp.stack(rows, axis=-2)
-
-
-def solve_lower_transpose(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """Back substitution L^T X = B for a lower-triangular L (unrolled over rows).
-
-    Args:
-      factor: [..., d, d] lower-triangular L.
-      b: [..., d, k] right-hand sides.
-    Returns:
-      [..., d, k] X.
-    """
-    d = factor.shape[-1]
-    rows: list[jax.Array] = [None] * d  # type: ignore[list-item]
-    for i in reversed(range(d)):
-        r = b[..., i, :]
-        for k in range(i + 1, d):
-            r = r - factor[..., k, i, None] * rows[k]
-        rows[i] = r / factor[..., i, i, None]
-    return jnp.stack(rows, axis=-2)
-
-
-def psd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Solve A X = B for a symmetric positive-definite A via symmetrisation + Cholesky.
-
-    Args:
-      a: [..., d, d] symmetric positive-definite matrix.
-      b: [..., d, k] or [..., d] right-hand side.
-    Returns:
-      X with the shape of b.
-    """
-    vector = b.ndim == a.ndim - 1
-    rhs = b[..., None] if vector else b
-    factor = cholesky(symmetrise(a))
-    x = solve_lower_transpose(factor, solve_lower(factor, rhs))
-    return x[..., 0] if vector else x
 
 
 def mask_observation_cov(s: jax.Array, obs_mask: jax.Array) -> jax.Array:
