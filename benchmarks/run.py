@@ -255,7 +255,7 @@ def suite_stages(ctx: Ctx) -> Iterator[dict]:
     import jax.numpy as jnp
     import workloads as w
 
-    from mmot_jax import distances, kalman, lifecycle, matching, tracker
+    from mmot_jax import distances, lifecycle, matching, tracker
 
     s = ctx.sizes
     k = min(STAGE_WARMUP_FRAMES, s.frames - 1)
@@ -271,16 +271,14 @@ def suite_stages(ctx: Ctx) -> Iterator[dict]:
 
     state = jax.jit(jax.vmap(after, in_axes=(None, 0)))(p, dj)
     frame = jax.tree.map(lambda x: x[:, k], dj)
-    dtype = jnp.float32
 
     def predict(prm, st):
-        return lifecycle.predict_tracks(st, kalman.transition_matrix(dtype), prm.Q)
+        return lifecycle.predict_tracks(st, prm.Q)
 
     def distance(prm, st, fr):
         obs = jnp.concatenate([fr.box, fr.vel], -1)
-        o_hat, cov = jax.vmap(kalman.innovation, in_axes=(0, 0, None, 0, None))(
-            st.mean, st.cov, kalman.observation_matrix(dtype), prm.R[st.label], prm.obs_mask)
-        return distances.raw_cost_matrix(cfg.distance, obs, o_hat, cov, st.mean[:, :2], prm.obs_mask)
+        o_hat, cov, linv = lifecycle.innovation_factors(st, prm.R, prm.obs_mask)
+        return distances.mahalanobis_matrix_table(obs, o_hat, linv, prm.obs_mask), linv
 
     def match(prm, st, fr, cost):
         active = fr.valid & (fr.score >= prm.min_score)
@@ -288,10 +286,9 @@ def suite_stages(ctx: Ctx) -> Iterator[dict]:
         adm = distances.admissible_pairs(cost, gate, fr.label, active, st.label, st.valid)
         return matching.match(cfg.matcher, distances.mask_costs(cost, adm), adm)
 
-    def update(prm, st, fr, t2d):
+    def update(prm, st, fr, t2d, linv):
         obs = jnp.concatenate([fr.box, fr.vel], -1)
-        return lifecycle.update_matched(st, t2d, obs, fr.score, kalman.observation_matrix(dtype), prm.R,
-                                        prm.obs_mask)
+        return lifecycle.update_matched(st, t2d, obs, fr.score, linv, prm.obs_mask)
 
     def birth(prm, st, fr, d2t):
         obs = jnp.concatenate([fr.box, fr.vel], -1)
@@ -311,10 +308,10 @@ def suite_stages(ctx: Ctx) -> Iterator[dict]:
     t = common.time_jitted(batched(predict, 1), (p, state), repeats=repeats)
     timings["predict"], pred = t, t["out"]
     t = common.time_jitted(batched(distance, 2), (p, pred, frame), repeats=repeats)
-    timings["distance"], cost = t, t["out"]
+    timings["distance"], (cost, linv) = t, t["out"]
     t = common.time_jitted(batched(match, 3), (p, pred, frame, cost), repeats=repeats)
     timings["matching"], (d2t, t2d) = t, t["out"]
-    t = common.time_jitted(batched(update, 3), (p, pred, frame, t2d), repeats=repeats)
+    t = common.time_jitted(batched(update, 4), (p, pred, frame, t2d, linv), repeats=repeats)
     timings["update"], upd = t, t["out"]
     timings["birth"] = common.time_jitted(batched(birth, 3), (p, upd, frame, d2t), repeats=repeats)
     timings["step"] = common.time_jitted(batched(whole, 2), (p, state, frame), repeats=repeats)

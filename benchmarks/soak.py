@@ -164,7 +164,7 @@ def stack(items: list[dict]) -> dict:
 def health(state, out) -> dict:
     """Per-frame health of the track table: min eigenvalue, max asymmetry, all finite, overflow."""
     live = state.valid
-    cov = state.cov
+    cov = jnp.moveaxis(state.cov, -1, 0)  # the table stores slots last: [11, 11, M] -> [M, 11, 11]
     eig = jnp.linalg.eigvalsh(jnp.where(live[:, None, None], cov, jnp.eye(cov.shape[-1], dtype=cov.dtype)))
     asym = jnp.abs(cov - jnp.swapaxes(cov, -1, -2)).max(axis=(-1, -2))
     finite = jnp.all(jnp.isfinite(state.mean)) & jnp.all(jnp.isfinite(cov))

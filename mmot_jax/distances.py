@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mmot_jax.kalman import YAW, inverse_cholesky_factor
+from mmot_jax.kalman import YAW, inverse_cholesky_factor, inverse_cholesky_table
 
 INF_COST = 1.0e10  # cost of a non-admissible pair: above any real cost, exact in float32
 DISTANCES = ("mahalanobis", "centre", "iou", "giou")
@@ -69,13 +69,10 @@ def inverse_cholesky(s: jax.Array) -> jax.Array:
 
 
 def mahalanobis_matrix(det_obs: jax.Array, o_hat: jax.Array, s: jax.Array, obs_mask: jax.Array) -> jax.Array:
-    """Mahalanobis distances D[n, m] = sqrt(y^T S_m^-1 y) computed by whitening, ||L_m^-1 y||.
+    """Mahalanobis distances D[n, m] = sqrt(y^T S_m^-1 y), tracks given row-wise ([M, 9], [M, 9, 9]).
 
-    The whitened form never expands the quadratic into products of large terms, which in float32 would
-    flip gate decisions away from the origin (STYLE.md). Coordinates are per-scene centred upstream.
-    The residual channels and the triangular product are unrolled over the (static) observation size
-    so that XLA fuses the whole [N, M] computation into one elementwise loop: a batched 9x9 matmul
-    per track was ~10x slower on CPU (thousands of tiny GEMMs) and materialised y [N, M, 9].
+    Converts to the track-table layout and calls :func:`mahalanobis_matrix_table` (the tracker's own
+    path, which already holds its tracks in that layout).
 
     Args:
       det_obs: [N, 9] detection observations.
@@ -85,19 +82,42 @@ def mahalanobis_matrix(det_obs: jax.Array, o_hat: jax.Array, s: jax.Array, obs_m
     Returns:
       [N, M] distances (not gated).
     """
-    linv = inverse_cholesky(s)  # [M, 9, 9] lower triangular
+    linv = inverse_cholesky_table(jnp.moveaxis(s, 0, -1))
+    return mahalanobis_matrix_table(det_obs, o_hat.T, linv, obs_mask)
+
+
+def mahalanobis_matrix_table(
+    det_obs: jax.Array, o_hat: jax.Array, linv: jax.Array, obs_mask: jax.Array
+) -> jax.Array:
+    """Mahalanobis distances D[n, m] = ||L_m^-1 y_nm|| from track-table inputs (track axis last).
+
+    The whitened form never expands the quadratic into products of large terms, which in float32 would
+    flip gate decisions away from the origin (STYLE.md). Coordinates are per-scene centred upstream.
+    The residual channels and the triangular product are unrolled over the (static) observation size
+    so that XLA fuses the whole [N, M] computation into one elementwise loop over contiguous track
+    rows: a batched 9x9 matmul per track was ~10x slower on CPU, and [M, 9, 9] factors (strided
+    entries) ~5x slower than these [9, 9, M] ones.
+
+    Args:
+      det_obs: [N, 9] detection observations.
+      o_hat: [9, M] predicted track observations.
+      linv: [9, 9, M] lower-triangular L^-1 of each track's innovation covariance.
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      [N, M] distances (not gated).
+    """
     mask = obs_mask.astype(det_obs.dtype)
     dim = det_obs.shape[-1]
     resid = []
     for j in range(dim):
-        det_j, trk_j = det_obs[:, None, j], o_hat[None, :, j]
+        det_j, trk_j = det_obs[:, None, j], o_hat[None, j]
         y_j = yaw_residual_mod_pi(det_j, trk_j) if j == YAW else det_j - trk_j
         resid.append(y_j * mask[j])  # [N, M]
     sq = jnp.zeros(resid[0].shape, det_obs.dtype)
     for i in range(dim):
-        z_i = linv[None, :, i, 0] * resid[0]
+        z_i = linv[None, i, 0] * resid[0]
         for j in range(1, i + 1):
-            z_i = z_i + linv[None, :, i, j] * resid[j]
+            z_i = z_i + linv[None, i, j] * resid[j]
         sq = sq + z_i * z_i
     return jnp.sqrt(sq)
 

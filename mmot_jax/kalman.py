@@ -82,13 +82,17 @@ def _lower_from_entries(e: list[list[jax.Array | None]], like: jax.Array) -> jax
 
 
 def _cholesky_entries(a: jax.Array) -> list[list[jax.Array | None]]:
-    """Lower Cholesky factor as a nested list of [...] arrays (only the lower triangle of a is read).
+    """Lower Cholesky factor of a [..., d, d] array as a nested list of [...] arrays."""
+    return _cholesky_of_entries(_entries(a))
+
+
+def _cholesky_of_entries(e: list[list[jax.Array]]) -> list[list[jax.Array | None]]:
+    """Lower Cholesky factor of a nested d x d list of [...] arrays (only the lower triangle is read).
 
     Every entry is a scalar formula over the batch, so XLA fuses the whole factorisation into one
     elementwise loop vectorised over the batch (the 9 / 11 matrix dims never sit in the SIMD lanes).
     """
-    d = a.shape[-1]
-    e = _entries(a)
+    d = len(e)
     low: list[list[jax.Array | None]] = [[None] * d for _ in range(d)]
     for j in range(d):
         s = e[j][j]
@@ -281,3 +285,123 @@ def update_with_yaw_alignment(
     obs = obs.at[YAW].set(det_yaw)
     mean = mean.at[YAW].set(align_yaw(mean[YAW], det_yaw))
     return update(mean, cov, obs, H, R, obs_mask)
+
+
+# ---------------------------------------------------------------------------------------------
+# Track-table forms (structure of arrays): the tracker's working layout.
+#
+# The tracker keeps its M tracks as mean [11, M] and cov [11, 11, M], the track axis LAST: every
+# matrix entry is then one contiguous [M] row, and XLA's CPU loops vectorise over the tracks (and the
+# scenes, under vmap) instead of over the 9- or 11-wide matrix dimensions. Measured on the 2-core dev
+# machine (16 scenes x 128 detections x 256 tracks): the Mahalanobis matrix took 14.8 ms per batch
+# with [M, 9, 9] factors and 3.2 ms with [9, 9, M] ones. H selects state rows 0..8 and A adds the
+# velocities to x, y, z, yaw, so H P, P H^T and A P A^T are slices and adds, never products.
+
+
+def per_track(table: jax.Array, label: jax.Array) -> jax.Array:
+    """Per-class matrices in table layout: table [C, d, d] gathered by label [M] -> [d, d, M]."""
+    num_classes = table.shape[0]
+    return jnp.moveaxis(table, 0, -1)[..., jnp.clip(label, 0, num_classes - 1)]
+
+
+def symmetrise_table(a: jax.Array) -> jax.Array:
+    """(A + A^T) / 2 of table-layout matrices: [d, d, M] -> [d, d, M]."""
+    return 0.5 * (a + jnp.swapaxes(a, 0, 1))
+
+
+def predict_table(mean: jax.Array, cov: jax.Array, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """:func:`predict` of every track of a table: s' = A s, P' = A P A^T + Q, heading wrapped.
+
+    A = I + E with E copying (dx, dy, dz, dyaw) onto (x, y, z, yaw), so A P = P with rows 7..10 added
+    to rows 0..3, and (A P) A^T the same on columns.
+
+    Args:
+      mean: [11, M] state means.
+      cov: [11, 11, M] state covariances.
+      q: [11, 11, M] process noise of each track (:func:`per_track`).
+    Returns:
+      (mean [11, M], cov [11, 11, M]) predicted (every column; callers mask the empty slots).
+    """
+    moved = slice(0, POS_DIMS + 1)  # x, y, z, yaw
+    rates = slice(VEL, VEL + POS_DIMS + 1)  # dx, dy, dz, dyaw
+    mean = mean.at[moved].add(mean[rates])
+    mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
+    ap = cov.at[moved].add(cov[rates])
+    apat = ap.at[:, moved].add(ap[:, rates])
+    return mean, symmetrise_table(apat + q)
+
+
+def innovation_table(
+    mean: jax.Array, cov: jax.Array, r: jax.Array, obs_mask: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`innovation` of every track: o_hat = H s and S = H P H^T + R, masked rows identity-padded.
+
+    Args:
+      mean: [11, M] state means.
+      cov: [11, 11, M] state covariances.
+      r: [9, 9, M] observation noise of each track (:func:`per_track`).
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      (o_hat [9, M], S [9, 9, M]).
+    """
+    m = obs_mask.astype(cov.dtype)
+    s = symmetrise_table(cov[:OBS_DIM, :OBS_DIM] + r)
+    s = s * (m[:, None] * m[None, :])[..., None] + jnp.diag(1.0 - m)[..., None]
+    return mean[:OBS_DIM], s
+
+
+def inverse_cholesky_table(s: jax.Array) -> jax.Array:
+    """L^-1 with S = L L^T for table-layout matrices (symmetrised first): [d, d, M] -> [d, d, M] lower.
+
+    Same scalar formulas as :func:`inverse_cholesky_factor`, each entry a contiguous [M] row.
+    """
+    d = s.shape[0]
+    sym = symmetrise_table(s)
+    inv = _inverse_lower_entries(_cholesky_of_entries([[sym[i, j] for j in range(d)] for i in range(d)]))
+    zero = jnp.zeros(s.shape[2:], s.dtype)
+    return jnp.stack([jnp.stack([zero if v is None else v for v in row]) for row in inv])
+
+
+def update_table(
+    mean: jax.Array, cov: jax.Array, obs: jax.Array, linv: jax.Array, obs_mask: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`update_with_yaw_alignment` of every track of a table, reusing the innovation factor.
+
+    With U = L^-1 H P (9 x 11) and z = L^-1 (o - H s): K = U^T L^-1, the mean becomes s + U^T z and the
+    covariance P - K S K^T = P - U^T U. For the optimal gain this equals the Joseph form of
+    :func:`update`; written as a sum of outer products it is symmetric by construction, and L^-1 is the
+    factor the distance stage already computed from the same predicted covariance (S does not depend
+    on the mean, so the heading alignment does not change it). PSD in float32 is checked by the
+    property tests (tests/test_properties.py) and by the soak runs.
+
+    Args:
+      mean: [11, M] predicted means.
+      cov: [11, 11, M] predicted covariances.
+      obs: [9, M] the observation of each track (its matched detection; anything for the others).
+      linv: [9, 9, M] L^-1 of each track's innovation covariance (:func:`inverse_cholesky_table` of
+        :func:`innovation_table`).
+      obs_mask: [9] 1 = observed, 0 = switched off.
+    Returns:
+      (mean [11, M], cov [11, 11, M]) posterior for every column, heading in [-pi, pi).
+    """
+    m = obs_mask.astype(cov.dtype)
+    det_yaw = wrap_angle(obs[YAW])
+    obs = obs.at[YAW].set(det_yaw)
+    mean = mean.at[YAW].set(align_yaw(mean[YAW], det_yaw))
+    hp = cov[:OBS_DIM] * m[:, None, None]  # [9, 11, M]: switched-off rows observe nothing
+    resid = m[:, None] * (obs - mean[:OBS_DIM])  # [9, M]
+    # L^-1 is lower triangular: row a of U and z sums b <= a only.
+    u = jnp.stack([sum(linv[a, b] * hp[b] for b in range(a + 1)) for a in range(OBS_DIM)])  # [9, 11, M]
+    z = jnp.stack([sum(linv[a, b] * resid[b] for b in range(a + 1)) for a in range(OBS_DIM)])  # [9, M]
+    # Materialise U and z: fused into the [11, 11, M] outer-product loop, XLA recomputed every U entry
+    # once per output entry (the profile's largest fusion: 55 % of the tracker step).
+    u, z = jax.lax.optimization_barrier((u, z))
+    # Unrolled sums over the 9 rows: jnp.sum over a leading axis of 9 became a slow library reduction.
+    mean = mean + sum(u[a] * z[a] for a in range(OBS_DIM))
+    mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
+    # P - U^T U on the lower triangle only, mirrored: symmetric by construction, half the products.
+    d = cov.shape[0]
+    outer = lambda i, j: sum(u[a, i] * u[a, j] for a in range(OBS_DIM))
+    low = [[cov[i, j] - outer(i, j) for j in range(i + 1)] for i in range(d)]
+    cov = jnp.stack([jnp.stack([low[i][j] if j <= i else low[j][i] for j in range(d)]) for i in range(d)])
+    return mean, cov

@@ -31,10 +31,14 @@ VEL_OBS = slice(BOX_DIM, OBS_DIM)  # dx, dy in the observation vector
 
 @struct.dataclass
 class TrackState:
-    """The track table of one scene (static capacity M; ``valid`` marks live slots)."""
+    """The track table of one scene (static capacity M; ``valid`` marks live slots).
 
-    mean: jax.Array  # [M, 11] state mean
-    cov: jax.Array  # [M, 11, 11] state covariance
+    Means and covariances are stored track axis last (structure of arrays, see the table forms in
+    :mod:`mmot_jax.kalman`): ``mean[:, k]`` is the state of slot k and ``cov[:, :, k]`` its covariance.
+    """
+
+    mean: jax.Array  # [11, M] state means, one column per slot
+    cov: jax.Array  # [11, 11, M] state covariances
     label: jax.Array  # [M] int32 class index
     track_id: jax.Array  # [M] int32, NO_ID for empty slots
     hits: jax.Array  # [M] int32 number of detections assigned (birth counts as 1)
@@ -59,8 +63,8 @@ def empty_state(capacity: int, dtype, feature: Any = None) -> TrackState:
     """
     zeros_i = jnp.zeros((capacity,), jnp.int32)
     return TrackState(
-        mean=jnp.zeros((capacity, STATE_DIM), dtype),
-        cov=jnp.zeros((capacity, STATE_DIM, STATE_DIM), dtype),
+        mean=jnp.zeros((STATE_DIM, capacity), dtype),
+        cov=jnp.zeros((STATE_DIM, STATE_DIM, capacity), dtype),
         label=zeros_i,
         track_id=jnp.full((capacity,), NO_ID, jnp.int32),
         hits=zeros_i,
@@ -83,25 +87,46 @@ def _where_rows(mask: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree.map(sel, new, old)
 
 
-def predict_tracks(state: TrackState, A: jax.Array, Q: jax.Array) -> TrackState:
+def _where_cols(mask: jax.Array, new: jax.Array, old: jax.Array) -> jax.Array:
+    """Column-wise select of table-layout arrays [..., M] by mask [M]."""
+    return jnp.where(mask, new, old)
+
+
+def predict_tracks(state: TrackState, Q: jax.Array, advance: jax.Array | bool = True) -> TrackState:
     """Kalman-predict every live track; age and time_since_update + 1.
 
     Args:
       state: track table.
-      A: [11, 11] transition matrix.
       Q: [C, 11, 11] per-class process noise (indexed by the track label).
+      advance: [] bool; False leaves the table unchanged (a padded frame), at no extra cost.
     Returns:
       The predicted track table (empty slots unchanged).
     """
-    mean, cov = jax.vmap(kalman.predict, in_axes=(0, 0, None, 0))(state.mean, state.cov, A, Q[state.label])
-    live = state.valid
+    mean, cov = kalman.predict_table(state.mean, state.cov, kalman.per_track(Q, state.label))
+    live = state.valid & advance
     step = live.astype(jnp.int32)
     return state.replace(
-        mean=_where_rows(live, mean, state.mean),
-        cov=_where_rows(live, cov, state.cov),
+        mean=_where_cols(live, mean, state.mean),
+        cov=_where_cols(live, cov, state.cov),
         age=state.age + step,
         time_since_update=state.time_since_update + step,
     )
+
+
+def innovation_factors(
+    state: TrackState, R: jax.Array, obs_mask: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Predicted observations and innovation covariances of every slot, with their L^-1.
+
+    Args:
+      state: predicted track table.
+      R: [C, 9, 9] per-class observation noise.
+      obs_mask: [9] observation mask.
+    Returns:
+      (o_hat [9, M], S [9, 9, M], L^-1 [9, 9, M]); L^-1 serves both the distance and the update.
+    """
+    o_hat, s = kalman.innovation_table(state.mean, state.cov, kalman.per_track(R, state.label), obs_mask)
+    return o_hat, s, kalman.inverse_cholesky_table(s)
 
 
 def update_matched(
@@ -109,33 +134,30 @@ def update_matched(
     trk_to_det: jax.Array,
     det_obs: jax.Array,
     det_score: jax.Array,
-    H: jax.Array,
-    R: jax.Array,
+    linv: jax.Array,
     obs_mask: jax.Array,
 ) -> TrackState:
-    """PT-2020 update of the matched tracks (heading alignment + Joseph update); hits, score, tsu.
+    """PT-2020 update of the matched tracks (heading alignment + Kalman update); hits, score, tsu.
 
     Args:
       state: predicted track table.
       trk_to_det: [M] int32 detection matched to each slot, UNMATCHED otherwise.
       det_obs: [N, 9] detection observations.
       det_score: [N] detection scores.
-      H: [9, 11] observation matrix.
-      R: [C, 9, 9] per-class observation noise.
+      linv: [9, 9, M] L^-1 of the predicted innovation covariances (:func:`innovation_factors`).
       obs_mask: [9] observation mask.
     Returns:
       Track table with matched rows updated (features are handled by the caller).
     """
     matched = trk_to_det != UNMATCHED
     safe = jnp.where(matched, trk_to_det, 0)
-    obs = det_obs[safe] if det_obs.shape[0] else jnp.zeros((trk_to_det.shape[0], OBS_DIM), det_obs.dtype)
+    m = trk_to_det.shape[0]
+    obs = det_obs[safe].T if det_obs.shape[0] else jnp.zeros((OBS_DIM, m), det_obs.dtype)
     score = det_score[safe] if det_score.shape[0] else jnp.zeros(trk_to_det.shape, det_score.dtype)
-    mean, cov = jax.vmap(kalman.update_with_yaw_alignment, in_axes=(0, 0, 0, None, 0, None))(
-        state.mean, state.cov, obs, H, R[state.label], obs_mask
-    )
+    mean, cov = kalman.update_table(state.mean, state.cov, obs, linv, obs_mask)
     return state.replace(
-        mean=_where_rows(matched, mean, state.mean),
-        cov=_where_rows(matched, cov, state.cov),
+        mean=_where_cols(matched, mean, state.mean),
+        cov=_where_cols(matched, cov, state.cov),
         hits=state.hits + matched.astype(jnp.int32),
         time_since_update=jnp.where(matched, 0, state.time_since_update),
         score=jnp.where(matched, score, state.score),
@@ -146,6 +168,16 @@ def delete_dead(state: TrackState, max_age: jax.Array) -> TrackState:
     """Free the slots of tracks with time_since_update >= max_age (they are not reported this frame)."""
     alive = state.valid & (state.time_since_update < max_age)
     return state.replace(valid=alive, track_id=jnp.where(alive, state.track_id, NO_ID))
+
+
+def prefix_count(mask: jax.Array) -> jax.Array:
+    """Inclusive running count of a bool vector: [L] -> [L] int32.
+
+    A log-depth ``lax.associative_scan``: XLA's CPU sort (the previous stable argsort of the free
+    slots) and its cumsum were 35x and 3x slower on [S, 256] (16-scene batch: 1.36 ms, 0.11 ms,
+    0.04 ms per call).
+    """
+    return jax.lax.associative_scan(jnp.add, mask.astype(jnp.int32))
 
 
 def allocate_slots(free: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -159,12 +191,18 @@ def allocate_slots(free: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Arr
        overflow [] int32 number of requests that did not fit).
     """
     m = free.shape[0]
-    # Stable argsort of "not free" lists the free slots first, in increasing slot order.
-    free_slots = jnp.argsort(~free, stable=True).astype(jnp.int32)
-    n_free = jnp.sum(free, dtype=jnp.int32)
-    rank = jnp.cumsum(want, dtype=jnp.int32) - 1
+    if m == 0 or want.shape[0] == 0:
+        none = jnp.full(want.shape, m, jnp.int32)
+        return none, jnp.zeros(want.shape, jnp.int32), jnp.sum(want, dtype=jnp.int32)
+    free_rank = prefix_count(free) - 1  # rank of each free slot among the free ones
+    n_free = free_rank[-1] + 1
+    # free_slots[r] = the r-th lowest free slot (m past the last one)
+    free_slots = jnp.full((m,), m, jnp.int32).at[jnp.where(free, free_rank, m)].set(
+        jnp.arange(m, dtype=jnp.int32), mode="drop"
+    )
+    rank = prefix_count(want) - 1
     fits = want & (rank < n_free)
-    slot = jnp.where(fits, free_slots[jnp.clip(rank, 0, m - 1)], m) if m else jnp.full(want.shape, m)
+    slot = jnp.where(fits, free_slots[jnp.clip(rank, 0, m - 1)], m)
     overflow = jnp.sum(want, dtype=jnp.int32) - jnp.sum(fits, dtype=jnp.int32)
     return slot.astype(jnp.int32), rank, overflow
 
@@ -181,7 +219,8 @@ def birth(
     """New tracks for the requesting detections: mean (box, dx, dy, 0, 0), cov P0[label], hits 1.
 
     The initial velocity is the detector velocity on observed rows and zero on switched-off ones, so a
-    masked dataset starts from rest exactly like the 7-D PT filter.
+    masked dataset starts from rest exactly like the 7-D PT filter. Written as a gather per slot (the
+    detection born into it) rather than a scatter per detection: one vectorised select per table row.
 
     Args:
       state: track table after deletion.
@@ -202,24 +241,24 @@ def birth(
     dtype = state.mean.dtype
     vel = det_obs[:, VEL_OBS] * obs_mask[VEL_OBS].astype(dtype)
     box = det_obs[:, :BOX_DIM].at[:, kalman.YAW].set(kalman.wrap_angle(det_obs[:, kalman.YAW]))
-    mean = jnp.concatenate([box, vel, jnp.zeros((n, STATE_DIM - OBS_DIM), dtype)], axis=-1)
-    fits = slot < m
-    new_id = state.next_id + rank
-
-    def put(table, rows):
-        return table.at[slot].set(rows.astype(table.dtype), mode="drop")
+    born = born_from(slot, m)  # [M] detection born into each slot, NO_DET elsewhere
+    new = born != NO_DET
+    src = jnp.clip(born, 0, n - 1)
+    label = det_label[src]
+    mean = jnp.concatenate([box[src].T, vel[src].T, jnp.zeros((STATE_DIM - OBS_DIM, m), dtype)], axis=0)
+    new_id = state.next_id + rank[src]
 
     state = state.replace(
-        mean=put(state.mean, mean),
-        cov=put(state.cov, P0[det_label]),
-        label=put(state.label, det_label),
-        track_id=put(state.track_id, new_id),
-        hits=put(state.hits, jnp.ones((n,), jnp.int32)),
-        time_since_update=put(state.time_since_update, jnp.zeros((n,), jnp.int32)),
-        age=put(state.age, jnp.zeros((n,), jnp.int32)),
-        score=put(state.score, det_score),
-        valid=put(state.valid, jnp.ones((n,), bool)),
-        next_id=state.next_id + jnp.sum(fits, dtype=jnp.int32),
+        mean=_where_cols(new, mean, state.mean),
+        cov=_where_cols(new, kalman.per_track(P0, label).astype(dtype), state.cov),
+        label=jnp.where(new, label, state.label),
+        track_id=jnp.where(new, new_id, state.track_id),
+        hits=jnp.where(new, 1, state.hits),
+        time_since_update=jnp.where(new, 0, state.time_since_update),
+        age=jnp.where(new, 0, state.age),
+        score=jnp.where(new, det_score[src].astype(state.score.dtype), state.score),
+        valid=state.valid | new,
+        next_id=state.next_id + jnp.sum(new, dtype=jnp.int32),
     )
     return state, slot, overflow
 

@@ -13,55 +13,88 @@ from optax.assignment import hungarian_algorithm
 
 UNMATCHED = -1  # index of the partner of an unmatched detection or track
 MATCHERS = ("greedy", "hungarian")
-TOPK_FACTOR = 2  # candidates per greedy round: TOPK_FACTOR * min(N, M) (FACTS.md: fastest on CPU)
+ROW_LIST = 8  # admissible pairs listed per detection row by the greedy (more: exact fallback)
 
 
 def _empty(n: int, m: int) -> tuple[jax.Array, jax.Array]:
     return jnp.full((n,), UNMATCHED, jnp.int32), jnp.full((m,), UNMATCHED, jnp.int32)
 
 
-def greedy_candidates(n: int, m: int) -> int:
-    """Static number k of candidate pairs taken per greedy round for an [n, m] matrix (n, m >= 1)."""
-    return min(n * m, TOPK_FACTOR * min(n, m))
-
-
 def _free_pairs(admissible: jax.Array, det_to_trk: jax.Array, trk_to_det: jax.Array) -> jax.Array:
     return admissible & (det_to_trk[:, None] == UNMATCHED) & (trk_to_det[None, :] == UNMATCHED)
 
 
-def _greedy_round(
-    cost: jax.Array, free: jax.Array, det_to_trk: jax.Array, trk_to_det: jax.Array, k: int
-) -> tuple[jax.Array, jax.Array]:
-    """One round: the k cheapest free pairs in ascending order, accepted first-come if both ends are free.
+def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The first k admissible track indices of every row, in index order, from a bit-packed mask.
 
-    Exact continuation of the greedy: any pair not among the free ones has a matched end and would be
-    rejected by the sorted-list greedy anyway.
+    One pass packs each row into 32-bit words (bit j of word w = column 32 w + j); then k rounds of
+    lowest-set-bit extraction run on the [N, W] words only. Prefix sums or top_k over [N, M] would be
+    the direct way, and both cost more than the whole rest of the tracker step on CPU.
+
+    Returns:
+      (trk [N, k] int32 column indices, valid [N, k] bool, more [N] bool: the row has > k pairs).
     """
-    m = cost.shape[1]
-    neg = jnp.where(free, -cost, -jnp.inf).reshape(-1)
-    # top_k breaks ties by lower flat index (detection-major), the oracle's stable sort order.
-    vals, flat = jax.lax.top_k(neg, k)
-    dets, trks = flat // m, flat % m
-    candidate = vals > -jnp.inf
+    n, m = admissible.shape
+    w = -(-m // 32)
+    bits = jnp.pad(admissible, ((0, 0), (0, 32 * w - m))).reshape(n, w, 32)
+    weights = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
+    words = jnp.sum(jnp.where(bits, weights, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)  # [N, W]
+    word_idx = jnp.arange(w, dtype=jnp.int32)
+    trk, valid = [], []
+    for _ in range(k):
+        nonzero = words != 0
+        first = jnp.min(jnp.where(nonzero, word_idx, w), axis=1)  # [N]
+        has = first < w
+        sel = word_idx[None, :] == first[:, None]
+        word = jnp.sum(jnp.where(sel, words, jnp.uint32(0)), axis=1, dtype=jnp.uint32)
+        low = word & (~word + jnp.uint32(1))  # lowest set bit
+        bit = 31 - jax.lax.clz(low).astype(jnp.int32)
+        trk.append(jnp.where(has, first * 32 + bit, 0))
+        valid.append(has)
+        words = jnp.where(sel, words ^ low[:, None], words)
+    return jnp.stack(trk, 1), jnp.stack(valid, 1), jnp.any(words != 0, axis=1)
 
-    def walk(i, carry):
-        d2t, t2d = carry
-        d, t = dets[i], trks[i]
-        ok = candidate[i] & (d2t[d] == UNMATCHED) & (t2d[t] == UNMATCHED)
-        d2t = d2t.at[d].set(jnp.where(ok, t, d2t[d]))
-        t2d = t2d.at[t].set(jnp.where(ok, d, t2d[t]))
-        return d2t, t2d
 
-    return jax.lax.fori_loop(0, k, walk, (det_to_trk, trk_to_det))
+def _list_round(trk, c, d2t, t2d):
+    """One round of mutual minima over per-row pair lists.
+
+    Order the pairs by (cost, detection, track). A free pair that is first in that order within its row
+    and within its column is accepted by the sorted-list greedy: every pair before it has an end that
+    is already matched. All such pairs share no end, so a round accepts them together.
+
+    Args:
+      trk: [N, K] int32 listed columns of each row (ascending); c: [N, K] their costs (+inf: none).
+      d2t: [N] int32, t2d: [M] int32 the matches so far.
+    Returns:
+      (d2t, t2d, [] bool whether the round accepted a pair).
+    """
+    n, m = d2t.shape[0], t2d.shape[0]
+    det = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], trk.shape)
+    free = (c < jnp.inf) & (d2t[:, None] == UNMATCHED) & (t2d[trk] == UNMATCHED)
+    cf = jnp.where(free, c, jnp.inf)
+    row_min = jnp.min(cf, axis=1)
+    row_first = jnp.min(jnp.where(free & (cf == row_min[:, None]), trk, m), axis=1)  # [N]
+    col_min = jnp.full((m,), jnp.inf, c.dtype).at[trk].min(cf)
+    at_col_min = free & (cf == col_min[trk])
+    col_first = jnp.full((m,), n, jnp.int32).at[trk].min(jnp.where(at_col_min, det, n))
+    best = jnp.minimum(row_first, m - 1)
+    accept = (row_min < jnp.inf) & (col_first[best] == det[:, 0])
+    d2t = jnp.where(accept, best, d2t)
+    t2d = t2d.at[jnp.where(accept, best, m)].set(det[:, 0], mode="drop")
+    return d2t, t2d, jnp.any(accept)
 
 
 def greedy_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Greedy global-minimum-first matching (PT-2020 ``greedy_match`` restricted to admissible pairs).
 
     Equivalent to: sort all admissible pairs by cost (ties by detection, then track index), walk the
-    list and accept a pair iff neither end is matched yet. Implemented as rounds of ``lax.top_k`` over
-    the still-free admissible pairs (k = 2 min(N, M)) with a first-come walk; one round is exact while
-    at most k pairs are admissible (the common case), further rounds run only when more were.
+    list and accept a pair iff neither end is matched yet. Implemented as rounds of mutual minima
+    (:func:`_list_round`; the global minimum is always accepted, so rounds <= min(N, M), about 3 per
+    frame on nuScenes-like scenes) over per-row lists of the admissible pairs: gated matrices are sparse
+    (~80 admissible pairs of 128 x 256 per frame, at most 6 in a row), so a round costs a few [N, K]
+    operations instead of passes over [N, M]. A frame with a row of more than :data:`ROW_LIST` pairs
+    runs the same rounds on the whole matrix instead, inside a while loop that runs zero times when
+    no frame of the batch needs it, so the result is exact in every case.
 
     Args:
       cost: [N, M] costs, smaller is better (values at non-admissible pairs are ignored).
@@ -72,20 +105,46 @@ def greedy_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax
     n, m = cost.shape
     if n == 0 or m == 0:
         return _empty(n, m)
-    k = greedy_candidates(n, m)
-
-    def cond(carry):
-        d2t, t2d = carry
-        return jnp.any(_free_pairs(admissible, d2t, t2d))
+    k = min(ROW_LIST, m)
+    trk, listed, more = _row_lists(admissible, k)
+    c = jnp.where(listed, jnp.take_along_axis(cost, trk, axis=1), jnp.inf)
 
     def body(carry):
-        d2t, t2d = carry
-        return _greedy_round(cost, _free_pairs(admissible, d2t, t2d), d2t, t2d, k)
+        return _list_round(trk, c, carry[0], carry[1])
 
     d2t, t2d = _empty(n, m)
-    # The first round always runs (it is a no-op on an empty mask): saves one reduction per frame.
-    d2t, t2d = body((d2t, t2d))
-    return jax.lax.while_loop(cond, body, (d2t, t2d))
+    d2t, t2d, _ = jax.lax.while_loop(lambda carry: carry[2], body, (d2t, t2d, jnp.asarray(True)))
+    redo = jnp.any(more)
+    empty_d, empty_t = _empty(n, m)
+    d2t, t2d = jnp.where(redo, empty_d, d2t), jnp.where(redo, empty_t, t2d)
+
+    def full(carry):
+        return _matrix_round(cost, admissible, carry[0], carry[1])
+
+    d2t, t2d, _ = jax.lax.while_loop(lambda carry: carry[2], full, (d2t, t2d, redo))
+    return d2t, t2d
+
+
+def _first_min(c: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
+    """Minimum of c along axis and the first index where it is reached (size of the axis if none)."""
+    size = c.shape[axis]
+    low = jax.lax.optimization_barrier(jnp.min(c, axis=axis))
+    idx = jax.lax.broadcasted_iota(jnp.int32, c.shape, axis)
+    at = jnp.expand_dims(low, axis)
+    return low, jnp.min(jnp.where(c == at, idx, size), axis=axis)
+
+
+def _matrix_round(cost, admissible, d2t, t2d):
+    n, m = cost.shape
+    c = jnp.where(_free_pairs(admissible, d2t, t2d), cost, jnp.inf)
+    row_min, row_first = _first_min(c, 1)
+    _, col_first = _first_min(c, 0)
+    trk = jnp.minimum(row_first, m - 1)
+    det = jnp.arange(n, dtype=jnp.int32)
+    accept = (row_min < jnp.inf) & (col_first[trk] == det)
+    d2t = jnp.where(accept, trk, d2t)
+    t2d = t2d.at[jnp.where(accept, trk, m)].set(det, mode="drop")
+    return d2t, t2d, jnp.any(accept)
 
 
 def hungarian_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax.Array]:

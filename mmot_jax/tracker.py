@@ -122,8 +122,8 @@ def _gather_rows(tree: Any, index: jax.Array) -> Any:
 
 def _frame_outputs(state: TrackState, report: jax.Array, det_index: jax.Array, overflow) -> TrackOutputs:
     live = state.valid
-    box = jnp.where(live[:, None], state.mean[:, :BOX_DIM], 0.0)
-    vel = jnp.where(live[:, None], state.mean[:, kalman.VEL : kalman.VEL + 2], 0.0)
+    box = jnp.where(live[:, None], state.mean[:BOX_DIM].T, 0.0)
+    vel = jnp.where(live[:, None], state.mean[kalman.VEL : kalman.VEL + 2].T, 0.0)
     return TrackOutputs(
         box=box,
         vel=vel,
@@ -136,67 +136,12 @@ def _frame_outputs(state: TrackState, report: jax.Array, det_index: jax.Array, o
     )
 
 
-def _step_valid(params, state, frame, config, hooks, det_feat, hook_params):
-    """One frame of a real (not padded) frame; see :func:`step`."""
-    dtype = state.mean.dtype
-    m = config.capacity
-    A = kalman.transition_matrix(dtype)
-    H = kalman.observation_matrix(dtype)
-    obs_mask = params.obs_mask.astype(dtype)
-    det_obs = jnp.concatenate([frame.box, frame.vel], axis=-1).astype(dtype)
-    det_active = frame.valid & (frame.score >= params.min_score)
-
-    prev_xy = state.mean[:, :2]
-    state = lifecycle.predict_tracks(state, A, params.Q)
-    o_hat, s = jax.vmap(kalman.innovation, in_axes=(0, 0, None, 0, None))(
-        state.mean, state.cov, H, params.R[state.label], obs_mask
-    )
-    cost = distances.raw_cost_matrix(config.distance, det_obs, o_hat, s, prev_xy, obs_mask)
-    ctx = CostContext(
-        det_obs=det_obs,
-        det_score=frame.score,
-        det_label=frame.label,
-        det_active=det_active,
-        trk_mean=state.mean,
-        trk_cov=state.cov,
-        o_hat=o_hat,
-        innovation_cov=s,
-        trk_label=state.label,
-        trk_valid=state.valid,
-        det_to_trk=jnp.full(frame.valid.shape, matching.UNMATCHED, jnp.int32),
-        hook_params=hook_params,
-    )
-    if hooks.combine_cost is not None:
-        cost = hooks.combine_cost(cost, det_feat, state.feature, ctx)
-    gate = distances.gate_for(config.distance, params.threshold, params.centre_gate, state.label)
-    admissible = distances.admissible_pairs(cost, gate, frame.label, det_active, state.label, state.valid)
-    masked = distances.mask_costs(cost, admissible)
-    det_to_trk, trk_to_det = matching.match(config.matcher, masked, admissible)
-
-    state = lifecycle.update_matched(state, trk_to_det, det_obs, frame.score, H, params.R, obs_mask)
-    matched = trk_to_det != matching.UNMATCHED
-    if state.feature is not None:
-        det_rows = _gather_rows(det_feat, trk_to_det)
-        upd = hooks.update_feature
-        new_rows = det_rows if upd is None else jax.vmap(upd)(state.feature, det_rows)
-        state = state.replace(feature=lifecycle._where_rows(matched, new_rows, state.feature))
-
-    state = lifecycle.delete_dead(state, params.max_age)
-    want = det_active & (det_to_trk == matching.UNMATCHED)
-    if hooks.birth_prob is not None:
-        want = want & (hooks.birth_prob(det_feat, ctx.replace(det_to_trk=det_to_trk)) > BIRTH_PROB_THRESHOLD)
-    state, slot, overflow = lifecycle.birth(
-        state, want, det_obs, frame.score, frame.label, params.P0, obs_mask
-    )
-    born = lifecycle.born_from(slot, m)
-    if state.feature is not None:
-        state = state.replace(
-            feature=lifecycle._where_rows(born != NO_DET, _gather_rows(det_feat, born), state.feature)
-        )
-    report = lifecycle.reported(state, params.max_age, params.min_hits)
-    det_index = jnp.where(matched, trk_to_det, born)
-    out = _frame_outputs(state, report, det_index, overflow)
-    return state.replace(frame_index=state.frame_index + 1), out
+def _cost(config: TrackerConfig, det_obs, o_hat, linv, s, prev_xy, obs_mask) -> jax.Array:
+    """Raw [N, M] cost of ``config.distance`` from the table-layout track quantities."""
+    if config.distance == "mahalanobis":
+        return distances.mahalanobis_matrix_table(det_obs, o_hat, linv, obs_mask)
+    return distances.raw_cost_matrix(config.distance, det_obs, o_hat.T, jnp.moveaxis(s, -1, 0), prev_xy.T,
+                                     obs_mask)
 
 
 def step(
@@ -210,7 +155,9 @@ def step(
 ) -> tuple[TrackState, TrackOutputs]:
     """Track one frame of one scene (streaming use; ``track_scene`` scans it).
 
-    A padded frame (``frame.frame_valid`` False) leaves the state unchanged and reports nothing.
+    A padded frame (``frame.frame_valid`` False) leaves the state unchanged and reports nothing. It is
+    folded into the step (no prediction, no active detection, no frame count) instead of a select over
+    the whole table afterwards, which cost as much as the prediction.
 
     Args:
       params: tracker parameters (traced).
@@ -226,15 +173,65 @@ def step(
        track_id [M], score [M], label [M], reported [M], det_index [M] (the detection that updated or
        created the track, NO_DET otherwise), overflow [] births that did not fit).
     """
-    new_state, out = _step_valid(params, state, frame, config, hooks, det_feat, hook_params)
+    dtype = state.mean.dtype
+    m = config.capacity
     keep = frame.frame_valid
-    new_state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), new_state, state)
-    out = out.replace(
-        reported=out.reported & keep,
-        det_index=jnp.where(keep, out.det_index, NO_DET),
-        overflow=jnp.where(keep, out.overflow, 0),
+    obs_mask = params.obs_mask.astype(dtype)
+    det_obs = jnp.concatenate([frame.box, frame.vel], axis=-1).astype(dtype)
+    det_active = frame.valid & (frame.score >= params.min_score) & keep
+
+    prev_xy = state.mean[:2]
+    state = lifecycle.predict_tracks(state, params.Q, keep)
+    o_hat, s, linv = lifecycle.innovation_factors(state, params.R, obs_mask)
+    cost = jax.lax.optimization_barrier(_cost(config, det_obs, o_hat, linv, s, prev_xy, obs_mask))
+    ctx = CostContext(
+        det_obs=det_obs,
+        det_score=frame.score,
+        det_label=frame.label,
+        det_active=det_active,
+        trk_mean=state.mean.T,
+        trk_cov=jnp.moveaxis(state.cov, -1, 0),
+        o_hat=o_hat.T,
+        innovation_cov=jnp.moveaxis(s, -1, 0),
+        trk_label=state.label,
+        trk_valid=state.valid,
+        det_to_trk=jnp.full(frame.valid.shape, matching.UNMATCHED, jnp.int32),
+        hook_params=hook_params,
     )
-    return new_state, out
+    if hooks.combine_cost is not None:
+        cost = hooks.combine_cost(cost, det_feat, state.feature, ctx)
+    gate = distances.gate_for(config.distance, params.threshold, params.centre_gate, state.label)
+    admissible = distances.admissible_pairs(cost, gate, frame.label, det_active, state.label, state.valid)
+    masked = distances.mask_costs(cost, admissible)
+    masked, admissible = jax.lax.optimization_barrier((masked, admissible))
+    det_to_trk, trk_to_det = matching.match(config.matcher, masked, admissible)
+
+    state = lifecycle.update_matched(state, trk_to_det, det_obs, frame.score, linv, obs_mask)
+    matched = trk_to_det != matching.UNMATCHED
+    if state.feature is not None:
+        det_rows = _gather_rows(det_feat, trk_to_det)
+        upd = hooks.update_feature
+        new_rows = det_rows if upd is None else jax.vmap(upd)(state.feature, det_rows)
+        state = state.replace(feature=lifecycle._where_rows(matched, new_rows, state.feature))
+
+    # A padded frame has no active detection, and the table was not advanced, so no track reaches
+    # max_age now: the deletion and the births below are no-ops on it.
+    state = lifecycle.delete_dead(state, params.max_age)
+    want = det_active & (det_to_trk == matching.UNMATCHED)
+    if hooks.birth_prob is not None:
+        want = want & (hooks.birth_prob(det_feat, ctx.replace(det_to_trk=det_to_trk)) > BIRTH_PROB_THRESHOLD)
+    state, slot, overflow = lifecycle.birth(
+        state, want, det_obs, frame.score, frame.label, params.P0, obs_mask
+    )
+    born = lifecycle.born_from(slot, m)
+    if state.feature is not None:
+        state = state.replace(
+            feature=lifecycle._where_rows(born != NO_DET, _gather_rows(det_feat, born), state.feature)
+        )
+    report = lifecycle.reported(state, params.max_age, params.min_hits) & keep
+    det_index = jnp.where(matched, trk_to_det, born)
+    out = _frame_outputs(state, report, det_index, overflow)
+    return state.replace(frame_index=state.frame_index + keep.astype(jnp.int32)), out
 
 
 def track_scene(

@@ -45,15 +45,21 @@ def test_greedy_matches_numpy(n, m, density):
         check_consistent(np.asarray(d2t), np.asarray(t2d), adm)
 
 
-def test_greedy_beyond_topk_takes_extra_rounds():
-    """More admissible pairs than k = 2 min(N, M): the exact multi-round path must still be the greedy."""
+def test_greedy_dense_rows_take_the_whole_matrix_path():
+    """Rows with more admissible pairs than the per-row lists hold: the whole-matrix rounds run.
+
+    The batch mixes such scenes with sparse ones (which stay on the list path), and the adversarial
+    costs make every round accept a single pair: both paths must still equal the sorted-list greedy.
+    """
     rng = np.random.default_rng(7)
     n, m = 30, 12
-    assert n * m > matching.greedy_candidates(n, m)
+    assert m > matching.ROW_LIST
     costs = rng.random((16, n, m), np.float32)
     # adversarial: the cheapest pairs all share one track, so one round accepts a single match
     costs[:, :, 0] -= 1.0
     adm = np.ones((16, n, m), bool)
+    adm[8:] = rng.random((8, n, m)) < 0.1  # sparse scenes: at most a few pairs per row
+    adm[8:, :, matching.ROW_LIST:] &= False
     d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
     for b in range(16):
         want_d, want_t = np_greedy(costs[b], adm[b])

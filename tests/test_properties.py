@@ -198,6 +198,12 @@ def jitted_step():
 # The invariant checker
 
 
+def slot_major(state):
+    """Host copy of a track table with slots first (mean [M, 11], cov [M, 11, 11]) for the checks."""
+    state = jax.device_get(state)
+    return state.replace(mean=np.asarray(state.mean).T, cov=np.moveaxis(np.asarray(state.cov), -1, 0))
+
+
 def check_stream(dets: dict, frame_valid: np.ndarray, hp: dict, config: TrackerConfig) -> dict:
     """Run the tracker frame by frame and check every invariant; returns counters for coverage."""
     params = jax_params(hp)
@@ -214,9 +220,9 @@ def check_stream(dets: dict, frame_valid: np.ndarray, hp: dict, config: TrackerC
             score=jnp.asarray(dets["score"][t], jnp.float32), label=jnp.asarray(dets["label"][t]),
             valid=jnp.asarray(dets["valid"][t]), frame_valid=jnp.asarray(frame_valid[t]),
         )
-        prev = jax.device_get(state)
+        prev = slot_major(state)
         state, out = step(params, state, frame, config=config)
-        out, now = jax.device_get(out), jax.device_get(state)
+        out, now = jax.device_get(out), slot_major(state)
         where = f"frame {t}"
 
         # finite outputs, SPD covariances

@@ -125,12 +125,13 @@ def stack(scenes: list[dict], dtype) -> Detections:
 
 
 def scan_with_states(params, dets, config):
-    """Per-frame outputs plus the full state table (means, covariances) of one scene."""
+    """Per-frame outputs plus the full state table (means [M, 11], covariances [M, 11, 11]) of one scene."""
     state = tracker.init_state(params, config)
 
     def body(state, frame):
         state, out = tracker.step(params, state, frame, config)
-        return state, (out, state.mean, state.cov, state.valid, state.track_id)
+        # the table stores slots last ([11, M], [11, 11, M]); the oracle lists them first
+        return state, (out, state.mean.T, jnp.moveaxis(state.cov, -1, 0), state.valid, state.track_id)
 
     return jax.lax.scan(body, state, dets)[1]
 

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmot_jax import distances, kalman, lifecycle, tracker
+from mmot_jax import distances, lifecycle, tracker
 from mmot_jax.types import Detections, SceneGT, TrackerConfig, TrackerParams
 
 NO_GT = -1  # identity of "no GT box of the class in this frame"
@@ -170,8 +170,6 @@ def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: Tra
     """Records of one scene: a dict of [T, ...] arrays (see :class:`PairDataset`)."""
     num_t, n = dets.valid.shape
     dtype = params.P0.dtype
-    A = kalman.transition_matrix(dtype)
-    H = kalman.observation_matrix(dtype)
     obs_mask = params.obs_mask.astype(dtype)
     src = {
         "t": jnp.broadcast_to(jnp.arange(num_t, dtype=jnp.int32)[:, None], (num_t, n)),
@@ -183,12 +181,10 @@ def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: Tra
     def body(state, xs):
         frame, feat, gt_t, gt_p = xs
         det_obs = jnp.concatenate([frame.box, frame.vel], axis=-1).astype(dtype)
-        pred = lifecycle.predict_tracks(state, A, params.Q)
-        o_hat, s = jax.vmap(kalman.innovation, in_axes=(0, 0, None, 0, None))(
-            pred.mean, pred.cov, H, params.R[pred.label], obs_mask
-        )
-        d_mah = distances.mahalanobis_matrix(det_obs, o_hat, s, obs_mask)
-        trk_id, trk_d = closest_gt(state.mean[:, :2], state.label, gt_p)
+        pred = lifecycle.predict_tracks(state, params.Q)
+        o_hat, _, linv = lifecycle.innovation_factors(pred, params.R, obs_mask)
+        d_mah = distances.mahalanobis_matrix_table(det_obs, o_hat, linv, obs_mask)
+        trk_id, trk_d = closest_gt(state.mean[:2].T, state.label, gt_p)
         det_id, det_d = closest_gt(frame.box[:, :2], frame.label, gt_t)
         det_active = frame.valid & (frame.score >= params.min_score) & frame.frame_valid
         same = frame.label[:, None] == state.label[None, :]
