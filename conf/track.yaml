@@ -13,6 +13,7 @@ output:
   covariance: covariance.yaml  # the covariances used, in the covariance-file layout (null: not written)
 
 run:
-  # map: lax.map over scenes inside the one compiled call; vmap: mmot_jax.tracker.track_batch.
-  # vmap deadlocks on this XLA CPU build for the 11 KITTI val sequences (mmot_jax/pipeline.py).
-  batch_mode: map
+  # chunk: mmot_jax.tracker.track_batch, scene_chunk scenes vmapped together, chunks in sequence;
+  # vmap: the whole batch vectorised at once; map: one scene at a time (lax.map). Same outputs.
+  batch_mode: chunk
+  scene_chunk: 16

@@ -232,30 +232,36 @@ def tracker_config(tracker_cfg: Any, num_classes: int) -> TrackerConfig:
     )
 
 
-BATCH_MODES = ("map", "vmap")
+BATCH_MODES = ("chunk", "vmap", "map")
 
 
-def batched_tracker(config: TrackerConfig, batch_mode: str):
+def batched_tracker(config: TrackerConfig, batch_mode: str, scene_chunk: int = 16):
     """The whole-batch tracking function ``(params, dets[S, ...]) -> TrackOutputs[S, ...]`` to jit.
 
-    ``vmap`` is the core's :func:`mmot_jax.tracker.track_batch`. ``map`` runs the same per-scene
-    :func:`mmot_jax.tracker.track_scene` under ``lax.map`` (a scan over scenes) inside the one compiled
-    call. ``map`` is the default: on this jax/XLA CPU build (0.10.2) the vmapped batch of the 11 KITTI
-    val sequences (S = 11, T >= 300) deadlocks in ``block_until_ready`` (all XLA threads asleep,
-    also with ``--xla_cpu_multi_thread_eigen=false``), while ``map`` finishes; FACTS.md also measured no
-    per-scene gain from vmapping scenes on CPU.
+    ``chunk`` (the default) is the core's :func:`mmot_jax.tracker.track_batch`: ``scene_chunk`` scenes
+    vmapped together, the chunks one after the other in the same compiled call. ``vmap`` vectorises
+    the whole batch at once, ``map`` runs one scene at a time under ``lax.map`` (least memory). All
+    three give the same outputs. (An older build of the tracker deadlocked in the fully vmapped KITTI
+    val batch on this jax 0.10.2 CPU build; the table-layout tracker does not: 11 x 1059 frames ran
+    in 2.7 s.)
     """
     from mmot_jax import tracker
 
+    if batch_mode == "chunk":
+        return functools.partial(tracker.track_batch, config=config, scene_chunk=scene_chunk)
     if batch_mode == "vmap":
-        return functools.partial(tracker.track_batch, config=config)
+        return functools.partial(tracker.track_batch, config=config, scene_chunk=None)
     if batch_mode == "map":
         return lambda p, d: jax.lax.map(lambda scene: tracker.track_scene(p, scene, config), d)
     raise InputError(f"run.batch_mode must be one of {BATCH_MODES}, got {batch_mode!r}")
 
 
 def run_tracker(
-    params: TrackerParams, dets: Detections, config: TrackerConfig, batch_mode: str = "map"
+    params: TrackerParams,
+    dets: Detections,
+    config: TrackerConfig,
+    batch_mode: str = "chunk",
+    scene_chunk: int = 16,
 ) -> tuple[TrackOutputs, dict[str, float]]:
     """Track the whole padded batch in ONE compiled call; compile and steady state timed apart.
 
@@ -263,7 +269,8 @@ def run_tracker(
       params: tracker parameters (jnp leaves).
       dets: Detections with NumPy or jnp leaves [S, T, N, ...].
       config: static tracker config.
-      batch_mode: "map" or "vmap" over scenes (:func:`batched_tracker`).
+      batch_mode: "chunk", "vmap" or "map" over scenes (:func:`batched_tracker`).
+      scene_chunk: scenes per vectorised chunk of "chunk".
     Returns:
       (TrackOutputs with NumPy leaves [S, T, M, ...], {"compile_s", "run_s"}).
     """
@@ -271,7 +278,7 @@ def run_tracker(
 
     tracker.validate_detections(dets, config)
     dets = jax.tree.map(jax.numpy.asarray, dets)
-    fn = jax.jit(batched_tracker(config, batch_mode))
+    fn = jax.jit(batched_tracker(config, batch_mode, scene_chunk))
     t0 = time.perf_counter()
     compiled = fn.lower(params, dets).compile()
     t1 = time.perf_counter()
@@ -331,10 +338,11 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
     load_s = time.perf_counter() - t_load
     config = tracker_config(cfg.tracker, len(ds.classes))
     params = cov_lib.make_params(cov, cfg.tracker)
-    batch_mode = str(_get(_get(cfg, "run", {}), "batch_mode", "map"))
+    batch_mode = str(_get(_get(cfg, "run", {}), "batch_mode", "chunk"))
+    scene_chunk = int(_get(_get(cfg, "run", {}), "scene_chunk", 16))
     model = _learned_model(cfg)
     if model is None:
-        outputs, timing = run_tracker(params, ds.dets, config, batch_mode)
+        outputs, timing = run_tracker(params, ds.dets, config, batch_mode, scene_chunk)
     else:
         from mmot_jax.nn.run import run_learned_tracker
 

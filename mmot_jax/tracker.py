@@ -265,10 +265,16 @@ def track_scene(
     return outs
 
 
-@functools.partial(jax.jit, static_argnames=("config", "hooks"))
-def _track_batch(params, dets, config, hooks, det_feat, hook_params):
+DEFAULT_SCENE_CHUNK = 16  # scenes vectorised together by track_batch (lax.map over the chunks)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "hooks", "scene_chunk"))
+def _track_batch(params, dets, config, hooks, det_feat, hook_params, scene_chunk):
     fn = functools.partial(track_scene, config=config, hooks=hooks, hook_params=hook_params)
-    return jax.vmap(lambda d, f: fn(params, d, det_feat=f))(dets, det_feat)
+    one = lambda xs: fn(params, xs[0], det_feat=xs[1])
+    if scene_chunk is None or scene_chunk >= dets.box.shape[0]:
+        return jax.vmap(one)((dets, det_feat))
+    return jax.lax.map(one, (dets, det_feat), batch_size=scene_chunk)
 
 
 def track_batch(
@@ -278,8 +284,15 @@ def track_batch(
     hooks: Hooks = NO_HOOKS,
     det_feat: Any = None,
     hook_params: Any = None,
+    scene_chunk: int | None = DEFAULT_SCENE_CHUNK,
 ) -> TrackOutputs:
     """Track a padded batch of scenes in one compiled call (jit over vmap of :func:`track_scene`).
+
+    Scenes are vectorised ``scene_chunk`` at a time, the chunks run one after the other (``lax.map``
+    with ``batch_size``) inside the same compiled call: the working set of a 16-scene chunk (about
+    2 MB per [S, 128, 256] matrix) stays in the core's cache, and a 150-scene batch ran 1.5x faster
+    this way than fully vmapped (benchmarks/RESULTS.md). ``None`` vmaps the whole batch. Outputs do not
+    depend on the chunking.
 
     Concrete (host or device) inputs are validated first (:func:`validate_detections`).
 
@@ -290,12 +303,13 @@ def track_batch(
       hooks: static learned-module hooks.
       det_feat: optional pytree of [S, T, N, ...] detection features.
       hook_params: optional traced weights for the hooks.
+      scene_chunk: static; scenes per vectorised chunk (None: all).
     Returns:
       TrackOutputs [S, T, M, ...] (overflow [S, T]).
     """
     if not isinstance(dets.box, jax.core.Tracer):
         validate_detections(dets, config)
-    return _track_batch(params, dets, config, hooks, det_feat, hook_params)
+    return _track_batch(params, dets, config, hooks, det_feat, hook_params, scene_chunk)
 
 
 def validate_detections(dets: Detections, config: TrackerConfig, source: str = "detections") -> None:

@@ -214,10 +214,12 @@ def test_oracle_agreement_200_scenes(masked):
         bad, overflow, scenes, params, config, got = run_case(100 + masked, 100, masked)
         assert not bad, bad
         assert overflow > 0, "the randomised scenes should exercise the capacity overflow"
-        # the public batched API gives the same outputs as the explicit scan
-        out = tracker.track_batch(params, stack(scenes, jnp.float64), config)
-        for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(got[0]), strict=True):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        # the public batched API gives the same outputs as the explicit scan, chunked (16 scenes per
+        # vectorised chunk, 100 = 6 x 16 + 4) or vmapped whole
+        for chunk in (tracker.DEFAULT_SCENE_CHUNK, None):
+            out = tracker.track_batch(params, stack(scenes, jnp.float64), config, scene_chunk=chunk)
+            for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(got[0]), strict=True):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_oracle_agreement_without_jit():
