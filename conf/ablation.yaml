@@ -10,11 +10,12 @@
 # the same groups. Learned rows train through mmot_jax.nn.run.run_train, cached under cache_dir by a
 # hash of everything that determines the weights (data, covariance, baseline tracker, model, train, pairs).
 defaults:
-  - data: tiny  # the quick default (minutes); data=medium | small | nuscenes for larger worlds
+  - data: small  # 40/20 train/val scenes: the default that fits 15 min on 2 cores; data=tiny (tests),
+  # data=medium (~2.5x the training: over 15 min on 2 cores) | nuscenes (paper-sized) for larger worlds
   - tracker: mahalanobis
   - covariance: estimate
-  - model: learned
-  - train: paper
+  - model: learned_small  # the modules at the presets' feature sizes; model=learned: the paper's sizes
+  - train: paper  # the paper's 10 + 10 epochs; train=quick: 2 + 2
   - _self_
 
 # Table layouts: rows (conf/experiment names), in print order. A row shared by two tables runs once.
@@ -35,21 +36,6 @@ row:
   learned: false
   use_dc: true
   use_ti: true
-
-# The ablation's training schedule: the paper's 10 stage-1 epochs, 3 (not 10) stage-2 epochs: a G3
-# epoch costs ~100x a stage-1 epoch on CPU and the full schedule does not fit the job's 15 minutes.
-# The paper's schedule: train.stage2_epochs=10 (a different checkpoint-cache key).
-train:
-  stage1_epochs: 10
-  stage2_epochs: 3
-
-# Module sizes of the default job, scaled to the medium world's 64 x 3 x 3 / 128 + 6 features so that
-# it fits the 15 minutes; the paper's sizes (conf/model/learned.yaml, e.g. with data=nuscenes):
-# model.g1_hidden=1536 model.conv_channels=256 model.mlp_hidden=128.
-model:
-  g1_hidden: 256
-  conv_channels: 64
-  mlp_hidden: 64
 
 # Training examples recorded with the baseline tracker on the train split (as conf/train.yaml).
 pairs:

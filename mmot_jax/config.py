@@ -22,7 +22,7 @@ Schemas (``schema/<group>`` option -> the group files it describes: :data:`FILE_
 - tracker: ``tracker`` -> conf/tracker/*.yaml
 - covariance: ``estimate`` (estimate.yaml), ``file`` (file.yaml), ``preset`` (pt2020.yaml, other presets)
 - data: ``world`` (tiny, small, medium, nuscenes), ``kitti`` (kitti), ``nuscenes_json`` (nuscenes_json)
-- model: ``learned`` (learned), ``none`` (none)
+- model: ``learned`` (learned, learned_small), ``none`` (none)
 - train: ``train`` (paper, quick)
 - sweep: ``sweep`` (conf/sweep/*.yaml)
 
@@ -222,7 +222,7 @@ FILE_SCHEMAS: dict[str, dict[str, str]] = {
     "covariance": {"estimate": "estimate", "file": "file", "pt2020": "preset"},
     "data": {**{name: "world" for name in ("tiny", "small", "medium", "nuscenes")},
              "kitti": "kitti", "nuscenes_json": "nuscenes_json"},
-    "model": {"learned": "learned", "none": "none"},
+    "model": {"learned": "learned", "learned_small": "learned", "none": "none"},
     "train": {"paper": "train", "quick": "train"},
     "sweep": {name: "sweep" for name in ("threshold", "gate_score", "centre_gates", "margins", "summarize",
                                          "optuna")},

@@ -25,7 +25,6 @@ CONF = str(REPO / "conf")
 SHARED_CACHE = REPO / ".cache"
 DATA = ["data=tiny", f"data.cache_dir={SHARED_CACHE / 'worlds'}"]
 # modules small enough to train in seconds, 2 + 2 epochs
-# (ablation.yaml sets its own epochs in its body, which a train=<group> choice does not override)
 SMALL = ["train.stage1_epochs=2", "train.stage2_epochs=2", "model.g1_hidden=32", "model.conv_channels=16",
          "model.mlp_hidden=16"]
 # a cut-down layout: two baselines, one learned mode with two switch settings (one training)
@@ -153,6 +152,26 @@ def test_default_layouts_and_every_row_composes():
     assert (ti.learned, ti.use_dc, ti.use_ti) == (True, False, True)
 
 
+def test_model_and_train_groups_chosen_on_the_command_line_apply():
+    # ablation.yaml picks its groups in the defaults list (model=learned_small, train=paper) and sets
+    # none of their keys in its body, so a group chosen on the command line replaces them — in the
+    # job's config and in every row composed on top of it.
+    paper_model = OmegaConf.load(REPO / "conf" / "model" / "learned.yaml")
+    small_model = OmegaConf.load(REPO / "conf" / "model" / "learned_small.yaml")
+    quick = OmegaConf.load(REPO / "conf" / "train" / "quick.yaml")
+    paper = OmegaConf.load(REPO / "conf" / "train" / "paper.yaml")
+    for row in ([], ["+experiment=ours_3d"]):
+        default = _compose(row)
+        assert (default.train.stage1_epochs, default.train.stage2_epochs) == (
+            paper.stage1_epochs, paper.stage2_epochs)
+        assert default.model.conv_channels == small_model.conv_channels
+        chosen = _compose([*row, "train=quick", "model=learned"])
+        assert (chosen.train.stage1_epochs, chosen.train.stage2_epochs) == (
+            quick.stage1_epochs, quick.stage2_epochs)
+        assert (chosen.model.g1_hidden, chosen.model.conv_channels, chosen.model.mlp_hidden) == (
+            paper_model.g1_hidden, paper_model.conv_channels, paper_model.mlp_hidden)
+
+
 def test_checkpoint_key_covers_what_determines_the_weights():
     base = _compose(["+experiment=ours_3d"])
     key = ablation_cache.checkpoint_key(ablation_cache.training_config(base, progress=False))
@@ -166,7 +185,7 @@ def test_checkpoint_key_covers_what_determines_the_weights():
     assert key_of(["data.split=test"]) == key
     assert key_of([], row="ours_3d_dc") == key_of([], row="ours_3d_ti") == key  # switches act when tracking
     # the data, seed, model and training settings change it
-    for change in (["data=small"], ["data.seed=1"], ["train.seed=3"], ["train.c_contr=4.0"],
+    for change in (["data=tiny"], ["data.seed=1"], ["train.seed=3"], ["train.c_contr=4.0"],
                    ["model.mode=2d3d"], ["model.conv_channels=8"], ["covariance=pt2020"]):
         assert key_of(change) != key, change
 

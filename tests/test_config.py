@@ -39,7 +39,7 @@ LAUNCHERS = {  # hydra/launcher option -> plugin module (None: Hydra's own)
 COMPOSE_ERRORS = (HydraException, OmegaConfBaseException)
 # Combinations the schemas reject on purpose: conf/ablation.yaml sizes the learned modules
 # (model.g1_hidden, ...), which model=none (the baseline) has no place for; the learned rows need them.
-REJECTED = {("ablation", "model", "none")}
+REJECTED: set[tuple[str, str, str]] = set()  # (primary, group, option) that must not compose
 
 FILE_SCHEMAS = schemas.FILE_SCHEMAS  # group -> {file: schema option}
 GLOBAL_FILES = {("sweep", "optuna")}  # @package _global_: validated through the file it includes

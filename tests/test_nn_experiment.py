@@ -68,3 +68,20 @@ def test_paper_sizes_parameter_total():
     # Written out from the layer sizes: G1 1030-1536-4608; G2/G3 conv 3x3x1024->256, 256-128-{1,2}; G4
     # conv 3x3x512->256, 256-128-1 (weights + biases).
     assert counts == {"g1": 8_666_112, "g2": 2_392_577, "g3": 2_392_706, "g4": 1_212_929}
+
+
+def test_training_examples_are_recorded_once_per_data_config():
+    # The ablation trains modes 3d and 2d3d from the same baseline-tracker records: the second
+    # run_train of a process reuses them; another pairs / data config records afresh.
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["data=tiny", "model.mode=3d"])
+        cfg_2d3d = compose(config_name="train", overrides=["data=tiny", "model.mode=2d3d"])
+        other = compose(config_name="train", overrides=["data=tiny", "pairs.record_gate=11.0"])
+    first, _ = run._training_examples(cfg, "train")
+    again, (t0, t1, t2) = run._training_examples(cfg_2d3d, "train")
+    assert again[3] is first[3] and t0 == t1 == t2
+    fresh, _ = run._training_examples(other, "train")
+    assert fresh[3] is not first[3]
+    # a smaller record gate records a subset of the pairs
+    assert fresh[3].stats()["pairs_pos"] + fresh[3].stats()["pairs_neg"] < (
+        first[3].stats()["pairs_pos"] + first[3].stats()["pairs_neg"])

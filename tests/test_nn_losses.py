@@ -2,7 +2,9 @@
 
 import math
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from mmot_jax.nn import losses as L
@@ -75,3 +77,99 @@ def test_balanced_pos_weight():
     assert L.balanced_pos_weight(10, 90, 100.0) == pytest.approx(9.0)
     assert L.balanced_pos_weight(1, 10_000, 50.0) == 50.0
     assert L.balanced_pos_weight(0, 5, 50.0) == 1.0
+
+
+def _contrastive_oracle(d, pos, neg, margin):
+    """Plain loops over (row, positive i, negative j): sum and count of max(0, m - (d_j - d_i))."""
+    d, pos, neg = (np.asarray(x) for x in (d, pos, neg))
+    total, count = 0.0, 0
+    for r in np.ndindex(d.shape[:-1]):
+        for i in range(d.shape[-1]):
+            for j in range(d.shape[-1]):
+                if pos[r][i] and neg[r][j]:
+                    total += max(0.0, margin - (float(d[r][j]) - float(d[r][i])))
+                    count += 1
+    return total, count
+
+
+def _random_case(seed, shape, integer=False):
+    rng = np.random.default_rng(seed)
+    d = rng.integers(0, 25, shape) if integer else rng.uniform(0, 25, shape)
+    d = d.astype(np.float32)
+    recorded = rng.random(shape) < 0.4
+    positive = rng.random(shape) < 0.3
+    return d, positive & recorded, ~positive & recorded
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (2, 3, 1), (2, 1, 5), (3, 7, 9), (2, 16, 32), (1, 0, 4)])
+@pytest.mark.parametrize("integer", [False, True])  # integer distances: exact ties at the hinge kink
+def test_fast_contrastive_equals_loops_and_dense(shape, integer):
+    d, pos, neg = _random_case(sum(shape) + integer, shape, integer)
+    margin = 6.0
+    want_sum, want_count = _contrastive_oracle(d, pos, neg, margin)
+    args = (jnp.asarray(d), jnp.asarray(pos), jnp.asarray(neg), jnp.float32(margin))
+    fast = jax.jit(L.contrastive_terms)(*args)
+    dense = L.dense_contrastive_terms(*args)
+    assert int(fast[1]) == want_count == int(dense[1])
+    assert float(fast[0]) == pytest.approx(want_sum, rel=1e-5, abs=1e-3)
+    assert float(dense[0]) == pytest.approx(want_sum, rel=1e-5, abs=1e-3)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("integer", [False, True])
+def test_fast_contrastive_gradient_equals_dense(seed, integer):
+    d, pos, neg = _random_case(seed, (3, 12, 20), integer)
+    args = (jnp.asarray(pos), jnp.asarray(neg), jnp.float32(6.0))
+    g_fast = jax.jit(jax.grad(lambda x: L.contrastive_terms(x, *args)[0]))(jnp.asarray(d))
+    g_dense = jax.grad(lambda x: L.dense_contrastive_terms(x, *args)[0])(jnp.asarray(d))
+    np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_dense), atol=1e-4)
+
+
+def test_coefficient_loss_matches_dense_form_under_vmap():
+    # The whole L_coef (both contrast directions) equals the dense-hinge formula, batched with vmap.
+    d, pos, neg = _random_case(7, (4, 2, 10, 12))
+    positive, mask = pos, pos | neg
+    margins = L.CoefficientMargins.create(11.0, 6.0, 3.0, 3.0)
+
+    def dense_contr(d, positive, mask):
+        p, n = positive & mask, ~positive & mask
+        s1, c1 = L.dense_contrastive_terms(d, p, n, margins.c_contr)
+        s2, c2 = L.dense_contrastive_terms(*(jnp.swapaxes(x, -1, -2) for x in (d, p, n)), margins.c_contr)
+        return (s1 + s2) / jnp.maximum(c1 + c2, 1)
+
+    got = jax.vmap(lambda *a: L.coefficient_loss(*a, margins)["contr"])(d, positive, mask)
+    want = jax.vmap(dense_contr)(d, positive, mask)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5)
+
+
+def test_max_negatives_per_row_by_hand():
+    # Example 0: detection 0 has negatives at tracks 0, 1, 2; track 3 has negatives at detections 0..4.
+    mask = np.zeros((2, 5, 4), bool)
+    mask[0, 0, :3] = True
+    mask[0, :, 3] = True
+    positive = np.zeros_like(mask)
+    positive[0, 1, 3] = True  # one of track 3's pairs is a positive: 4 negatives in that column
+    assert L.max_negatives_per_row(positive, mask, multiple=1) == 4
+    assert L.max_negatives_per_row(positive, mask, multiple=8) == 8
+    assert L.max_negatives_per_row(positive[:, :0], mask[:, :0]) == 0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_bounded_contrastive_equals_dense(seed):
+    # With the static bound K >= the negatives of every row, the top_k form is the dense form
+    # (value and gradient); the bound comes from max_negatives_per_row of the same data.
+    d, pos, neg = _random_case(100 + seed, (2, 12, 40))
+    k = L.max_negatives_per_row(pos, pos | neg, multiple=1)
+    assert 0 < k < 40
+    args = (jnp.asarray(pos), jnp.asarray(neg), jnp.float32(6.0))
+    fast = jax.jit(jax.value_and_grad(lambda x: L.contrastive_terms(x, *args, max_negatives=k)[0]))
+    dense = jax.value_and_grad(lambda x: L.dense_contrastive_terms(x, *args)[0])
+    (v_fast, g_fast), (v_dense, g_dense) = fast(jnp.asarray(d)), dense(jnp.asarray(d))
+    assert float(v_fast) == pytest.approx(float(v_dense), rel=1e-5)
+    np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_dense), atol=1e-4)
+    bound = L.max_negatives_per_row(pos, pos | neg)
+    margins = L.CoefficientMargins.create(11.0, 6.0, 3.0, 3.0, max_negatives=bound)
+    unbounded = L.CoefficientMargins.create(11.0, 6.0, 3.0, 3.0)
+    got = L.coefficient_loss(jnp.asarray(d), jnp.asarray(pos), jnp.asarray(pos | neg), margins)
+    want = L.coefficient_loss(jnp.asarray(d), jnp.asarray(pos), jnp.asarray(pos | neg), unbounded)
+    assert float(got["total"]) == pytest.approx(float(want["total"]), rel=1e-5)

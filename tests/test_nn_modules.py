@@ -85,9 +85,34 @@ def _naive_pair_trunk(p, f_det, f_trk):
     return h @ p["out"]["kernel"] + p["out"]["bias"]
 
 
+def _random_g3_out(params, key):
+    """G3's output layer starts at zero (alpha = beta = 0); give it random weights so that the
+    comparisons below exercise the whole trunk."""
+    out = params["g3"]["trunk"]["out"]
+    k1, k2 = jax.random.split(key)
+    new_out = {
+        "kernel": jax.random.normal(k1, out["kernel"].shape),
+        "bias": jax.random.normal(k2, out["bias"].shape),
+    }
+    return {**params, "g3": {**params["g3"], "trunk": {**params["g3"]["trunk"], "out": new_out}}}
+
+
+def test_g3_starts_at_the_mahalanobis_baseline():
+    # Before stage 2, alpha = beta = 0: the combined distance is D_mah itself (the baseline tracker).
+    params = M.init_params(jax.random.key(11), SMALL)
+    f3d, f2d = _feats(jax.random.key(12), (5,), SMALL)
+    enc = M.encode_detections(params, SMALL, f3d, f2d)
+    trk = M.track_encoding(jax.tree_util.tree_map(lambda x: x[:3], enc))
+    alpha, beta = M.coefficients(params, SMALL, enc, trk)
+    np.testing.assert_array_equal(np.asarray(alpha), np.zeros((5, 3)))
+    np.testing.assert_array_equal(np.asarray(beta), np.zeros((5, 3)))
+    d_mah = np.arange(15, dtype=np.float32).reshape(5, 3)
+    np.testing.assert_array_equal(np.asarray(M.combine(params, SMALL, jnp.asarray(d_mah), enc, trk)), d_mah)
+
+
 @pytest.mark.parametrize("n,m", [(0, 3), (1, 1), (5, 7), (4, 0)])
 def test_factorised_pairwise_equals_naive(n, m):
-    params = M.init_params(jax.random.key(3), SMALL)
+    params = _random_g3_out(M.init_params(jax.random.key(3), SMALL), jax.random.key(30))
     f_det, _ = _feats(jax.random.key(4), (n,), SMALL)
     f_trk, _ = _feats(jax.random.key(5), (m,), SMALL)
     g2 = M.FeatureDistance(SMALL.f3d_shape, SMALL.conv_channels, SMALL.mlp_hidden)
@@ -103,7 +128,7 @@ def test_factorised_pairwise_equals_naive(n, m):
 
 
 def test_encodings_reproduce_direct_modules_and_combination():
-    params = M.init_params(jax.random.key(6), SMALL)
+    params = _random_g3_out(M.init_params(jax.random.key(6), SMALL), jax.random.key(60))
     f3d, f2d = _feats(jax.random.key(7), (6,), SMALL)
     enc = M.encode_detections(params, SMALL, f3d, f2d)
     trk = M.track_encoding(jax.tree_util.tree_map(lambda x: x[:4], enc))  # tracks born from dets 0..3

@@ -1,4 +1,4 @@
-# Synthetic nuScenes-like world, preset "small" (40/20/10 scenes, nuScenes-like density, features 64x3x3 / 128+6).
+# Synthetic nuScenes-like world, preset "small" (40/20/10 scenes, nuScenes-like density, features 64x3x3 / 128+6: the ablation job's default).
 # Generated on first use into cache_dir (keyed by a hash of preset, scene count, world config, seed,
 # generator version) by mmot_jax.data.world.ensure_split, then read through the nuScenes JSON path.
 defaults:

@@ -74,10 +74,10 @@ PRESETS: dict[str, WorldPreset] = {
     # seconds: a handful of scenes with few objects and small features, for tests
     "tiny": WorldPreset({"train": 6, "val": 4, "test": 2}, {
         "density_scale": 0.3, "features": {"f3d_channels": 16, "f2d_dim": 32}}),
-    # quick experiments
+    # quick experiments; the ablation job's default (tracking + training + evaluation, ~13 min on 2 cores)
     "small": WorldPreset({"train": 40, "val": 20, "test": 10}, {
         "features": {"f3d_channels": 64, "f2d_dim": 128}}),
-    # the ablation job's default (tracking + training G1-G4 + evaluation within ~15 min on 2 cores)
+    # larger experiments (the ablation job: data=medium)
     "medium": WorldPreset({"train": 100, "val": 40, "test": 20}, {
         "features": {"f3d_channels": 64, "f2d_dim": 128}}),
     # nuScenes-sized, paper feature sizes

@@ -21,7 +21,8 @@ from omegaconf import DictConfig, OmegaConf
 from mmot_jax.io import atomic_write_json
 
 # Bump when the meaning of a cached checkpoint changes without any config key changing.
-CACHE_VERSION = 1
+# 2: G3 starts at alpha = beta = 0 (zero output layer); stage 2 with the exact fast L_contr.
+CACHE_VERSION = 2
 PARTIAL_SUFFIX = ".partial"
 KEY_FILE = "key.json"
 METRICS_FILE = "train_metrics.json"

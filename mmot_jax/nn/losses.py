@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -24,11 +25,16 @@ class CoefficientMargins:
     c_contr: jax.Array  # [] C_contr (6)
     c_pos: jax.Array  # [] C_pos (3)
     c_neg: jax.Array  # [] C_neg (3)
+    # Static bound on the negatives of one contrast row (0: none). Set from the whole training set
+    # (:func:`max_negatives_per_row`), so it is exact for every batch of it; see contrastive_terms.
+    max_negatives: int = struct.field(pytree_node=False, default=0)
 
     @classmethod
-    def create(cls, threshold: float, c_contr: float, c_pos: float, c_neg: float) -> CoefficientMargins:
+    def create(
+        cls, threshold: float, c_contr: float, c_pos: float, c_neg: float, max_negatives: int = 0
+    ) -> CoefficientMargins:
         as_f32 = lambda v: jnp.asarray(v, jnp.float32)
-        return cls(as_f32(threshold), as_f32(c_contr), as_f32(c_pos), as_f32(c_neg))
+        return cls(as_f32(threshold), as_f32(c_contr), as_f32(c_pos), as_f32(c_neg), int(max_negatives))
 
 
 def masked_mean(values: jax.Array, mask: jax.Array, weights: jax.Array | None = None) -> jax.Array:
@@ -91,10 +97,14 @@ def init_prob_loss(logits: jax.Array, target: jax.Array, mask: jax.Array, pos_we
     return weighted_bce(logits, target, mask, pos_weight)
 
 
-def _contrastive_terms(
+def dense_contrastive_terms(
     d: jax.Array, pos: jax.Array, neg: jax.Array, margin: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """Sum and count of max(0, margin - (d_j - d_i)) over (pos i, neg j) sharing the last-but-one axis.
+
+    The direct form: materialises the [..., R, L, L] hinge tensor. Kept as the reference of
+    :func:`contrastive_terms` (tests) — at L = 128 its [B, N, M, M] tensors made a stage-2 step ~12-25x
+    slower than the rest of the step.
 
     Args:
       d: [..., R, L] distances; pairs are contrasted along L within each row R.
@@ -105,6 +115,45 @@ def _contrastive_terms(
     hinge = jax.nn.relu(margin - (d[..., None, :] - d[..., :, None]))  # [..., R, L_i, L_j]
     both = pos[..., :, None] & neg[..., None, :]
     return jnp.sum(jnp.where(both, hinge, 0.0)), jnp.sum(both)
+
+
+def contrastive_terms(
+    d: jax.Array, pos: jax.Array, neg: jax.Array, margin: jax.Array, max_negatives: int = 0
+) -> tuple[jax.Array, jax.Array]:
+    """Exactly :func:`dense_contrastive_terms`, in O(L log L) per row instead of O(L^2).
+
+    For a positive i, max(0, m - (d_j - d_i)) > 0 iff d_j < d_i + m, so its row sum is
+    k_i (m + d_i) - sum of the k_i smallest negative d_j, with k_i = #{neg j : d_j < d_i + m}: sort the
+    row's negatives once, prefix-sum them, and find k_i by binary search. The gradient is the dense
+    one (piecewise linear; at a kink d_j = d_i + m both forms take the zero side).
+
+    Recorded pairs are sparse (only pairs inside the record gate): with ``max_negatives`` = K > 0, a
+    static bound on the negatives of any row, the K smallest come from ``lax.top_k`` instead of a full
+    sort (~7x faster at L = 128, K = 32 on CPU). Exact iff no row holds more than K negatives — the
+    caller guarantees it (:func:`max_negatives_per_row` over the whole training set).
+
+    Args / Returns: as :func:`dense_contrastive_terms`; ``max_negatives`` static (0: full sort).
+    """
+    length = d.shape[-1]
+    if d.size == 0:
+        return jnp.zeros((), d.dtype), jnp.zeros((), jnp.int32)
+    rows = d.reshape(-1, length)
+    pos_r, neg_r = pos.reshape(-1, length), neg.reshape(-1, length)
+    # non-negatives sort to the end (+inf) and never satisfy d_j < d_i + m
+    if 0 < max_negatives < length:
+        sorted_neg = -jax.lax.top_k(jnp.where(neg_r, -rows, -jnp.inf), max_negatives)[0]
+    else:
+        sorted_neg = jnp.sort(jnp.where(neg_r, rows, jnp.inf), axis=-1)
+    finite = jnp.isfinite(sorted_neg)
+    prefix = jnp.cumsum(jnp.where(finite, sorted_neg, 0.0), axis=-1)
+    prefix = jnp.concatenate([jnp.zeros_like(prefix[:, :1]), prefix], axis=-1)  # [R, L + 1]
+    query = rows + margin
+    k = jax.vmap(lambda a, v: jnp.searchsorted(a, v, side="left", method="scan"))(sorted_neg, query)
+    below = jnp.take_along_axis(prefix, k, axis=-1)
+    per_pos = k.astype(d.dtype) * query - below  # [R, L] row sum of each (would-be) positive i
+    total = jnp.sum(jnp.where(pos_r, per_pos, 0.0))
+    count = jnp.sum(jnp.sum(pos_r, axis=-1) * jnp.sum(neg_r, axis=-1))
+    return total, count
 
 
 def coefficient_loss(
@@ -134,13 +183,29 @@ def coefficient_loss(
     pos = positive & pair_mask
     neg = ~positive & pair_mask
     # Shared detection: rows n, contrast over tracks m. Shared track: transpose, contrast over n.
-    s_row, n_row = _contrastive_terms(d, pos, neg, margins.c_contr)
+    s_row, n_row = contrastive_terms(d, pos, neg, margins.c_contr, margins.max_negatives)
     d_t, pos_t, neg_t = (jnp.swapaxes(x, -1, -2) for x in (d, pos, neg))
-    s_col, n_col = _contrastive_terms(d_t, pos_t, neg_t, margins.c_contr)
+    s_col, n_col = contrastive_terms(d_t, pos_t, neg_t, margins.c_contr, margins.max_negatives)
     contr = (s_row + s_col) / jnp.maximum(n_row + n_col, 1).astype(d.dtype)
     l_pos = masked_mean(jax.nn.relu(margins.c_pos - (margins.threshold - d)), pos)
     l_neg = masked_mean(jax.nn.relu(margins.c_neg - (d - margins.threshold)), neg)
     return {"total": contr + l_pos + l_neg, "contr": contr, "pos": l_pos, "neg": l_neg}
+
+
+def max_negatives_per_row(positive: np.ndarray, pair_mask: np.ndarray, multiple: int = 8) -> int:
+    """The largest number of negatives sharing a detection or a track in one example, rounded up to
+    ``multiple`` (fewer distinct compiled shapes): a bound for ``CoefficientMargins.max_negatives``.
+
+    Args:
+      positive, pair_mask: [E, N, M] bool (host arrays of the whole training set).
+    Returns:
+      The bound (0 for no negatives).
+    """
+    neg = np.asarray(pair_mask) & ~np.asarray(positive)
+    if neg.size == 0:
+        return 0
+    most = int(max(neg.sum(axis=-1).max(initial=0), neg.sum(axis=-2).max(initial=0)))
+    return -(-most // multiple) * multiple
 
 
 def balanced_pos_weight(num_pos: int, num_neg: int, max_weight: float) -> float:

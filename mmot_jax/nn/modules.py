@@ -98,13 +98,15 @@ class PairwiseTrunk(nn.Module):
     conv_channels: int
     mlp_hidden: int
     out_dim: int
+    zero_out: bool = False  # zero-initialise the output layer (G3: alpha = beta = 0 at the start)
 
     def setup(self) -> None:
         c, s1, s2 = self.f3d_shape
         self.conv_kernel = self.param("conv_kernel", _conv_kernel_init(), (s1, s2, 2 * c, self.conv_channels))
         self.conv_bias = self.param("conv_bias", nn.initializers.zeros_init(), (self.conv_channels,))
         self.hidden = nn.Dense(self.mlp_hidden)
-        self.out = nn.Dense(self.out_dim)
+        out_init = nn.initializers.zeros_init() if self.zero_out else nn.initializers.lecun_normal()
+        self.out = nn.Dense(self.out_dim, kernel_init=out_init)
 
     def _half(self, which: int) -> jax.Array:
         c = self.f3d_shape[0]
@@ -162,7 +164,9 @@ class DistanceCoefficients(nn.Module):
     """G3: per-pair coefficients (alpha, beta) of D = D_mah + alpha * (D_feat - (0.5 + beta)).
 
     Same trunk design as G2 with its own weights and two outputs per pair, left unconstrained (the
-    paper applies no output activation; alpha, beta start near 0, i.e. near the Mahalanobis baseline).
+    paper applies no output activation). The output layer starts at zero, so alpha = beta = 0 and
+    D = D_mah exactly before stage 2: training departs from the Mahalanobis baseline only where L_coef
+    asks.
     Shapes: coefficients(det [..., N, K], trk [..., M, K]) -> (alpha [..., N, M], beta [..., N, M]).
     """
 
@@ -171,7 +175,9 @@ class DistanceCoefficients(nn.Module):
     mlp_hidden: int
 
     def setup(self) -> None:
-        self.trunk = PairwiseTrunk(self.f3d_shape, self.conv_channels, self.mlp_hidden, out_dim=2)
+        self.trunk = PairwiseTrunk(
+            self.f3d_shape, self.conv_channels, self.mlp_hidden, out_dim=2, zero_out=True
+        )
 
     def project_det(self, f: jax.Array) -> jax.Array:
         return self.trunk.project_det(f)

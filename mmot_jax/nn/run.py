@@ -154,13 +154,24 @@ def baseline_tracker(cfg: Any, ds: Any) -> tuple[Any, Any, dict]:
     return params, pipeline.tracker_config(cfg.tracker, len(ds.classes)), info
 
 
-def run_train(cfg: Any, out_dir: str | Path) -> dict:
-    """The ``train`` command (see the module docstring). Returns the metrics dict it writes."""
+# The last split's recorded examples, keyed by the configs that determine them: the ablation job trains
+# both modes (3d, 2d3d) on the same examples, recorded by the same baseline tracker.
+_EXAMPLES_MEMO: dict[str, tuple] = {}
+
+
+def _training_examples(cfg: Any, split: str) -> tuple[tuple, tuple[float, float, float]]:
+    """(train split, covariance info, feature inputs, PairDataset) of ``cfg`` and the (start, loaded,
+    recorded) times; a repeat call with the same data / covariance / tracker / pairs configs reuses the
+    previous result (then all three times are equal: nothing was loaded or recorded)."""
+    import json
+
     from mmot_jax import pipeline
 
-    out_dir = Path(out_dir)
+    key = json.dumps({g: _plain(cfg[g]) for g in ("data", "covariance", "tracker", "pairs")},
+                     sort_keys=True, default=str)
     t0 = time.perf_counter()
-    split = str(_get(cfg.data, "train_split", "train"))
+    if key in _EXAMPLES_MEMO:
+        return _EXAMPLES_MEMO[key], (t0, t0, t0)
     ds = pipeline.load_data(cfg.data, train=True)
     if ds is None or not ds.metas:
         raise InputError("data: no training split to train the learned modules on")
@@ -168,11 +179,21 @@ def run_train(cfg: Any, out_dir: str | Path) -> dict:
     if tconfig.distance != "mahalanobis":
         raise InputError(f"tracker.distance={tconfig.distance!r}: training records Mahalanobis distances")
     feats = feature_inputs(cfg.data, ds, split, train=True)
-    model_cfg = model_config(cfg.model, feats)
-    train_cfg = train_config(cfg.train)
     t1 = time.perf_counter()
     examples = pairs_lib.record_pairs(params, ds.dets, ds.gts, tconfig, pair_config(cfg.pairs))
     t2 = time.perf_counter()
+    _EXAMPLES_MEMO.clear()  # one split at a time: the examples of a large world are hundreds of MB
+    _EXAMPLES_MEMO[key] = (ds, cov_info, feats, examples)
+    return _EXAMPLES_MEMO[key], (t0, t1, t2)
+
+
+def run_train(cfg: Any, out_dir: str | Path) -> dict:
+    """The ``train`` command (see the module docstring). Returns the metrics dict it writes."""
+    out_dir = Path(out_dir)
+    split = str(_get(cfg.data, "train_split", "train"))
+    (ds, cov_info, feats, examples), (t0, t1, t2) = _training_examples(cfg, split)
+    model_cfg = model_config(cfg.model, feats)
+    train_cfg = train_config(cfg.train)
     ckpt = out_dir / str(_get(cfg.output, "checkpoints", "checkpoints"))
     result = train_lib.train(
         examples,

@@ -280,8 +280,10 @@ def train(
     stages = schedule(model_cfg, train_cfg)
     weights = class_weights(ds, train_cfg)
     stats = {**ds.stats(), "pos_weight_pair": weights["pair"], "pos_weight_init": weights["init"]}
+    max_neg = losses.max_negatives_per_row(ds.positive, ds.pair_mask)
+    stats["max_negatives_per_row"] = max_neg  # the exact static bound of the stage-2 contrast rows
     margins = losses.CoefficientMargins.create(
-        train_cfg.threshold, train_cfg.c_contr, train_cfg.c_pos, train_cfg.c_neg
+        train_cfg.threshold, train_cfg.c_contr, train_cfg.c_pos, train_cfg.c_neg, max_negatives=max_neg
     )
     aux = {STAGE1: jax.tree.map(jnp.float32, weights), STAGE2: margins}
     tx = make_optimizer(train_cfg)
