@@ -573,7 +573,9 @@ SUITE_ENV = {"dtype": {"JAX_ENABLE_X64": "1"}}
 # Suites that only orchestrate subprocesses themselves (no jax in the parent).
 ORCHESTRATING = {"memory", "sharding", "xla_flags", "external"}
 # --quick runs these by default (the hang studies and the slow external scripts are left to the full run).
-QUICK_SUITES = ("tracker_3d", "kitti_car", "scale_batch", "stages", "tsweep", "dtype", "learned", "sharding")
+# --quick (<= 2 min): the side-by-side comparisons, the stage profile and the learned path; the full run
+# adds the scaling, T-sweep, dtype, memory, sharding and XLA-flag suites and the owners' scripts.
+QUICK_SUITES = ("tracker_3d", "kitti_car", "stages", "learned")
 SUITE_TIMEOUT_S = {"smoke": 300, "quick": 600, "full": 3600}  # hang guards, not budgets
 
 
