@@ -1,8 +1,10 @@
 """Sweeps (mmot_jax.experiments_lib.sweep, experiments/sweep.py).
 
-- the vmapped grid call equals the grid points run one by one (separate tracker calls with the scalar
+- the grid call equals the grid points run one by one (separate tracker calls with the scalar
   params, which equal the config path ``covariance.make_params``): identical decisions (ids, reported,
-  matches, scores) and metrics, boxes within float32 rounding; also when the grid axis is chunked;
+  matches, scores) and metrics, boxes within float32 rounding, in every layout of the grid call (one
+  vmap, vmapped chunks with a remainder, a plain scan; (point, scene) items in 1 or 2 lanes); the
+  learned modules too;
 - the direct array conversion gives the same metrics as the JSON submission path;
 - grid construction, best point, the multirun summary;
 - the command end to end (tiny preset) and a 2-value multirun over C_contr with the basic and the
@@ -18,6 +20,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from omegaconf import OmegaConf
@@ -40,7 +43,7 @@ def _data_cfg():
 
 @pytest.fixture(scope="module")
 def tiny():
-    """Tiny val split, PT-2020 covariances, the Mahalanobis tracker; the grid run vmapped, chunked and
+    """Tiny val split, PT-2020 covariances, the Mahalanobis tracker; the grid run in each layout and
     point by point (each compiled once)."""
     data_cfg = _data_cfg()
     tracker_cfg = OmegaConf.load(CONF / "tracker" / "mahalanobis.yaml")
@@ -51,14 +54,17 @@ def tiny():
     grid = sweep_lib.make_grid({"threshold": THRESHOLDS})
     fn = sweep_lib.baseline_tracker_fn(config, "map")
     stacked = sweep_lib.stack_params(base, grid)
-    vmapped, _ = sweep_lib.run_sweep(fn, stacked, ds.dets)
-    chunked, _ = sweep_lib.run_sweep(fn, stacked, ds.dets, chunk_size=2)
+    layouts = {name: sweep_lib.run_sweep(fn, stacked, ds.dets, chunk_size=k)[0]
+               for name, k in (("vmapped", None), ("chunked", 2), ("scan", 1))}
+    scene_fn = sweep_lib.baseline_scene_fn(config)
+    for lanes in (1, 2):
+        layouts[f"items{lanes}"] = sweep_lib.run_sweep_items(scene_fn, stacked, ds.dets, lanes=lanes)[0]
     points = [sweep_lib.point_params(base, p) for p in grid.points()]
     singles, _ = sweep_lib.run_pointwise(fn, points, ds.dets)
     gt_file = sweep_lib.gt_path(data_cfg)
     prepared = nusc_metrics.prepare_gt(json.loads(gt_file.read_text()))
-    return dict(ds=ds, cov=cov, tracker_cfg=tracker_cfg, base=base, grid=grid, vmapped=vmapped,
-                chunked=chunked, singles=singles, prepared=prepared, gt_file=gt_file, config=config)
+    return dict(ds=ds, cov=cov, tracker_cfg=tracker_cfg, base=base, grid=grid, layouts=layouts,
+                singles=singles, prepared=prepared, gt_file=gt_file, config=config)
 
 
 def test_point_params_equal_the_config_path(tiny) -> None:
@@ -70,20 +76,66 @@ def test_point_params_equal_the_config_path(tiny) -> None:
             assert a.dtype == b.dtype and np.array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.parametrize("which", ["vmapped", "chunked"])
+@pytest.mark.parametrize("which", ["vmapped", "chunked", "scan", "items1", "items2"])
 def test_grid_call_equals_pointwise_outputs(tiny, which: str) -> None:
     for g, single in enumerate(tiny["singles"]):
-        check = sweep_lib.compare_outputs(sweep_lib.take_point(tiny[which], g), single, ATOL_M)
+        check = sweep_lib.compare_outputs(sweep_lib.take_point(tiny["layouts"][which], g), single, ATOL_M)
         assert check["decisions_identical"], (g, check)
         assert check["equal"], (g, check)
     # the points differ from each other: the sweep is not trivially constant
     assert not np.array_equal(tiny["singles"][0].track_id, tiny["singles"][-1].track_id)
 
 
+def test_learned_grid_equals_pointwise() -> None:
+    """The learned tracker over the grid axis == the learned tracker point by point (random small
+    modules and features on synthetic scenes, both switches on; weights passed as traced aux)."""
+    from mmot_jax.nn import learned_tracker as lt
+    from mmot_jax.nn import modules as mod
+    from mmot_jax.nn import train as train_lib
+    from mmot_jax.types import Detections, TrackerConfig, TrackerParams
+
+    c, s, t, n = 2, 3, 6, 5
+    rng = np.random.default_rng(1)
+    cfg = mod.ModelConfig(mode="2d3d", f3d_channels=4, f3d_size=1, f2d_dim=3, g1_hidden=8, conv_channels=6,
+                          mlp_hidden=5)
+    model = lt.LearnedModel(mod.init_params(jax.random.key(0), cfg), cfg, {})
+    config = TrackerConfig(capacity=8, num_classes=c)
+    start, vel = rng.uniform(-15, 15, (s, 1, n, 2)), rng.uniform(-1, 1, (s, 1, n, 2))
+    box = np.zeros((s, t, n, 7), np.float32)
+    box[..., :2] = start + vel * np.arange(t)[None, :, None, None] + rng.normal(0, 0.3, (s, t, n, 2))
+    box[..., 4:7] = [4.0, 2.0, 1.5]
+    dets = Detections(box=box, vel=np.broadcast_to(vel, (s, t, n, 2)).astype(np.float32),
+                      score=rng.uniform(0.2, 1, (s, t, n)).astype(np.float32),
+                      label=np.broadcast_to(rng.integers(0, c, (s, 1, n)), (s, t, n)).astype(np.int32),
+                      valid=rng.random((s, t, n)) < 0.85, frame_valid=np.ones((s, t), bool))
+    latents = {"f3d": rng.normal(size=(s, t, n, 4, 1, 1)).astype(np.float32),
+               "f2d": rng.normal(size=(s, t, n, 3)).astype(np.float32)}
+    eye = lambda d, v: jnp.asarray(np.broadcast_to(np.eye(d) * v, (c, d, d)), jnp.float32)  # noqa: E731
+    base = TrackerParams(P0=eye(11, 1.0), Q=eye(11, 0.1), R=eye(9, 0.1), obs_mask=jnp.ones(9, jnp.float32),
+                         threshold=jnp.float32(11), centre_gate=jnp.ones(c, jnp.float32),
+                         max_age=jnp.int32(2), min_hits=jnp.int32(1), min_score=jnp.float32(0))
+    grid = sweep_lib.make_grid({"threshold": [2.0, 8.0, 20.0]})
+    feature_fn = train_lib.RawFeatures()
+    lat = jax.tree.map(jnp.asarray, latents)
+    batch_fn = sweep_lib.learned_tracker_fn(config, model, feature_fn)
+    singles, _ = sweep_lib.run_pointwise(batch_fn, [sweep_lib.point_params(base, p) for p in grid.points()],
+                                         dets, (model.params, lat, None))
+    stacked = sweep_lib.stack_params(base, grid)
+    chunked, _ = sweep_lib.run_sweep(batch_fn, stacked, dets, (model.params, lat, None), chunk_size=2)
+    scene_fn = sweep_lib.learned_scene_fn(config, model, feature_fn)
+    items, _ = sweep_lib.run_sweep_items(scene_fn, stacked, dets, lat, (model.params, None), lanes=2)
+    for out in (chunked, items):
+        for g, single in enumerate(singles):
+            check = sweep_lib.compare_outputs(sweep_lib.take_point(out, g), single, ATOL_M)
+            assert check["equal"], (g, check)
+    assert not np.array_equal(singles[0].track_id, singles[-1].track_id)
+
+
 def test_grid_metrics_equal_pointwise_metrics(tiny) -> None:
     ds, prepared, n = tiny["ds"], tiny["prepared"], tiny["grid"].size
-    grid_rec, _ = sweep_lib.evaluate_grid(lambda g: sweep_lib.take_point(tiny["vmapped"], g), n, ds.metas,
-                                          prepared, ds.classes)
+    chunked = tiny["layouts"]["chunked"]
+    grid_rec, _ = sweep_lib.evaluate_grid(lambda g: sweep_lib.take_point(chunked, g), n, ds.metas, prepared,
+                                          ds.classes)
     point_rec, _ = sweep_lib.evaluate_grid(lambda g: tiny["singles"][g], n, ds.metas, prepared, ds.classes)
     assert json.dumps(grid_rec) == json.dumps(point_rec)
     amota = [r["overall"]["amota"] for r in grid_rec]
@@ -131,6 +183,13 @@ def test_make_grid_and_stack() -> None:
 def test_bad_grid_is_an_input_error(axes) -> None:
     with pytest.raises(InputError):
         sweep_lib.make_grid(axes)
+
+
+def test_bad_layout_sizes_are_input_errors() -> None:
+    with pytest.raises(InputError, match="chunk_size"):
+        sweep_lib.grid_tracker(lambda p, d, a: d, 0)
+    with pytest.raises(InputError, match="grid_lanes"):
+        sweep_lib.item_tracker(lambda p, d, a, s: d, 0)
 
 
 def _record(amota: float, car: float) -> dict:

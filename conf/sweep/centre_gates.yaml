@@ -9,7 +9,7 @@ sweep:
   learned: false
   axes:
     centre_gate_scale: {start: 0.25, stop: 2.0, num: 15}
-  chunk_size: null
+  chunk_size: 4  # grid points vmapped together (see conf/sweep/threshold.yaml)
   pointwise: true
   equality_atol: 1.0e-4
   train_dir: train

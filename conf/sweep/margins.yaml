@@ -9,7 +9,7 @@ mode: grid
 learned: true
 axes:
   threshold: [4.0, 6.0, 8.0, 11.0, 14.0, 17.0, 20.0]  # a list: override with sweep.axes.threshold=[6,11]
-chunk_size: null
+chunk_size: 4  # grid points vmapped together (see conf/sweep/threshold.yaml)
 pointwise: false  # the equality / timing check is the job of sweep=threshold
 equality_atol: 1.0e-4  # metres: box / velocity tolerance of the pointwise check (decisions: bitwise)
 train_dir: train

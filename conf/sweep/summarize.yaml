@@ -6,7 +6,7 @@ defaults:
 mode: summarize
 learned: false
 axes: {}
-chunk_size: null
+chunk_size: 4  # grid points vmapped together (see conf/sweep/threshold.yaml)
 pointwise: false
 equality_atol: 1.0e-4  # metres: box / velocity tolerance of the pointwise check (decisions: bitwise)
 train_dir: train

@@ -1,10 +1,17 @@
-"""Hyperparameter sweeps of the tracker: one compiled, vmapped call over a grid of traced parameters.
+"""Hyperparameter sweeps of the tracker: one compiled call over a grid of traced parameters x scenes.
 
 ``TrackerParams`` leaves are traced, so a grid of G parameter points (thresholds T, centre gates,
-min score, max age / min hits) is one ``jax.vmap`` over a stacked params axis around the whole-batch
-tracker (scenes via ``lax.map`` or ``vmap``, :func:`mmot_jax.pipeline.batched_tracker`): ONE compile,
-ONE call. When G x scenes does not fit in memory, ``chunk_size`` (static) runs the grid axis as
-``lax.map(..., batch_size=chunk_size)`` inside the same call: vmapped chunks scanned one after the other.
+min score, max age / min hits) and the S scenes run in ONE compiled call, in one of two layouts
+(``run.grid_layout``):
+
+- "points" (:func:`grid_tracker`): ``lax.map`` over chunks of ``sweep.chunk_size`` points, ``vmap``
+  over the points of a chunk, around the whole-batch tracker (scenes via ``lax.map`` or ``vmap``,
+  :func:`mmot_jax.pipeline.batched_tracker`); ``chunk_size: null`` vmaps all G points at once.
+- "items" (:func:`item_tracker`): the G x S (point, scene) pairs scanned one by one in
+  ``run.grid_lanes`` independent scans, each item the pointwise run's own per-scene scan.
+
+On CPU vmapping grid points did not pay: the vmapped points layouts ran 0.8-0.3x the pointwise
+loop's speed (the batched per-frame working set), the items layout 1.04x; figures in conf/sweep.yaml.
 
 Every grid point is evaluated with the nuScenes metrics straight from the tracker outputs
 (:func:`prediction_arrays` -> ``metrics.nuscenes.evaluate_arrays``, GT prepared once): no JSON.
@@ -54,6 +61,9 @@ POINT_METRICS = ("amota", "amotp", "recall", "motar", "mota", "motp", "ids", "fr
 COUNT_METRICS = frozenset({"ids", "frag", "fp", "fn"})  # printed as integers in the tables
 
 TrackerFn = Callable[[TrackerParams, Any, Any], TrackOutputs]  # (params, dets[S, ...], aux) -> outputs
+# (params, scene dets [T, ...], scene aux [T, ...] or None, shared aux) -> TrackOutputs [T, ...]
+SceneFn = Callable[[TrackerParams, Any, Any, Any], TrackOutputs]
+GRID_LAYOUTS = ("points", "items")  # run.grid_layout: see grid_tracker / item_tracker
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,6 +162,13 @@ def baseline_tracker_fn(config: Any, batch_mode: str) -> TrackerFn:
     return lambda params, dets, aux: batched(params, dets)
 
 
+def baseline_scene_fn(config: Any) -> SceneFn:
+    """``(params, scene dets [T, ...], scene aux, shared aux) -> TrackOutputs [T, ...]`` (aux unused)."""
+    from mmot_jax import tracker
+
+    return lambda params, dets, scene_aux, shared: tracker.track_scene(params, dets, config)
+
+
 def learned_tracker_fn(config: Any, model: Any, feature_fn: Any) -> TrackerFn:
     """``(params, dets, aux) -> TrackOutputs`` with the learned modules; aux = (model params, latents,
     feature params), passed as traced arguments so that the weights are not baked into the program."""
@@ -167,19 +184,39 @@ def learned_tracker_fn(config: Any, model: Any, feature_fn: Any) -> TrackerFn:
     return fn
 
 
+def learned_scene_fn(config: Any, model: Any, feature_fn: Any) -> SceneFn:
+    """Per-scene learned tracker: scene aux = the scene's latents [T, N, ...], shared aux = (model
+    params, feature params) (traced, as in :func:`learned_tracker_fn`)."""
+    from mmot_jax.nn import learned_tracker as lt
+
+    def fn(params, dets, latents, shared):
+        model_params, feature_params = shared
+        return lt.track_scene(params, dets, config, model.cfg, model_params, latents, feature_fn,
+                              feature_params)
+
+    return fn
+
+
 def grid_tracker(tracker_fn: TrackerFn, chunk_size: int | None) -> Callable:
     """``(stacked params [G], dets, aux) -> TrackOutputs[G, S, ...]``: the tracker over the grid axis.
 
     Args:
       tracker_fn: whole-batch tracker (see :data:`TrackerFn`).
-      chunk_size: None: one vmap over all G points; k: ``lax.map`` over chunks of k vmapped points
-        (bounds the working memory to k x scenes; G need not be a multiple of k).
+      chunk_size: k: ``lax.map`` over chunks of k points, vmapped within a chunk (G need not be a
+        multiple of k; k = 1: a plain scan over the points, no vmap); None: one vmap over all G points.
+    Raises:
+      InputError: chunk_size < 1.
     """
+    if chunk_size is not None and int(chunk_size) < 1:
+        raise InputError(f"sweep.chunk_size: expected null or an integer >= 1, got {chunk_size}")
 
     def fn(stacked, dets, aux):
         one = lambda p: tracker_fn(p, dets, aux)  # noqa: E731
         if chunk_size is None:
             return jax.vmap(one)(stacked)
+        if int(chunk_size) == 1:
+            # lax.map(batch_size=1) would still vmap a size-1 batch: measured 8x slower than this.
+            return jax.lax.map(one, stacked)
         return jax.lax.map(one, stacked, batch_size=int(chunk_size))
 
     return fn
@@ -194,7 +231,7 @@ def _timed_compile(fn: Callable, *args: Any) -> tuple[Any, float]:
 def run_sweep(
     tracker_fn: TrackerFn, stacked: TrackerParams, dets: Any, aux: Any = None, chunk_size: int | None = None
 ) -> tuple[TrackOutputs, dict[str, float]]:
-    """The vmapped sweep: ONE compiled call over all grid points and scenes.
+    """The grid sweep: ONE compiled call over all grid points and scenes.
 
     Args:
       tracker_fn: whole-batch tracker.
@@ -209,6 +246,65 @@ def run_sweep(
     compiled, compile_s = _timed_compile(grid_tracker(tracker_fn, chunk_size), stacked, dets, aux)
     t0 = time.perf_counter()
     out = jax.block_until_ready(compiled(stacked, dets, aux))
+    run_s = time.perf_counter() - t0
+    return jax.device_get(out), {"compile_s": compile_s, "run_s": run_s}
+
+
+def item_tracker(scene_fn: SceneFn, lanes: int = 1) -> Callable:
+    """``(stacked params [G], dets [S], scene aux [S], shared aux) -> TrackOutputs[G, S, ...]``.
+
+    The "items" layout: the G x S (point, scene) pairs are scanned one by one (``lax.map``, no vmap),
+    each item the same per-scene scan as the pointwise run's, with no extra loop level around it;
+    ``lanes`` independent scans over disjoint item ranges, which XLA's CPU runtime may run on
+    different cores at the same time.
+
+    Args:
+      scene_fn: per-scene tracker (see :data:`SceneFn`).
+      lanes: number of independent item scans (e.g. the number of cores).
+    Raises:
+      InputError: lanes < 1.
+    """
+    if int(lanes) < 1:
+        raise InputError(f"run.grid_lanes: expected an integer >= 1, got {lanes}")
+
+    def fn(stacked, dets, scene_aux, shared):
+        num_g = jax.tree.leaves(stacked)[0].shape[0]
+        num_s = jax.tree.leaves(dets)[0].shape[0]
+
+        def item(i):
+            g, s = i // num_s, i % num_s
+            take = lambda tree, j: jax.tree.map(lambda x: x[j], tree)  # noqa: E731
+            return scene_fn(take(stacked, g), take(dets, s), take(scene_aux, s), shared)
+
+        ranges = [r for r in np.array_split(np.arange(num_g * num_s), int(lanes)) if r.size]
+        outs = [jax.lax.map(item, jnp.asarray(r, jnp.int32)) for r in ranges]
+        out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *x: jnp.concatenate(x), *outs)
+        return jax.tree.map(lambda x: x.reshape((num_g, num_s) + x.shape[1:]), out)
+
+    return fn
+
+
+def run_sweep_items(
+    scene_fn: SceneFn, stacked: TrackerParams, dets: Any, scene_aux: Any = None, shared_aux: Any = None,
+    lanes: int = 1,
+) -> tuple[TrackOutputs, dict[str, float]]:
+    """:func:`run_sweep` in the "items" layout (:func:`item_tracker`): ONE compiled call.
+
+    Args:
+      scene_fn: per-scene tracker (:func:`baseline_scene_fn`, :func:`learned_scene_fn`).
+      stacked, dets: as :func:`run_sweep`.
+      scene_aux: traced per-scene inputs, leaves [S, ...] (learned: the latents), or None.
+      shared_aux: traced inputs shared by all scenes (learned: model params, feature params), or None.
+      lanes: see :func:`item_tracker`.
+    Returns:
+      (TrackOutputs with NumPy leaves [G, S, T, M, ...], {"compile_s", "run_s"}).
+    """
+    dets = jax.tree.map(jnp.asarray, dets)
+    scene_aux, shared_aux = jax.tree.map(jnp.asarray, scene_aux), jax.tree.map(jnp.asarray, shared_aux)
+    args = (stacked, dets, scene_aux, shared_aux)
+    compiled, compile_s = _timed_compile(item_tracker(scene_fn, lanes), *args)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
     run_s = time.perf_counter() - t0
     return jax.device_get(out), {"compile_s": compile_s, "run_s": run_s}
 
@@ -596,8 +692,24 @@ def compare_outputs(a: TrackOutputs, b: TrackOutputs, atol: float) -> dict:
             "max_abs_diff": diff}
 
 
-def _learned_inputs(cfg: Any, ds: Any, out_dir: Path, config: Any) -> tuple[TrackerFn, Any, dict]:
-    """Train (or load ``model.checkpoint``) the learned modules and return (tracker_fn, aux, info)."""
+@dataclasses.dataclass(frozen=True)
+class SweepInputs:
+    """The two tracker paths of a sweep and their traced inputs.
+
+    ``batch_fn(params, dets, batch_aux)`` is the whole-batch tracker of the pointwise run (the
+    pipeline's own path) and of the "points" layout; ``scene_fn(params, scene, scene_aux[s],
+    shared_aux)`` the per-scene tracker of the "items" layout.
+    """
+
+    batch_fn: TrackerFn
+    batch_aux: Any
+    scene_fn: SceneFn
+    scene_aux: Any
+    shared_aux: Any
+
+
+def _learned_inputs(cfg: Any, ds: Any, out_dir: Path, config: Any) -> tuple[SweepInputs, dict]:
+    """Train (or load ``model.checkpoint``) the learned modules and return (their inputs, info)."""
     from mmot_jax.nn import run as nn_run
 
     info: dict = {}
@@ -617,9 +729,16 @@ def _learned_inputs(cfg: Any, ds: Any, out_dir: Path, config: Any) -> tuple[Trac
             f"tracker.distance={config.distance!r}: the learned distance combination needs mahalanobis"
         )
     feats = nn_run.feature_inputs(cfg.data, ds, str(ds.split), train=False)
-    aux = (model.params, jax.tree.map(jnp.asarray, feats.latents), feats.feature_params)
+    latents = jax.tree.map(jnp.asarray, feats.latents)
+    inputs = SweepInputs(
+        batch_fn=learned_tracker_fn(config, model, feats.feature_fn),
+        batch_aux=(model.params, latents, feats.feature_params),
+        scene_fn=learned_scene_fn(config, model, feats.feature_fn),
+        scene_aux=latents,
+        shared_aux=(model.params, feats.feature_params),
+    )
     info["checkpoint"] = str(checkpoint)
-    return learned_tracker_fn(config, model, feats.feature_fn), aux, info
+    return inputs, info
 
 
 def run_grid_command(cfg: Any, out_dir: str | Path, job_overrides: Mapping[str, Any] | None = None) -> dict:
@@ -648,23 +767,31 @@ def run_grid_command(cfg: Any, out_dir: str | Path, job_overrides: Mapping[str, 
     base = cov_lib.make_params(cov, cfg.tracker)
     pipeline_info: dict = {}
     if bool(sweep_cfg.learned):
-        tracker_fn, aux, pipeline_info = _learned_inputs(cfg, ds, out_dir, config)
+        inputs, pipeline_info = _learned_inputs(cfg, ds, out_dir, config)
     else:
         from mmot_jax import tracker
 
         tracker.validate_detections(ds.dets, config)
-        tracker_fn, aux = baseline_tracker_fn(config, str(cfg.run.batch_mode)), None
+        inputs = SweepInputs(baseline_tracker_fn(config, str(cfg.run.batch_mode)), None,
+                             baseline_scene_fn(config), None, None)
     grid = make_grid(_plain(sweep_cfg.axes))
     points = grid.points()
     stacked = stack_params(base, grid)
     load_s = time.perf_counter() - t0
     chunk = _get(sweep_cfg, "chunk_size")
-    outputs, sweep_timing = run_sweep(tracker_fn, stacked, ds.dets, aux, chunk)
-    timing: dict[str, Any] = {"load_s": load_s, "vmapped": sweep_timing}
+    layout, lanes = str(_get(cfg.run, "grid_layout", "points")), int(_get(cfg.run, "grid_lanes", 1))
+    if layout == "items":
+        outputs, sweep_timing = run_sweep_items(inputs.scene_fn, stacked, ds.dets, inputs.scene_aux,
+                                                inputs.shared_aux, lanes)
+    elif layout == "points":
+        outputs, sweep_timing = run_sweep(inputs.batch_fn, stacked, ds.dets, inputs.batch_aux, chunk)
+    else:
+        raise InputError(f"run.grid_layout must be one of {GRID_LAYOUTS}, got {layout!r}")
+    timing: dict[str, Any] = {"load_s": load_s, "grid": sweep_timing}
     equality = None
     if bool(sweep_cfg.pointwise):
         singles = [point_params(base, p) for p in points]
-        singles, loop_timing = run_pointwise(tracker_fn, singles, ds.dets, aux)
+        singles, loop_timing = run_pointwise(inputs.batch_fn, singles, ds.dets, inputs.batch_aux)
         timing["pointwise"] = loop_timing
         run_s = sweep_timing["run_s"]
         timing["speedup_run"] = loop_timing["run_s"] / run_s if run_s > 0 else math.inf
@@ -691,7 +818,8 @@ def run_grid_command(cfg: Any, out_dir: str | Path, job_overrides: Mapping[str, 
                     "batch_mode": str(cfg.run.batch_mode), "learned": bool(sweep_cfg.learned)},
         "covariance": cov_info.get("source"),
         "grid": {"names": list(grid.names), "values": [v.tolist() for v in grid.values], "size": grid.size,
-                 "chunk_size": chunk},
+                 "layout": layout, "chunk_size": chunk if layout == "points" else None,
+                 "lanes": lanes if layout == "items" else None},
         "points": [{"point": p, **r} for p, r in zip(points, records, strict=True)],
         "best": best_points(points, records, ds.classes),
         "timing_s": timing,
