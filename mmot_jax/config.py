@@ -181,6 +181,8 @@ class TrainSchema:
     c_neg: float = 3.0
     max_to_keep: int = 2
     progress: bool = True
+    min_positive_pairs: int = 600
+    min_positive_births: int = 30
 
 
 @dataclasses.dataclass

@@ -203,3 +203,58 @@ def test_markdown_and_kitti_rows_by_hand():
     assert "| x | 90.00 | 80.00 | 70.00 | – | 80.00 | 80.00 |" in md3
     assert ablation.distinct_rows({"t1": ["a", "b"], "t4": ["b", "c", "a"]}) == ["a", "b", "c"]
     assert OmegaConf.is_config(_compose([]).figures)
+
+
+def test_guarded_cells_are_noted_in_the_markdown():
+    # A KITTI row whose Cyclist model had too few positives (the counts of KITTI train) and a Car cell
+    # that was not guarded: the note names the counts and what tracked; the cells carry its number.
+    from mmot_jax.nn import train as train_lib
+
+    spec = ablation.RowSpec("ours", "Ours", learned=True, use_dc=True, use_ti=True)
+    guard = train_lib.data_guard({"pairs_pos": 364, "init_pos": 17}, train_lib.TrainConfig())
+    cut = {**guard, "requested": {"use_dc": True, "use_ti": True}, "used": {"use_dc": False, "use_ti": False},
+           "warning": "data guard (...)"}
+    kept = {**guard, "use_dc": True, "use_ti": True, "requested": {"use_dc": True, "use_ti": True},
+            "used": {"use_dc": True, "use_ti": True}, "warning": None}
+    results = {("ours", c): ablation.RowResult(spec, c, {}, {"data_guard": g}, None, None)
+               for c, g in (("Car", kept), ("Cyclist", cut))}
+    results[("base", "Car")] = ablation.RowResult(ablation.RowSpec("base", "Base", False, True, True), "Car",
+                                                  {}, {}, None, None)
+    notes = ablation.guard_notes(results)
+    text = ("Ours, Cyclist: distance combination (G2+G3) off: 364 positive pairs "
+            "< train.min_positive_pairs=600; "
+            "track initialisation (G4) off: 17 positive births < train.min_positive_births=30; "
+            "tracked with the baseline tracker's rules.")
+    assert notes == {"ours": {"Cyclist": text}}
+    row = ablation_tables.kitti_row({"Car": {"sAMOTA": 90.0, "MOTA": 80.0},
+                                     "Cyclist": {"sAMOTA": 70.0, "MOTA": 60.0}})
+    md = ablation_tables.to_markdown({"base": row, "ours": row}, {"ours": "Ours"}, "III", 1, kitti=True,
+                                     notes=notes)
+    lines = md.splitlines()
+    assert "| base | 90.0 | 80.0 | 70.0 | 60.0 | 80.0 | 70.0 |" in lines
+    assert "| Ours | 90.0 | 80.0 | 70.0 [1] | 60.0 [1] | 80.0 [1] | 70.0 [1] |" in lines
+    assert lines[-1] == f"[1] {text}"
+    # a whole-row note (nuScenes layout) marks the method name
+    md1 = ablation_tables.to_markdown({"a": {"overall": 0.5}}, {}, "I", 3, notes={"a": {None: "why"}})
+    assert "| a [1] | 0.500 |" in md1 and md1.splitlines()[-1] == "[1] why"
+
+
+def test_guarded_row_tracks_with_the_baseline(tmp_path):
+    # A births threshold above any count: the TI-only row has no learned switch left, so it must equal
+    # the PT-style baseline row (same covariances, tracker and evaluation), and its note says so.
+    base = [*DATA, *SMALL, "train.min_positive_births=1000000000", "tables.table4=[pt_baseline,ours_3d_ti]",
+            "progress=false", "figures.enabled=false", f"cache_dir={tmp_path / 'cache'}",
+            f"jax_cache_dir={SHARED_CACHE / 'jax'}"]
+    cfg = _compose(base)
+    result = ablation.run_ablation(cfg, lambda row, extra: _compose([*base, f"+experiment={row}", *extra]),
+                                   tmp_path / "run")
+    table = result["tables"]["table4"]
+    assert table["ours_3d_ti"] == table["pt_baseline"]
+    row = result["summary"]["rows"]["ours_3d_ti"]
+    assert (row["use_dc"], row["use_ti"]) == (False, False)
+    guard = row["data_guard"]
+    assert guard["requested"] == {"use_dc": False, "use_ti": True} and guard["use_ti"] is False
+    md = (tmp_path / "run" / "table4.md").read_text()
+    assert "| Ours 3D (TI only) [1] |" in md
+    assert "positive births < train.min_positive_births=1000000000" in md
+    assert "tracked with the baseline tracker's rules." in md

@@ -1,11 +1,15 @@
 """The train command's configs compose; config -> dataclass mapping; KITTI descriptors by hand."""
 
+import json
+import logging
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from mmot_jax.errors import InputError
 from mmot_jax.nn import descriptors, run
@@ -85,3 +89,47 @@ def test_training_examples_are_recorded_once_per_data_config():
     # a smaller record gate records a subset of the pairs
     assert fresh[3].stats()["pairs_pos"] + fresh[3].stats()["pairs_neg"] < (
         first[3].stats()["pairs_pos"] + first[3].stats()["pairs_neg"])
+
+
+def test_kitti_pairs_are_labelled_with_the_training_gt(monkeypatch):
+    # KITTI: record_pairs sees descriptors.training_gt (category + the evaluator's neighbour class);
+    # any other dataset its loader's GT. The loaders, tracker and features are stand-ins.
+    from mmot_jax import pipeline
+    from mmot_jax.nn import pairs as pairs_lib
+
+    seen = []
+    monkeypatch.setattr(run, "_EXAMPLES_MEMO", {})
+    tconfig = SimpleNamespace(distance="mahalanobis")
+    monkeypatch.setattr(run, "baseline_tracker", lambda cfg, ds: (None, tconfig, {}))
+    monkeypatch.setattr(run, "feature_inputs", lambda *args, **kwargs: None)
+    monkeypatch.setattr(descriptors, "training_gt", lambda ds: ("with neighbours", ds.name))
+    monkeypatch.setattr(pairs_lib, "record_pairs", lambda params, dets, gts, tconfig, pcfg: seen.append(gts))
+    for name in (pipeline.KITTI, pipeline.WORLD):
+        ds = SimpleNamespace(name=name, metas=["scene"], dets=None, gts=("loader", name))
+        monkeypatch.setattr(pipeline, "load_data", lambda data_cfg, train, ds=ds: ds)
+        cfg = OmegaConf.create({"data": {"name": name}, "covariance": {}, "tracker": {}, "pairs": {}})
+        run._training_examples(cfg, "train")
+    assert seen == [("with neighbours", pipeline.KITTI), ("loader", pipeline.WORLD)]
+
+
+def test_train_command_records_the_data_guard(tmp_path, caplog):
+    # run_train on the tiny world with a births threshold above any count: train_metrics.json says TI
+    # is off (with the counts), DC stays on (threshold 0), one warning line; the checkpoint then tracks
+    # with DC only through load_model (experiments/track.py's path).
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="train", overrides=[
+            "data=tiny", "model.mode=3d", "train=quick", "train.stage1_epochs=1", "train.stage2_epochs=1",
+            "model.conv_channels=8", "model.mlp_hidden=8", "train.progress=false",
+            "train.min_positive_pairs=0", "train.min_positive_births=1000000000"])
+    with caplog.at_level(logging.WARNING, logger="mmot_jax.nn.run"):
+        metrics = run.run_train(cfg, tmp_path)
+    written = json.loads((tmp_path / "train_metrics.json").read_text())
+    guard = written["data_guard"]
+    assert guard["init_pos"] == written["data_stats"]["init_pos"] > 0
+    assert (guard["use_dc"], guard["use_ti"], guard["min_positive_births"]) == (True, False, 1_000_000_000)
+    assert written["data_stats"]["guard"]["use_ti"] is False and metrics["data_guard"] == guard
+    lines = [r.getMessage() for r in caplog.records if r.name == "mmot_jax.nn.run"]
+    assert lines == [guard["warning"]] and "track initialisation (G4) off" in lines[0]
+    assert (tmp_path / "checkpoints").is_dir()
+    model = run.load_model({"checkpoint": str(tmp_path / "checkpoints")})
+    assert (model.cfg.use_dc, model.cfg.use_ti) == (True, False)

@@ -1,6 +1,8 @@
-"""Training: one step decreases each stage's loss, determinism, resume == uninterrupted, checkpoints."""
+"""Training: one step decreases each stage's loss, determinism, resume == uninterrupted, checkpoints;
+the data-sufficiency guard on hand-counted examples, recorded at training and applied when tracking."""
 
 import dataclasses
+import logging
 import shutil
 
 import jax
@@ -9,7 +11,8 @@ import numpy as np
 import pytest
 
 from mmot_jax.errors import InputError
-from mmot_jax.nn import checkpoint, losses, train
+from mmot_jax.nn import checkpoint, losses, run, train
+from mmot_jax.nn import learned_tracker as lt
 from mmot_jax.nn import modules as mod
 from mmot_jax.nn.pairs import PairDataset, pair_list_size, take
 
@@ -155,3 +158,95 @@ def test_pair_list_losses_equal_dense_forms():
     want2 = losses.coefficient_loss(d, batch["positive"], batch["pair_mask"], margins)
     for k in ("contr", "pos", "neg"):
         assert float(parts2[k]) == pytest.approx(float(want2[k]), rel=1e-5, abs=1e-6)
+
+
+def hand_counted_examples():
+    """Two frame examples with 3 positive pairs and 2 positive births, counted by hand below.
+
+    Pairs (example, n, m) in the mask: (0,0,0)+ (0,0,1)- (1,0,0)+ (1,1,1)+ -> 3 positives; (0,1,1) is
+    marked positive but outside the mask (not recorded), so it must not count. Births (example, n) in
+    the mask: (0,0)=1 (0,1)=0 (1,0)=1 -> 2 positives; (1,1)=1 is outside the mask.
+    """
+    pair_mask = np.zeros((2, N, M), bool)
+    positive = np.zeros((2, N, M), bool)
+    for e, n, m, pos in [(0, 0, 0, True), (0, 0, 1, False), (1, 0, 0, True), (1, 1, 1, True)]:
+        pair_mask[e, n, m], positive[e, n, m] = True, pos
+    positive[0, 1, 1] = True
+    init_mask = np.zeros((2, N), bool)
+    init_target = np.zeros((2, N), np.float32)
+    init_mask[0, :2] = init_mask[1, 0] = True
+    init_target[0, 0] = init_target[1, 0] = init_target[1, 1] = 1.0
+    _, latents = random_data()
+    ds = PairDataset(
+        scene=np.array([0, 1], np.int32), frame=np.array([1, 2], np.int32),
+        trk_frame=np.zeros((2, M), np.int32), trk_det=np.zeros((2, M), np.int32),
+        positive=positive, pair_mask=pair_mask, d_mah=np.full((2, N, M), 5.0, np.float32),
+        init_target=init_target, init_mask=init_mask,
+    )
+    return ds, latents
+
+
+def test_data_guard_thresholds_by_hand():
+    # KITTI train's Cyclist counts (364 positive pairs, 17 positive births) against the defaults.
+    cyclist = train.data_guard({"pairs_pos": 364, "init_pos": 17}, train.TrainConfig())
+    assert cyclist == {"use_dc": False, "use_ti": False, "pairs_pos": 364, "init_pos": 17,
+                       "min_positive_pairs": 600, "min_positive_births": 30}
+    # a count equal to its threshold is enough; threshold 0 never guards
+    edge = train.TrainConfig(min_positive_pairs=364, min_positive_births=18)
+    assert [train.data_guard({"pairs_pos": 364, "init_pos": 17}, edge)[k] for k in ("use_dc", "use_ti")] == [
+        True, False]
+    off = train.TrainConfig(min_positive_pairs=0, min_positive_births=0)
+    assert train.data_guard({"pairs_pos": 0, "init_pos": 0}, off)["use_ti"] is True
+    reasons = train.guard_reasons(cyclist)
+    assert reasons == ["distance combination (G2+G3) off: 364 positive pairs < train.min_positive_pairs=600",
+                       "track initialisation (G4) off: 17 positive births < train.min_positive_births=30"]
+    assert train.guard_reasons(cyclist, use_dc=False, use_ti=False) == []  # nothing requested, nothing cut
+
+
+def test_train_records_the_guard_of_hand_counted_examples(tmp_path):
+    ds, latents = hand_counted_examples()
+    tcfg = dataclasses.replace(TCFG, stage1_epochs=1, stage2_epochs=1, min_positive_pairs=4,
+                               min_positive_births=2)
+    res = train.train(ds, latents, train.RawFeatures(), CFG, tcfg, checkpoint_dir=tmp_path / "ck")
+    want = {"use_dc": False, "use_ti": True, "pairs_pos": 3, "init_pos": 2, "min_positive_pairs": 4,
+            "min_positive_births": 2}
+    assert res.data_stats["guard"] == want
+    # both modules are still trained (the guard acts when tracking) and the meta carries the guard
+    assert set(res.params) == {"g1", "g2", "g3", "g4"}
+    abstract = lambda meta: train.abstract_state(*train.configs_from_meta(meta, "x"), train.STAGE2)
+    _, meta, _ = checkpoint.restore(tmp_path / "ck", abstract)
+    assert meta["data_stats"]["guard"] == want and meta["train"]["min_positive_pairs"] == 4
+
+
+def test_track_time_guard_reads_the_checkpoint(tmp_path, caplog):
+    # what experiments/track.py does with model.checkpoint=...: load_model applies the guard
+    ds, latents = hand_counted_examples()
+    tcfg = dataclasses.replace(TCFG, stage1_epochs=1, stage2_epochs=1, min_positive_pairs=4,
+                               min_positive_births=2)
+    d = tmp_path / "ck"
+    train.train(ds, latents, train.RawFeatures(), CFG, tcfg, checkpoint_dir=d)
+    with caplog.at_level(logging.WARNING, logger="mmot_jax.nn.run"):
+        model = run.load_model({"checkpoint": str(d)})
+    assert (model.cfg.use_dc, model.cfg.use_ti) == (False, True)  # 3 < 4 positive pairs; 2 >= 2 births
+    assert set(model.params) == {"g1", "g4"}
+    lines = [r.getMessage() for r in caplog.records if r.name == "mmot_jax.nn.run"]
+    assert len(lines) == 1 and "\n" not in lines[0]
+    assert "3 positive pairs < train.min_positive_pairs=4" in lines[0] and "baseline rule" in lines[0]
+    record = model.meta["tracking_guard"]
+    assert record["requested"] == {"use_dc": True, "use_ti": True}
+    assert record["used"] == {"use_dc": False, "use_ti": True} and record["warning"] == lines[0]
+    assert run.uses_learned_modules(model)
+    # a row that does not ask for DC loses nothing: no warning
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mmot_jax.nn.run"):
+        ti_only = run.load_model({"checkpoint": str(d), "use_dc": False})
+    assert ti_only.meta["tracking_guard"]["warning"] is None
+    assert not [r for r in caplog.records if r.name == "mmot_jax.nn.run"]
+    # thresholds above both counts (as KITTI Cyclist): nothing learned is left -> the baseline runs
+    full = lt.load_for_tracking(d)
+    strict = dataclasses.replace(full, meta={**full.meta, "train": {**full.meta["train"],
+                                                                   "min_positive_births": 3}})
+    guarded, record = run.apply_data_guard(strict, "hand case")
+    assert record["used"] == {"use_dc": False, "use_ti": False}
+    assert not run.uses_learned_modules(guarded) and "2 positive births < train.min_positive_births=3" in (
+        record["warning"])

@@ -9,6 +9,11 @@ with the same data / covariance config) -> for a learned row, the trained module
 compiled tracking call -> results in the dataset's own format -> metrics (nuScenes AMOTA per class,
 or KITTI sAMOTA / MOTA) -> the tables, Markdown + CSV + ``tables.json``, and the figures.
 
+A learned switch whose module had too few positive training examples (``train.min_positive_pairs``
+/ ``train.min_positive_births``, :func:`mmot_jax.nn.train.data_guard`) is switched off for that row
+(one warning line); the row's ``summary.json`` records ``data_guard`` (counts, thresholds, requested
+and used switches) and the Markdown table marks the cell with a note saying what tracked instead.
+
 The DC-only and TI-only rows reuse the DC+TI checkpoint with a module switched off at tracking time
 (the modules are trained once per mode): G2/G4 train in stage 1 and G3 in stage 2 from the same
 recorded pairs either way, so only G1's shared training signal differs from separate trainings.
@@ -223,7 +228,12 @@ def track_row(
 
         entry, hit = cache.ensure_trained(cfg, str(cfg.cache_dir), progress)
         model = session.model(entry / cache.CHECKPOINTS).with_switches(spec.use_dc, spec.use_ti)
-        if str(cfg.run.batch_mode) == "map":
+        category = ds.extra.get("category")
+        where = spec.name if category is None else f"{spec.name} {category}"
+        model, guard = nn_run.apply_data_guard(model, where)
+        if not nn_run.uses_learned_modules(model):  # the guard left nothing learned: the baseline runs
+            outputs, timing = pipeline.run_tracker(params, ds.dets, config, str(cfg.run.batch_mode))
+        elif str(cfg.run.batch_mode) == "map":
             outputs, timing = run_learned_map(model, cfg.data, ds, params, config)
         else:
             outputs, timing = nn_run.run_learned_tracker(model, cfg.data, ds, params, config)
@@ -231,8 +241,9 @@ def track_row(
             checkpoint=str(entry / cache.CHECKPOINTS),
             checkpoint_cached=hit,
             mode=str(cfg.model.mode),
-            use_dc=spec.use_dc,
-            use_ti=spec.use_ti,
+            use_dc=bool(model.cfg.use_dc),  # what tracked: the row's switches less the guard's
+            use_ti=bool(model.cfg.use_ti),
+            data_guard=guard,
         )
     else:
         outputs, timing = pipeline.run_tracker(params, ds.dets, config, str(cfg.run.batch_mode))
@@ -266,6 +277,29 @@ def run_row(cfg: DictConfig, spec: RowSpec, session: Session, row_dir: Path, pro
                                                  "entry": entry, **info})
     atomic_write_text(row_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     return RowResult(spec, category, entry, info, ds, outputs)
+
+
+def guard_notes(results: dict[tuple[str, str | None], RowResult]) -> dict[str, dict[str | None, str]]:
+    """{row: {category (None: the whole row): note}} for the rows whose switches the data guard cut.
+
+    The note says what tracked instead, so a table never shows a guarded cell as the learned model's.
+    """
+    from mmot_jax.nn import train as train_lib
+
+    notes: dict[str, dict[str | None, str]] = {}
+    for (name, category), r in results.items():
+        guard = r.info.get("data_guard")
+        if not guard or not guard.get("warning"):
+            continue
+        req, used = guard["requested"], guard["used"]
+        reasons = "; ".join(train_lib.guard_reasons(guard, req["use_dc"], req["use_ti"]))
+        if used["use_dc"] or used["use_ti"]:
+            ran = "DC only, baseline births" if used["use_dc"] else "TI only, Mahalanobis cost"
+        else:
+            ran = "the baseline tracker's rules"
+        where = r.spec.label if category is None else f"{r.spec.label}, {category}"
+        notes.setdefault(name, {})[category] = f"{where}: {reasons}; tracked with {ran}."
+    return notes
 
 
 def _title(table: str, cfg: DictConfig) -> str:
@@ -331,10 +365,14 @@ def run_ablation(cfg: DictConfig, compose_row: ComposeRow, out_dir: str | Path) 
             }
         else:
             tables[table] = {r: results[(r, None)].entry for r in table_rows}
+    notes = guard_notes(results)
     markdown = {}
     decimals = int(cfg.format.kitti_decimals if kitti else cfg.format.amota_decimals)
     for table, content in tables.items():
-        markdown[table] = tables_lib.to_markdown(content, labels, _title(table, cfg), decimals, kitti)
+        table_notes = {r: notes[r] for r in content if r in notes}
+        markdown[table] = tables_lib.to_markdown(
+            content, labels, _title(table, cfg), decimals, kitti, notes=table_notes
+        )
         atomic_write_text(out_dir / f"{table}.md", markdown[table])
         atomic_write_text(out_dir / f"{table}.csv", tables_lib.to_csv(content, labels, kitti))
     atomic_write_json(out_dir / str(cfg.output.tables), tables)
@@ -355,6 +393,8 @@ def run_ablation(cfg: DictConfig, compose_row: ComposeRow, out_dir: str | Path) 
             for (n, c), r in results.items()
         },
         "figures": figures,
+        # {row: {category or "all": note}}: cells whose learned switches the data guard turned off
+        "notes": {r: {str(c or "all"): t for c, t in v.items()} for r, v in notes.items()},
         "total_s": time.perf_counter() - t_start,
         "device": f"{jax.devices()[0].platform} x{jax.device_count()}",
     }

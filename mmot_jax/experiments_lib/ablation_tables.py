@@ -64,8 +64,9 @@ def to_markdown(
     title: str,
     decimals: int,
     kitti: bool = False,
+    notes: Mapping[str, Mapping[str | None, str]] | None = None,
 ) -> str:
-    """A Markdown table (title line, header, one line per row).
+    """A Markdown table (title line, header, one line per row, then the numbered notes).
 
     Args:
       table: a nuScenes-layout or KITTI-layout table (see the module docstring).
@@ -73,12 +74,34 @@ def to_markdown(
       title: a line printed above the table.
       decimals: digits after the point.
       kitti: the KITTI layout.
+      notes: {row: {category: text}} marks that category's cells of the row with ``[n]`` (KITTI
+        layout), {row: {None: text}} marks the row's method name; the texts are listed below the table
+        as ``[n] text`` in row order.
     """
     header, rows = _flat_rows(table, kitti)
     lines = [f"**{title}**", "", "| Method | " + " | ".join(header) + " |", "|---|" + "---:|" * len(header)]
+    footnotes: list[str] = []
+
+    def mark(row: str, group: str | None) -> str:
+        text = (notes or {}).get(row, {}).get(group)
+        if text is None:
+            return ""
+        footnotes.append(text)
+        return f" [{len(footnotes)}]"
+
+    cats = kitti_categories(table) if kitti else []
     for key, values in zip(table, rows, strict=True):
-        cells = " | ".join(_cell(v, decimals) for v in values)
-        lines.append(f"| {labels.get(key, key)} | {cells} |")
+        method = labels.get(key, key) + mark(key, None)
+        if kitti:  # cells: (category, metric) in category order, then the means over the categories
+            marks = [mark(key, c) for c in cats]
+            cell_marks = [m for m in marks for _ in KITTI_METRICS] + ["".join(marks)] * len(KITTI_METRICS)
+        else:
+            cell_marks = [""] * len(values)
+        cells = " | ".join(_cell(v, decimals) + m for v, m in zip(values, cell_marks, strict=True))
+        lines.append(f"| {method} | {cells} |")
+    if footnotes:
+        lines.append("")
+        lines.extend(f"[{i}] {text}" for i, text in enumerate(footnotes, start=1))
     return "\n".join(lines) + "\n"
 
 

@@ -4,10 +4,17 @@
 (``covariance`` group, estimated on the train split by default), run the baseline tracker and record
 the training examples (:mod:`mmot_jax.nn.pairs`), read the per-detection features of the split,
 train both stages with checkpoints under ``out_dir/checkpoints`` and write
-``out_dir/train_metrics.json`` (losses per stage and epoch, examples/s, pos/neg ratios).
+``out_dir/train_metrics.json`` (losses per stage and epoch, examples/s, pos/neg ratios, and
+``data_guard``). KITTI's pair labels and G4 targets use :func:`mmot_jax.nn.descriptors.training_gt`
+(the category plus the evaluator's neighbour class); the covariances are estimated on the plain GT.
 
 ``load_model(model_cfg)`` + ``run_learned_tracker(...)``: what ``experiments/track.py`` calls when
 ``model.checkpoint`` is set (see the module docstring of :mod:`mmot_jax.nn.learned_tracker`).
+
+Data-sufficiency guard (:func:`mmot_jax.nn.train.data_guard`): a switch whose module had fewer
+positive training examples than ``train.min_positive_pairs`` (DC: G2 + G3) or
+``train.min_positive_births`` (TI: G4) is switched off when tracking, read from the checkpoint's meta,
+with one warning line; the tracker then uses the baseline rule for it (both off: the baseline tracker).
 
 Features per dataset (``data.name``):
 - ``world``: the split's ``features.npz`` latents expanded by ``SyntheticFeatureSource`` inside jit.
@@ -20,6 +27,7 @@ Features per dataset (``data.name``):
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from pathlib import Path
@@ -36,6 +44,7 @@ from mmot_jax.nn import pairs as pairs_lib
 from mmot_jax.nn import train as train_lib
 
 SIZE_KEYS = ("f3d_channels", "f3d_size", "f2d_dim")
+logger = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -180,7 +189,15 @@ def _training_examples(cfg: Any, split: str) -> tuple[tuple, tuple[float, float,
         raise InputError(f"tracker.distance={tconfig.distance!r}: training records Mahalanobis distances")
     feats = feature_inputs(cfg.data, ds, split, train=True)
     t1 = time.perf_counter()
-    examples = pairs_lib.record_pairs(params, ds.dets, ds.gts, tconfig, pair_config(cfg.pairs))
+    # KITTI: the pair labels and G4 targets also see the evaluator's neighbour class (Van for Car), so
+    # the modules do not learn to drop tracks the evaluator counts; the covariances stay on ds.gts.
+    if ds.name == pipeline.KITTI:
+        from mmot_jax.nn import descriptors
+
+        gts = descriptors.training_gt(ds)
+    else:
+        gts = ds.gts
+    examples = pairs_lib.record_pairs(params, ds.dets, gts, tconfig, pair_config(cfg.pairs))
     t2 = time.perf_counter()
     _EXAMPLES_MEMO.clear()  # one split at a time: the examples of a large world are hundreds of MB
     _EXAMPLES_MEMO[key] = (ds, cov_info, feats, examples)
@@ -206,6 +223,10 @@ def run_train(cfg: Any, out_dir: str | Path) -> dict:
         extra_meta={"data": _plain(cfg.data), "features": feats.description},
     )
     t3 = time.perf_counter()
+    guard = result.data_stats["guard"]
+    message = guard_message(guard, model_cfg.use_dc, model_cfg.use_ti, _data_label(cfg.data, model_cfg))
+    if message:
+        logger.warning(message)
     counts = {k: mod.count_params(v) for k, v in result.params.items()}
     metrics = {
         "dataset": ds.name,
@@ -216,6 +237,8 @@ def run_train(cfg: Any, out_dir: str | Path) -> dict:
         "features": feats.description,
         "parameters": {**counts, "total": sum(counts.values())},
         "data_stats": result.data_stats,
+        # the data-sufficiency guard: which trained switches tracking will use (train.min_positive_*)
+        "data_guard": {**guard, "warning": message},
         "epochs": result.history,
         "stages": _stage_summary(result.history),
         "checkpoints": str(ckpt),
@@ -236,24 +259,98 @@ def _stage_summary(history: list[dict]) -> dict:
     return out
 
 
+def _data_label(data_cfg: Any, model_cfg: mod.ModelConfig) -> str:
+    """A short name of what was trained, for the guard's warning (e.g. "kitti Cyclist, mode 2d3d")."""
+    parts = [str(_get(data_cfg, "name", "data"))]
+    for key in ("category", "preset"):
+        if _get(data_cfg, key):
+            parts.append(str(_get(data_cfg, key)))
+    return f"{' '.join(parts)}, mode {model_cfg.mode}"
+
+
+def guard_message(guard: dict, use_dc: bool, use_ti: bool, where: str) -> str | None:
+    """The one warning line of a data-sufficiency guard that switches something off, else None."""
+    reasons = train_lib.guard_reasons(guard, use_dc, use_ti)
+    if not reasons:
+        return None
+    return f"data guard ({where}): {'; '.join(reasons)}; tracking uses the baseline rule instead"
+
+
+def checkpoint_guard(model: lt.LearnedModel) -> dict:
+    """The data-sufficiency guard of a loaded checkpoint (:func:`mmot_jax.nn.train.data_guard`).
+
+    Recomputed from the counts and thresholds in the checkpoint meta (``data_stats``, ``train``), so
+    checkpoints written before the guard existed get it too (the thresholds' defaults then apply).
+    """
+    _, train_cfg = train_lib.configs_from_meta(model.meta, "model.checkpoint")
+    stats = model.meta.get("data_stats") or {}
+    if "pairs_pos" not in stats or "init_pos" not in stats:
+        raise InputError("model.checkpoint: checkpoint meta lacks the training counts (data_stats)")
+    return train_lib.data_guard(stats, train_cfg)
+
+
+def apply_data_guard(model: lt.LearnedModel, where: str = "model.checkpoint") -> tuple[lt.LearnedModel, dict]:
+    """Switch off the learned switches the checkpoint had too few positive examples for.
+
+    Logs one warning line when a requested switch is switched off.
+
+    Args:
+      model: a loaded model with the requested switches (``with_switches``).
+      where: names the model in the warning (checkpoint path, ablation row).
+    Returns:
+      (the model with the usable switches, the guard record: the guard's counts and thresholds plus
+      ``requested`` and ``used`` {"use_dc", "use_ti"} and ``warning`` (the line, or None)).
+    """
+    guard = checkpoint_guard(model)
+    requested = {"use_dc": bool(model.cfg.use_dc), "use_ti": bool(model.cfg.use_ti)}
+    used = {k: v and guard[k] for k, v in requested.items()}
+    message = guard_message(guard, requested["use_dc"], requested["use_ti"], where)
+    if message:
+        logger.warning(message)
+        model = model.with_switches(used["use_dc"], used["use_ti"])
+    return model, {**guard, "requested": requested, "used": used, "warning": message}
+
+
 def load_model(model_node: Any) -> lt.LearnedModel | None:
     """The trained model of ``model.checkpoint`` with the ``model.use_dc`` / ``model.use_ti`` switches,
-    or None when ``model.checkpoint`` is null (the baseline)."""
+    less those the data-sufficiency guard switches off (:func:`apply_data_guard`), or None when
+    ``model.checkpoint`` is null (the baseline). The guard record is ``model.meta["tracking_guard"]``."""
     path = _get(model_node, "checkpoint")
     if not path:
         return None
     model = lt.load_for_tracking(path)
-    return model.with_switches(_get(model_node, "use_dc"), _get(model_node, "use_ti"))
+    model = model.with_switches(_get(model_node, "use_dc"), _get(model_node, "use_ti"))
+    model, record = apply_data_guard(model, str(path))
+    model.meta["tracking_guard"] = record
+    return model
+
+
+def uses_learned_modules(model: lt.LearnedModel) -> bool:
+    """Whether any learned switch is on (both off: the baseline tracker runs instead)."""
+    return bool(model.cfg.use_dc or model.cfg.use_ti)
 
 
 def run_learned_tracker(
-    model: lt.LearnedModel, data_cfg: Any, ds: Any, params: Any, config: Any
+    model: lt.LearnedModel,
+    data_cfg: Any,
+    ds: Any,
+    params: Any,
+    config: Any,
+    baseline_batch_mode: str = "chunk",
 ) -> tuple[Any, dict[str, float]]:
     """Track ``ds`` with the learned modules in one compiled call (compile and run timed apart).
+
+    With both switches off (e.g. by the data-sufficiency guard) the baseline tracker runs
+    (``mmot_jax.pipeline.run_tracker`` with ``baseline_batch_mode``, track.py's default "chunk"): the
+    same rules, without encoding features nobody reads.
 
     Returns:
       (TrackOutputs with NumPy leaves [S, T, M, ...], {"compile_s", "run_s"}).
     """
+    if not uses_learned_modules(model):
+        from mmot_jax import pipeline
+
+        return pipeline.run_tracker(params, ds.dets, config, baseline_batch_mode)
     feats = feature_inputs(data_cfg, ds, str(ds.split), train=False)
     c, s, _ = feats.f3d_shape
     got = (c, s, feats.f2d_dim)

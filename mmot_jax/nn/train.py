@@ -55,6 +55,10 @@ class TrainConfig:
     c_neg: float = 3.0
     max_to_keep: int = 2  # checkpoints kept
     progress: bool = True  # tqdm bars with the running loss
+    # Data-sufficiency guard (see :func:`data_guard`; conf/train/paper.yaml gives the evidence): with
+    # fewer positive training examples than this, the module is trained but not used when tracking.
+    min_positive_pairs: int = 600  # G2/G3 (distance combination): positive track-detection pairs
+    min_positive_births: int = 30  # G4 (track initialisation): unmatched detections with target 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,6 +212,49 @@ def train_step(trainable, opt_state, frozen, batch, latents, aux, stage, cfg, fe
     return optax.apply_updates(trainable, updates), opt_state, total, parts
 
 
+def data_guard(stats: dict, train_cfg: TrainConfig) -> dict:
+    """Whether each learned switch had enough positive training examples to be used when tracking.
+
+    A module trained from a handful of positives can be far worse than the rule it replaces (KITTI
+    Cyclist: G4 from 17 positive births gave P > 0.5 to 0.6 % of the val detections, so almost no
+    track was born). Below the configured count the switch is off at tracking time and the tracker
+    uses the baseline rule (Mahalanobis cost / every unmatched detection starts a track).
+
+    Args:
+      stats: :meth:`mmot_jax.nn.pairs.PairDataset.stats` of the training examples
+        (``pairs_pos``, ``init_pos``).
+      train_cfg: the thresholds ``min_positive_pairs``, ``min_positive_births``.
+    Returns:
+      {"use_dc": bool, "use_ti": bool, "pairs_pos", "init_pos", "min_positive_pairs",
+      "min_positive_births"}: a switch is usable iff its count >= its threshold.
+    """
+    pairs_pos, init_pos = int(stats["pairs_pos"]), int(stats["init_pos"])
+    return {
+        "use_dc": pairs_pos >= int(train_cfg.min_positive_pairs),
+        "use_ti": init_pos >= int(train_cfg.min_positive_births),
+        "pairs_pos": pairs_pos,
+        "init_pos": init_pos,
+        "min_positive_pairs": int(train_cfg.min_positive_pairs),
+        "min_positive_births": int(train_cfg.min_positive_births),
+    }
+
+
+def guard_reasons(guard: dict, use_dc: bool = True, use_ti: bool = True) -> list[str]:
+    """What :func:`data_guard` switches off among the requested switches, one phrase each."""
+    out = []
+    if use_dc and not guard["use_dc"]:
+        out.append(
+            f"distance combination (G2+G3) off: {guard['pairs_pos']} positive pairs "
+            f"< train.min_positive_pairs={guard['min_positive_pairs']}"
+        )
+    if use_ti and not guard["use_ti"]:
+        out.append(
+            f"track initialisation (G4) off: {guard['init_pos']} positive births "
+            f"< train.min_positive_births={guard['min_positive_births']}"
+        )
+    return out
+
+
 def class_weights(ds: PairDataset, train_cfg: TrainConfig) -> dict:
     """Balancing weights of the rare class: positives of G2 pairs, and G4 target-1 detections."""
     st = ds.stats()
@@ -282,6 +329,7 @@ def train(
     stats = {**ds.stats(), "pos_weight_pair": weights["pair"], "pos_weight_init": weights["init"]}
     max_neg = losses.max_negatives_per_row(ds.positive, ds.pair_mask)
     stats["max_negatives_per_row"] = max_neg  # the exact static bound of the stage-2 contrast rows
+    stats["guard"] = data_guard(stats, train_cfg)  # read back from the checkpoint meta when tracking
     margins = losses.CoefficientMargins.create(
         train_cfg.threshold, train_cfg.c_contr, train_cfg.c_pos, train_cfg.c_neg, max_negatives=max_neg
     )
