@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mmot_jax.kalman import YAW, inverse_cholesky_factor, inverse_cholesky_table
+from mmot_jax.kalman import YAW, inverse_cholesky_table
 
 INF_COST = 1.0e10  # cost of a non-admissible pair: above any real cost, exact in float32
 DISTANCES = ("mahalanobis", "centre", "iou", "giou")
@@ -37,35 +37,6 @@ def yaw_residual_mod_pi(det_yaw: jax.Array, trk_yaw: jax.Array) -> jax.Array:
     d = det_yaw - trk_yaw
     pi = jnp.asarray(PI, d.dtype)
     return d - pi * jnp.round(d / pi)
-
-
-def observation_residuals(det_obs: jax.Array, o_hat: jax.Array, obs_mask: jax.Array) -> jax.Array:
-    """Pairwise residuals y[n, m] = o_n - o_hat_m with the heading reduced modulo pi and masked rows zero.
-
-    Args:
-      det_obs: [N, 9] detection observations.
-      o_hat: [M, 9] predicted track observations H mean.
-      obs_mask: [9] 1 = observed, 0 = switched off.
-    Returns:
-      [N, M, 9] residuals.
-    """
-    y = det_obs[:, None, :] - o_hat[None, :, :]
-    y = y.at[..., YAW].set(yaw_residual_mod_pi(det_obs[:, None, YAW], o_hat[None, :, YAW]))
-    return y * obs_mask.astype(y.dtype)
-
-
-def inverse_cholesky(s: jax.Array) -> jax.Array:
-    """Explicit L^-1 of S = L L^T for a batch of innovation covariances (one triangular solve each).
-
-    Whitening with an explicit L^-1 and a batched matmul is faster on CPU than one triangular solve
-    per (detection, track) pair (FACTS.md), and as accurate: S is well conditioned.
-
-    Args:
-      s: [M, d, d] symmetric positive-definite matrices.
-    Returns:
-      [M, d, d] lower-triangular L^-1.
-    """
-    return inverse_cholesky_factor(s)
 
 
 def mahalanobis_matrix(det_obs: jax.Array, o_hat: jax.Array, s: jax.Array, obs_mask: jax.Array) -> jax.Array:
