@@ -294,8 +294,8 @@ def suite_stages(ctx: Ctx) -> Iterator[dict]:
         obs = jnp.concatenate([fr.box, fr.vel], -1)
         st = lifecycle.delete_dead(st, prm.max_age)
         want = fr.valid & (fr.score >= prm.min_score) & (d2t == matching.UNMATCHED)
-        st, slot, overflow = lifecycle.birth(st, want, obs, fr.score, fr.label, prm.P0, prm.obs_mask)
-        return st, lifecycle.reported(st, prm.max_age, prm.min_hits), lifecycle.born_from(slot, cfg.capacity)
+        st, born, overflow = lifecycle.birth(st, want, obs, fr.score, fr.label, prm.P0, prm.obs_mask)
+        return st, lifecycle.reported(st, prm.max_age, prm.min_hits), born
 
     def whole(prm, st, fr):
         return tracker.step(prm, st, fr, cfg)

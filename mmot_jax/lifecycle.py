@@ -231,17 +231,17 @@ def birth(
       P0: [C, 11, 11] per-class initial covariance.
       obs_mask: [9] observation mask.
     Returns:
-      (state, slot [N] int32 slot of each newborn or M, overflow [] int32).
+      (state, born [M] int32 detection born into each slot or NO_DET, overflow [] int32).
     """
     m = state.valid.shape[0]
     n = det_obs.shape[0]
     slot, rank, overflow = allocate_slots(~state.valid, want)
+    born = born_from(slot, m)  # [M] detection born into each slot, NO_DET elsewhere
     if n == 0 or m == 0:
-        return state, slot, overflow
+        return state, born, overflow
     dtype = state.mean.dtype
     vel = det_obs[:, VEL_OBS] * obs_mask[VEL_OBS].astype(dtype)
     box = det_obs[:, :BOX_DIM].at[:, kalman.YAW].set(kalman.wrap_angle(det_obs[:, kalman.YAW]))
-    born = born_from(slot, m)  # [M] detection born into each slot, NO_DET elsewhere
     new = born != NO_DET
     src = jnp.clip(born, 0, n - 1)
     label = det_label[src]
@@ -260,7 +260,7 @@ def birth(
         valid=state.valid | new,
         next_id=state.next_id + jnp.sum(new, dtype=jnp.int32),
     )
-    return state, slot, overflow
+    return state, born, overflow
 
 
 def reported(state: TrackState, max_age: jax.Array, min_hits: jax.Array) -> jax.Array:

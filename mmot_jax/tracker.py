@@ -174,7 +174,6 @@ def step(
        created the track, NO_DET otherwise), overflow [] births that did not fit).
     """
     dtype = state.mean.dtype
-    m = config.capacity
     keep = frame.frame_valid
     obs_mask = params.obs_mask.astype(dtype)
     det_obs = jnp.concatenate([frame.box, frame.vel], axis=-1).astype(dtype)
@@ -220,10 +219,9 @@ def step(
     want = det_active & (det_to_trk == matching.UNMATCHED)
     if hooks.birth_prob is not None:
         want = want & (hooks.birth_prob(det_feat, ctx.replace(det_to_trk=det_to_trk)) > BIRTH_PROB_THRESHOLD)
-    state, slot, overflow = lifecycle.birth(
+    state, born, overflow = lifecycle.birth(
         state, want, det_obs, frame.score, frame.label, params.P0, obs_mask
     )
-    born = lifecycle.born_from(slot, m)
     if state.feature is not None:
         state = state.replace(
             feature=lifecycle._where_rows(born != NO_DET, _gather_rows(det_feat, born), state.feature)
