@@ -30,6 +30,7 @@ import numpy as np
 from mmot_jax import covariance as cov_lib
 from mmot_jax.errors import InputError
 from mmot_jax.io import atomic_write_json
+from mmot_jax.tracker import DEFAULT_SCENE_CHUNK
 from mmot_jax.types import Detections, SceneGT, SceneMeta, TrackerConfig, TrackerParams, TrackOutputs
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"  # presets named by ``fallback_preset``
@@ -235,7 +236,7 @@ def tracker_config(tracker_cfg: Any, num_classes: int) -> TrackerConfig:
 BATCH_MODES = ("chunk", "vmap", "map")
 
 
-def batched_tracker(config: TrackerConfig, batch_mode: str, scene_chunk: int = 16):
+def batched_tracker(config: TrackerConfig, batch_mode: str, scene_chunk: int = DEFAULT_SCENE_CHUNK):
     """The whole-batch tracking function ``(params, dets[S, ...]) -> TrackOutputs[S, ...]`` to jit.
 
     ``chunk`` (the default) is the core's :func:`mmot_jax.tracker.track_batch`: ``scene_chunk`` scenes
@@ -261,7 +262,7 @@ def run_tracker(
     dets: Detections,
     config: TrackerConfig,
     batch_mode: str = "chunk",
-    scene_chunk: int = 16,
+    scene_chunk: int = DEFAULT_SCENE_CHUNK,
 ) -> tuple[TrackOutputs, dict[str, float]]:
     """Track the whole padded batch in ONE compiled call; compile and steady state timed apart.
 
@@ -339,7 +340,7 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
     config = tracker_config(cfg.tracker, len(ds.classes))
     params = cov_lib.make_params(cov, cfg.tracker)
     batch_mode = str(_get(_get(cfg, "run", {}), "batch_mode", "chunk"))
-    scene_chunk = int(_get(_get(cfg, "run", {}), "scene_chunk", 16))
+    scene_chunk = int(_get(_get(cfg, "run", {}), "scene_chunk", DEFAULT_SCENE_CHUNK))
     model = _learned_model(cfg)
     if model is None:
         outputs, timing = run_tracker(params, ds.dets, config, batch_mode, scene_chunk)
