@@ -7,7 +7,7 @@
 #
 # Every row is conf/experiment/<row>.yaml (deltas only), composed on top of THIS config with the
 # command line's overrides, so a row equals `experiments/track.py` + `experiments/evaluate.py` run with
-# the same groups. Learned rows train through mmot_jax.nn.run.run_train, cached under cache_dir by a
+# the same groups. Learned rows train through mmot_jax.experiments_lib.learned.run_train, cached under cache_dir by a
 # hash of everything that determines the weights (data, covariance, baseline tracker, model, train, pairs).
 defaults:
   - data: small  # 40/20 train/val scenes: the default that fits 15 min on 2 cores; data=tiny (tests),

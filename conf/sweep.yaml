@@ -40,5 +40,5 @@ output:
   files: {json: sweep.json, markdown: sweep.md, csv: sweep.csv, figure: sweep.png}
   summary_files: {json: summary.json, markdown: summary.md, csv: summary.csv, figure: summary_heatmap.png}
   style: {width_in: 8.0, height_in: 5.0, dpi: 100}
-  checkpoints: checkpoints  # sweep.learned: OUT/<sweep.train_dir>/checkpoints (mmot_jax.nn.run.run_train)
+  checkpoints: checkpoints  # sweep.learned: OUT/<sweep.train_dir>/checkpoints (mmot_jax.experiments_lib.learned.run_train)
   metrics: train_metrics.json

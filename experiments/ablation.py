@@ -21,9 +21,10 @@ from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax.config import Settings, to_settings  # (importing it registers the schemas)
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib.ablation import run_ablation
+from mmot_jax.settings import AblationJob, AblationOutput
 
 CONFIG_NAME = "ablation"
 
@@ -34,11 +35,13 @@ def main(cfg: DictConfig) -> None:
     hydra_cfg = HydraConfig.get()
     task_overrides = list(hydra_cfg.overrides.task)
 
-    def compose_row(row: str, extra: Sequence[str]) -> DictConfig:
-        return compose(config_name=CONFIG_NAME, overrides=[*task_overrides, f"+experiment={row}", *extra])
+    def compose_row(row: str, extra: Sequence[str]) -> Settings:
+        row_cfg = compose(config_name=CONFIG_NAME, overrides=[*task_overrides, f"+experiment={row}", *extra])
+        return to_settings(row_cfg, output=AblationOutput, job=AblationJob)
 
-    out_dir = cfg.output.dir or hydra_cfg.runtime.output_dir
-    result = run_ablation(cfg, compose_row, out_dir)
+    s = to_settings(cfg, output=AblationOutput, job=AblationJob)
+    out_dir = s.output.dir or hydra_cfg.runtime.output_dir
+    result = run_ablation(s, compose_row, out_dir)
     for text in result["markdown"].values():
         print(text)
     print(f"wrote {out_dir} in {result['summary']['total_s']:.1f} s")

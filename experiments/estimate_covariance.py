@@ -10,15 +10,15 @@ import hydra
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
-import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.errors import clean_exit
-from mmot_jax.pipeline import run_estimate
+from mmot_jax.experiments_lib.track_command import run_estimate
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="estimate_covariance")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    run_estimate(cfg, to_absolute_path(str(cfg.out)))
+    run_estimate(to_settings(cfg), to_absolute_path(str(cfg.out)))
 
 
 if __name__ == "__main__":

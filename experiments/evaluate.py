@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import hydra
@@ -21,6 +20,7 @@ from omegaconf import DictConfig
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
 from mmot_jax.errors import InputError, clean_exit
 from mmot_jax.io import atomic_write_json
+from mmot_jax.metrics import kitti, nuscenes
 
 
 def _required_path(value: str | None, key: str) -> Path:
@@ -30,8 +30,6 @@ def _required_path(value: str | None, key: str) -> Path:
 
 
 def _evaluate_kitti(cfg: DictConfig) -> tuple[dict, str]:
-    from mmot_jax.metrics import kitti
-
     results_dir = _required_path(cfg.results_dir, "results_dir")
     root = to_absolute_path(str(cfg.data.root)) if cfg.data.get("root") else None
     sequences = cfg.data.get("sequences")
@@ -56,25 +54,9 @@ def _evaluate_kitti(cfg: DictConfig) -> tuple[dict, str]:
     return numeric, text
 
 
-def _read_json(path: Path, what: str) -> dict:
-    if not path.is_file():
-        raise InputError(f"{what} {path}: file not found")
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"{what} {path}: not valid JSON ({err})") from None
-    if not isinstance(data, dict):
-        raise InputError(f"{what} {path}: expected a JSON object at the top level")
-    return data
-
-
 def _evaluate_nuscenes(cfg: DictConfig) -> tuple[dict, str]:
-    from mmot_jax.metrics import nuscenes  # lazy: only this branch needs it
-
-    pred = _read_json(_required_path(cfg.results, "results"), "results")
-    gt = _read_json(_required_path(cfg.data.gt, "data.gt"), "GT")
-    table = nuscenes.evaluate(pred, gt)
+    results = _required_path(cfg.results, "results")
+    table = nuscenes.evaluate_files(results, _required_path(cfg.data.gt, "data.gt"))
     return table.to_json(), table.to_text()
 
 

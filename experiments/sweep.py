@@ -16,9 +16,10 @@ import yaml
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-import mmot_jax.config  # noqa: F401  (registers the schemas before Hydra composes)
+from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib import sweep as sweep_lib
+from mmot_jax.settings import SweepJob, SweepOutput
 
 
 def _job_overrides() -> dict:
@@ -33,11 +34,12 @@ def _job_overrides() -> dict:
 @hydra.main(version_base="1.3", config_path="../conf", config_name="sweep")
 @clean_exit
 def main(cfg: DictConfig) -> float | None:
-    out_dir = cfg.output.dir or HydraConfig.get().runtime.output_dir
-    if cfg.sweep.mode == "summarize":
-        sweep_lib.run_summarize_command(cfg, out_dir)
+    s = to_settings(cfg, output=SweepOutput, job=SweepJob)
+    out_dir = s.output.dir or HydraConfig.get().runtime.output_dir
+    if s.sweep.mode == "summarize":
+        sweep_lib.run_summarize_command(s, out_dir)
         return None
-    report = sweep_lib.run_grid_command(cfg, out_dir, _job_overrides())
+    report = sweep_lib.run_grid_command(s, out_dir, _job_overrides())
     best = report["best"]["overall"]
     return None if best is None else float(best["amota"])
 

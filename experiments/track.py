@@ -15,16 +15,17 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.errors import clean_exit
-from mmot_jax.pipeline import run_track
+from mmot_jax.experiments_lib.track_command import run_track
+from mmot_jax.settings import TrackOutput
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="track")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    out_dir = cfg.output.dir or HydraConfig.get().runtime.output_dir
-    run_track(cfg, out_dir)
+    s = to_settings(cfg, output=TrackOutput)
+    run_track(s, s.output.dir or HydraConfig.get().runtime.output_dir)
 
 
 if __name__ == "__main__":

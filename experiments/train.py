@@ -14,16 +14,17 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.errors import clean_exit
-from mmot_jax.nn.run import run_train
+from mmot_jax.experiments_lib.learned import run_train
+from mmot_jax.settings import TrainOutput
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    out_dir = cfg.output.dir or HydraConfig.get().runtime.output_dir
-    run_train(cfg, out_dir)
+    s = to_settings(cfg, output=TrainOutput)
+    run_train(s, s.output.dir or HydraConfig.get().runtime.output_dir)
 
 
 if __name__ == "__main__":

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax.config import data_settings  # (importing it registers the schemas before composing)
 from mmot_jax.data import world
 from mmot_jax.data.synthetic_stats import markdown_report, world_statistics
 from mmot_jax.errors import InputError, clean_exit
@@ -26,16 +26,16 @@ from mmot_jax.io import atomic_write_json, atomic_write_text
 def main(cfg: DictConfig) -> None:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     out = Path(HydraConfig.get().runtime.output_dir)
-    if cfg.data.name != "world":
-        raise InputError(f"data.name: world_stats needs a synthetic world preset, got {cfg.data.name!r}")
-    split = str(cfg.split or cfg.data.split)
-    files = world.ensure_split(cfg.data, split, progress=True)
-    _, wcfg = world.preset_config(str(cfg.data.preset), OmegaConf.to_container(cfg.data.world, resolve=True))
+    data = data_settings(cfg.data)
+    if data.name != "world":
+        raise InputError(f"data.name: world_stats needs a synthetic world preset, got {data.name!r}")
+    split = str(cfg.split or data.split)
+    files = world.ensure_split(data, split, progress=True)
+    _, wcfg = world.preset_config(data.preset, data.world)
     stats = world_statistics(wcfg, files, seed=int(cfg.seed))
-    stats["split"] = {"preset": str(cfg.data.preset), "split": split, "seed": int(cfg.data.seed),
-                      "dir": str(files["dir"])}
+    stats["split"] = {"preset": data.preset, "split": split, "seed": data.seed, "dir": str(files["dir"])}
     atomic_write_json(out / "stats.json", stats)
-    atomic_write_text(out / "stats.md", markdown_report(stats, f"World {cfg.data.preset} / {split}"))
+    atomic_write_text(out / "stats.md", markdown_report(stats, f"World {data.preset} / {split}"))
 
 
 if __name__ == "__main__":

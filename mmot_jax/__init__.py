@@ -6,8 +6,8 @@ ICRA 2021. The public API of the tracker core is re-exported here; the data form
 (``mmot_jax.nn``) are imported from their subpackages.
 """
 
-from mmot_jax.covariance import Covariances, estimate, make_params, preset
-from mmot_jax.distances import mahalanobis_matrix
+from mmot_jax.covariance import Covariances, estimate, preset
+from mmot_jax.distances import mahalanobis_matrix_table
 from mmot_jax.errors import InputError
 from mmot_jax.geometry import giou_3d_matrix, iou_3d_matrix, iou_bev_matrix
 from mmot_jax.kalman import innovation, predict, update
@@ -21,6 +21,8 @@ from mmot_jax.types import (
     TrackerConfig,
     TrackerParams,
     TrackOutputs,
+    tracker_config,
+    tracker_params,
 )
 
 __version__ = "0.1.0"
@@ -44,12 +46,13 @@ __all__ = [
     "innovation",
     "iou_3d_matrix",
     "iou_bev_matrix",
-    "mahalanobis_matrix",
-    "make_params",
+    "mahalanobis_matrix_table",
     "predict",
     "preset",
     "step",
     "track_batch",
     "track_scene",
+    "tracker_config",
+    "tracker_params",
     "update",
 ]

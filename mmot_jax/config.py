@@ -1,6 +1,9 @@
-"""Dataclass schemas of the Hydra config groups, registered in Hydra's ConfigStore.
+"""The Hydra side of the typed settings: schemas in Hydra's ConfigStore, and the one conversion.
 
-A group file opts in with a first defaults line naming its schema, e.g. conf/tracker/mahalanobis.yaml::
+Every group dataclass of :mod:`mmot_jax.settings` is stored in the ConfigStore as ``schema/<group>``
+(a schema stored in the group itself would be a second choice of that group, which Hydra refuses:
+"Multiple values for tracker"). A group file opts in with a first defaults line naming its schema,
+e.g. conf/tracker/mahalanobis.yaml::
 
     defaults:
       - optional /schema/tracker@_here_: tracker
@@ -8,215 +11,42 @@ A group file opts in with a first defaults line naming its schema, e.g. conf/tra
 
 Hydra then merges the file onto the schema: a key the schema lacks (a typo in a group file or in a
 deltas-only experiment file) or a value of the wrong type (``tracker.threshold=abc``) fails at
-composition with Hydra's own error message, before any code runs, and values are converted to the
-declared type (YAML ``1`` for a float field becomes ``1.0``).
+composition with Hydra's own message, and values are converted to the declared type. ``optional``
+keeps a composition that never imported this module working (without validation); every entry
+point imports it before ``hydra.main`` composes, and tests/test_config.py checks that they do.
 
-The schemas live in their own groups ``schema/<group>`` (a schema stored in the group itself would be a
-second choice of that group, which Hydra refuses: "Multiple values for tracker"), placed at the file's
-own package by ``@_here_``. ``optional`` keeps a composition that never imported this module working
-(without validation); every entry point imports it before ``hydra.main`` composes
-(``import mmot_jax.config``), and tests/test_config.py checks that they do. Importing twice is harmless.
-
-Schemas (``schema/<group>`` option -> the group files it describes: :data:`FILE_SCHEMAS`):
-
-- tracker: ``tracker`` -> conf/tracker/*.yaml
-- covariance: ``estimate`` (estimate.yaml), ``file`` (file.yaml), ``preset`` (pt2020.yaml, other presets)
-- data: ``world`` (tiny, small, medium, nuscenes), ``kitti`` (kitti), ``nuscenes_json`` (nuscenes_json)
-- model: ``learned`` (learned, learned_small), ``none`` (none)
-- train: ``train`` (paper, quick)
-- sweep: ``sweep`` (conf/sweep/*.yaml)
-
-Fields and defaults mirror the group files; a field a file does not set takes the schema default.
+:func:`to_settings` is the boundary: an entry point calls it once on the composed config, and every
+library function below takes the typed objects it returns.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, List, Optional  # noqa: UP035  (OmegaConf reads these annotations)
+from collections.abc import Mapping
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-# OmegaConf resolves the annotations at runtime: keep them typing-module generics (no PEP 604 / 585
-# strings, which OmegaConf 2.3 cannot always evaluate under ``from __future__ import annotations``).
-# ruff: noqa: UP006, UP007, UP045
-
-
-@dataclasses.dataclass
-class TrackerSchema:
-    """conf/tracker/*.yaml: mmot_jax.covariance.make_params + mmot_jax.pipeline.tracker_config."""
-
-    distance: str = "mahalanobis"  # mahalanobis | centre | iou | giou
-    matcher: str = "greedy"  # greedy | hungarian
-    threshold: float = 11.0
-    centre_gate: Optional[Dict[str, float]] = None  # {class: metres} (+ optional "default")
-    max_age: int = 2
-    min_hits: int = 3
-    min_score: Optional[float] = None
-    capacity: int = 128
-
-
-@dataclasses.dataclass
-class CovarianceEstimateSchema:
-    """conf/covariance/estimate.yaml: PT-2020 estimation on the train split."""
-
-    source: str = "estimate"
-    p0_velocity: str = "gt_motion"  # gt_motion | pt
-    yaw_residual: str = "wrap"  # raw | wrap | mod_pi
-    match_distance_m: float = 2.0
-    min_samples: int = 10
-    default_variance: float = 1.0
-    fallback_preset: str = "pt2020"
-
-
-@dataclasses.dataclass
-class CovarianceFileSchema:
-    """conf/covariance/file.yaml: covariances written by experiments/estimate_covariance.py."""
-
-    source: str = "file"
-    path: str = MISSING
-
-
-@dataclasses.dataclass
-class ClassCovarianceSchema:
-    """Per-class diagonals of a preset: P0 [11], Q [11], R [7 or 9]."""
-
-    P0: List[float] = MISSING
-    Q: List[float] = MISSING
-    R: List[float] = MISSING
-
-
-@dataclasses.dataclass
-class CovariancePresetSchema:
-    """conf/covariance/pt2020.yaml (and other presets): per-class diagonal covariances."""
-
-    source: str = "preset"
-    name: str = MISSING
-    obs_mask: List[float] = MISSING  # [9] 1 = observed row
-    unobserved_variance: float = 1.0
-    class_aliases: Dict[str, str] = dataclasses.field(default_factory=dict)
-    classes: Dict[str, ClassCovarianceSchema] = dataclasses.field(default_factory=dict)
-
-
-@dataclasses.dataclass
-class DataWorldSchema:
-    """conf/data/{tiny,small,medium,nuscenes}.yaml: a synthetic world preset (mmot_jax.data.world)."""
-
-    name: str = "world"
-    preset: str = "tiny"
-    seed: int = 0
-    split: str = "val"
-    train_split: str = "train"
-    cache_dir: Optional[str] = None
-    has_velocity: bool = True
-    scenes: Dict[str, int] = dataclasses.field(default_factory=dict)  # {split: number of scenes}
-    world: Dict[str, Any] = dataclasses.field(default_factory=dict)  # WorldConfig overrides (nested)
-
-
-@dataclasses.dataclass
-class DataKittiSchema:
-    """conf/data/kitti.yaml: KITTI tracking with PointRCNN detections."""
-
-    name: str = "kitti"
-    root: Optional[str] = None
-    split: str = "val"
-    category: str = "Car"  # Car | Pedestrian | Cyclist
-    sequences: Optional[List[str]] = None  # e.g. ["0001"]
-    train_split: str = "train"
-    has_velocity: bool = False
-
-
-@dataclasses.dataclass
-class DataNuscenesJsonSchema:
-    """conf/data/nuscenes_json.yaml: nuScenes-format detection + GT JSON files (and feature files)."""
-
-    name: str = "nuscenes_json"
-    detections: Optional[str] = None
-    gt: Optional[str] = None
-    train_detections: Optional[str] = None
-    train_gt: Optional[str] = None
-    has_velocity: bool = True
-    features: Optional[str] = None  # per-detection features .npz (learned modules, mmot_jax.nn.run)
-    train_features: Optional[str] = None
-
-
-@dataclasses.dataclass
-class ModelLearnedSchema:
-    """conf/model/learned.yaml: mmot_jax.nn.modules.ModelConfig + the checkpoint to track with."""
-
-    mode: str = "2d3d"  # 3d | 2d3d
-    use_dc: bool = True
-    use_ti: bool = True
-    f3d_channels: Optional[int] = None  # null: from the data's features
-    f3d_size: Optional[int] = None
-    f2d_dim: Optional[int] = None
-    g1_hidden: int = 1536
-    conv_channels: int = 256
-    mlp_hidden: int = 128
-    g4_score: bool = True  # G4 also reads the detection score (false: the paper's G4)
-    checkpoint: Optional[str] = None
-
-
-@dataclasses.dataclass
-class ModelNoneSchema:
-    """conf/model/none.yaml: the baseline, or a trained checkpoint with per-run switches."""
-
-    checkpoint: Optional[str] = None
-    use_dc: Optional[bool] = None
-    use_ti: Optional[bool] = None
-
-
-@dataclasses.dataclass
-class TrainSchema:
-    """conf/train/*.yaml: mmot_jax.nn.train.TrainConfig (margins C_contr, C_pos, C_neg and T)."""
-
-    seed: int = 0
-    learning_rate: float = 1.0e-3
-    stage1_epochs: int = 10
-    stage2_epochs: int = 10
-    batch_size: int = 16
-    max_pos_weight: float = 100.0
-    threshold: float = 11.0
-    c_contr: float = 6.0
-    c_pos: float = 3.0
-    c_neg: float = 3.0
-    max_to_keep: int = 2
-    progress: bool = True
-    min_positive_pairs: int = 600
-    min_positive_births: int = 30
-
-
-@dataclasses.dataclass
-class SweepSchema:
-    """conf/sweep/*.yaml: mmot_jax.experiments_lib.sweep (grid or multirun summary)."""
-
-    mode: str = "grid"  # grid | summarize
-    learned: bool = False
-    axes: Dict[str, Any] = dataclasses.field(default_factory=dict)  # axis -> [values] | {start, stop, num}
-    chunk_size: Optional[int] = None
-    pointwise: bool = True
-    equality_atol: float = 1.0e-4  # metres
-    train_dir: str = "train"
-    dir: Optional[str] = None
-    job_key: str = "train.c_contr"
-    metric: str = "amota"
-
+from mmot_jax import settings as st
+from mmot_jax.errors import InputError
 
 SCHEMA_ROOT = "schema"  # schemas are stored in the groups schema/<group>
 
-# (config group, schema option, schema) of every registered schema.
+# (config group, schema option, dataclass) of every registered schema.
 SCHEMAS: tuple[tuple[str, str, type], ...] = (
-    ("tracker", "tracker", TrackerSchema),
-    ("covariance", "estimate", CovarianceEstimateSchema),
-    ("covariance", "file", CovarianceFileSchema),
-    ("covariance", "preset", CovariancePresetSchema),
-    ("data", "world", DataWorldSchema),
-    ("data", "kitti", DataKittiSchema),
-    ("data", "nuscenes_json", DataNuscenesJsonSchema),
-    ("model", "learned", ModelLearnedSchema),
-    ("model", "none", ModelNoneSchema),
-    ("train", "train", TrainSchema),
-    ("sweep", "sweep", SweepSchema),
+    ("tracker", "tracker", st.TrackerSettings),
+    ("covariance", "estimate", st.EstimateCovariance),
+    ("covariance", "file", st.FileCovariance),
+    ("covariance", "preset", st.PresetCovariance),
+    ("data", "world", st.WorldData),
+    ("data", "kitti", st.KittiData),
+    ("data", "nuscenes_json", st.NuscenesJsonData),
+    ("model", "learned", st.LearnedModel),
+    ("model", "none", st.NoModel),
+    ("train", "train", st.TrainConfig),
+    ("sweep", "sweep", st.SweepSettings),
 )
 
 # group -> {group file (conf/<group>/<file>.yaml) -> schema option}: which schema each file opts into.
@@ -230,6 +60,15 @@ FILE_SCHEMAS: dict[str, dict[str, str]] = {
     "sweep": {name: "sweep" for name in ("threshold", "gate_score", "centre_gates", "margins", "summarize",
                                          "optuna")},
 }
+
+# Blocks of a primary config (not groups) with one dataclass each.
+BLOCKS: dict[str, type] = {
+    "tracker": st.TrackerSettings, "train": st.TrainConfig, "pairs": st.PairConfig, "run": st.RunSettings,
+    "sweep": st.SweepSettings,
+}
+# Groups with several schemas: the key that tells which.
+DATA_KINDS = {st.WORLD: st.WorldData, st.KITTI: st.KittiData, st.NUSCENES_JSON: st.NuscenesJsonData}
+COVARIANCE_KINDS = {"preset": st.PresetCovariance, "estimate": st.EstimateCovariance, "file": st.FileCovariance}
 
 
 def schema_class(group: str, option: str) -> type:
@@ -248,6 +87,111 @@ def register() -> ConfigStore:
     for group, name, node in SCHEMAS:
         cs.store(group=f"{SCHEMA_ROOT}/{group}", name=name, node=node)
     return cs
+
+
+def settings_from(cls: type, node: Any, where: str) -> Any:
+    """``node`` (a config node or a plain mapping) as an instance of the dataclass ``cls``.
+
+    A node that already has the schema's type converts directly; anything else is merged onto the
+    schema first, so an unknown key or a wrong type is an InputError naming ``where``.
+    """
+    if isinstance(node, cls):
+        return node
+    try:
+        if not (isinstance(node, DictConfig) and OmegaConf.get_type(node) is cls):
+            node = OmegaConf.merge(OmegaConf.structured(cls), node if node is not None else {})
+        return OmegaConf.to_object(node)
+    except OmegaConfBaseException as err:
+        raise InputError(f"{where}: {str(err).splitlines()[0]}") from None
+
+
+def _by_key(kinds: Mapping[str, type], node: Any, key: str, where: str) -> Any:
+    value = node.get(key) if node is not None else None
+    if value not in kinds:
+        raise InputError(f"{where}.{key}: expected one of {sorted(kinds)}, got {value!r}")
+    return settings_from(kinds[value], node, where)
+
+
+def data_settings(node: Any) -> st.DataSettings:
+    """The ``data`` group as WorldData | KittiData | NuscenesJsonData (by ``data.name``)."""
+    return _by_key(DATA_KINDS, node, "name", "data")
+
+
+def covariance_settings(node: Any) -> st.CovarianceSettings:
+    """The ``covariance`` group as PresetCovariance | EstimateCovariance | FileCovariance (by ``source``)."""
+    return _by_key(COVARIANCE_KINDS, node, "source", "covariance")
+
+
+def model_settings(node: Any) -> st.ModelSettings:
+    """The ``model`` group: LearnedModel (a file that sizes the modules: has ``mode``) or NoModel."""
+    cls = st.LearnedModel if node is not None and "mode" in node else st.NoModel
+    return settings_from(cls, node, "model")
+
+
+@dataclasses.dataclass
+class Settings:
+    """A composed config as typed settings: one attribute per group or block the command has (None where
+    it has none); ``job`` holds the command's own top-level keys as its dataclass (e.g. the ablation's
+    tables and figures), ``output`` its output block."""
+
+    data: Any = None  # DataSettings
+    tracker: st.TrackerSettings | None = None
+    covariance: Any = None  # CovarianceSettings
+    model: Any = None  # ModelSettings
+    train: st.TrainConfig | None = None
+    pairs: st.PairConfig | None = None
+    run: st.RunSettings | None = None
+    sweep: st.SweepSettings | None = None
+    output: Any = None
+    job: Any = None
+
+    def replace(self, **changes: Any) -> Settings:
+        return dataclasses.replace(self, **changes)
+
+
+def to_settings(cfg: Any, output: type | None = None, job: type | None = None) -> Settings:
+    """Turn a composed config into :class:`Settings` (the entry points' one conversion).
+
+    Args:
+      cfg: the composed DictConfig (or a plain mapping of the same layout).
+      output: dataclass of the command's ``output`` block (None: kept as a plain value).
+      job: dataclass of the command's remaining top-level keys (None: they are not kept).
+    Raises:
+      InputError: an unknown key, a wrong type or a knob out of range, naming the key.
+    """
+    groups = set(cfg)
+    values: dict[str, Any] = {}
+    if "data" in groups:
+        values["data"] = data_settings(cfg["data"])
+    if "covariance" in groups:
+        values["covariance"] = covariance_settings(cfg["covariance"])
+    if "model" in groups:
+        values["model"] = model_settings(cfg["model"])
+    for key, cls in BLOCKS.items():
+        if key in groups:
+            values[key] = settings_from(cls, cfg[key], key)
+    if "output" in groups:
+        node = cfg["output"]
+        values["output"] = settings_from(output, node, "output") if output else _plain(node)
+    if job is not None:
+        fields = {f.name for f in dataclasses.fields(job)}
+        values["job"] = settings_from(job, {k: cfg[k] for k in groups if k in fields}, "config")
+    return Settings(**values)
+
+
+def _plain(node: Any) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+
+
+def as_dict(obj: Any) -> Any:
+    """Plain JSON-able value of settings (dataclasses -> dicts), e.g. for summaries and hashes."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: as_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): as_dict(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [as_dict(v) for v in obj]
+    return _plain(obj)
 
 
 register()

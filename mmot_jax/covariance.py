@@ -36,7 +36,6 @@ even the pool is too small, ``default_variance``.
 from __future__ import annotations
 
 import dataclasses
-import math
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -45,16 +44,18 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from mmot_jax import datasets
+from mmot_jax import settings as st
 from mmot_jax.errors import InputError
-from mmot_jax.types import OBS_DIM, STATE_DIM, Detections, SceneGT, TrackerParams
+from mmot_jax.geometry import wrap_angle_np
+from mmot_jax.settings import EstimateCovariance
+from mmot_jax.types import OBS_DIM, STATE_DIM, Detections, SceneGT
 
 BOX_OBS = 7  # x, y, z, yaw, l, w, h
 YAW = 3
 MOTION = (0, 1, 2, 3)  # x, y, z, yaw: the entries with a velocity in the state
 VEL_STATE = (7, 8, 9, 10)  # dx, dy, dz, dyaw
 VEL_OBS = (7, 8)  # dx, dy observation rows
-YAW_MODES = ("raw", "wrap", "mod_pi")
-P0_VELOCITY_MODES = ("pt", "gt_motion")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,29 +91,6 @@ class Covariances:
 # Presets and covariance files
 
 
-def _get(cfg: Any, key: str, default: Any = None) -> Any:
-    """Read ``key`` from a dict or an OmegaConf node, ``default`` when absent."""
-    if cfg is None:
-        return default
-    if hasattr(cfg, "get"):
-        value = cfg.get(key, default)
-    else:
-        value = getattr(cfg, key, default)
-    return default if value is None else value
-
-
-def _to_plain(cfg: Any) -> Any:
-    """OmegaConf containers -> plain Python (dict/list); other values unchanged."""
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(cfg):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:  # pragma: no cover - hydra-core is a dependency
-        pass
-    return cfg
-
-
 def _lookup_class(table: Mapping[str, Any], aliases: Mapping[str, str], name: str, where: str) -> Any:
     """Case-insensitive class lookup with aliases (e.g. KITTI "Cyclist" -> nuScenes "bicycle")."""
     lower = {k.lower(): v for k, v in table.items()}
@@ -136,33 +114,35 @@ def _diag_vector(values: Any, length: int, where: str) -> np.ndarray:
     return vec
 
 
-def preset(cfg: Any, classes: Sequence[str], where: str = "covariance preset") -> Covariances:
-    """Build per-class diagonal covariances from a preset config (the layout of conf/covariance/pt2020.yaml).
+def preset(table: Mapping[str, Any], classes: Sequence[str], where: str = "covariance preset") -> Covariances:
+    """Build per-class diagonal covariances from a preset (the layout of conf/covariance/pt2020.yaml).
 
     Layout: ``classes: {name: {P0: [11], Q: [11], R: [7 or 9]}}``, ``obs_mask: [9]``, optional
     ``class_aliases: {dataset name: preset name}`` and ``unobserved_variance`` (the R entry of a
     switched-off row when R has only 7 values: it never enters the filter, it only keeps R PSD).
 
     Args:
-      cfg: dict or OmegaConf node in that layout.
+      table: a plain mapping in that layout (a covariance file's content, or
+        ``mmot_jax.config.as_dict`` of a :class:`~mmot_jax.settings.PresetCovariance`).
       classes: the dataset's C class names, in label order.
       where: name used in error messages (file path or preset name).
     Returns:
       Covariances with P0 [C, 11, 11], Q [C, 11, 11], R [C, 9, 9], obs_mask [9].
     """
-    cfg = _to_plain(cfg)
-    table = _get(cfg, "classes")
-    if not isinstance(table, Mapping) or not table:
+    per_class = table.get("classes")
+    if not isinstance(per_class, Mapping) or not per_class:
         raise InputError(f"{where}: missing or empty 'classes' table")
-    aliases = _get(cfg, "class_aliases", {}) or {}
-    obs_mask = _diag_vector(_get(cfg, "obs_mask", [1.0] * OBS_DIM), OBS_DIM, f"{where}: obs_mask")
-    unobserved = float(_get(cfg, "unobserved_variance", 1.0))
+    aliases = table.get("class_aliases") or {}
+    obs_mask = _diag_vector(table.get("obs_mask", [1.0] * OBS_DIM), OBS_DIM, f"{where}: obs_mask")
+    unobserved = float(table.get("unobserved_variance", 1.0))
     p0, q, r = [], [], []
     for name in classes:
-        entry = _lookup_class(table, aliases, name, where)
-        p0.append(_diag_vector(_get(entry, "P0"), STATE_DIM, f"{where}: {name}.P0"))
-        q.append(_diag_vector(_get(entry, "Q"), STATE_DIM, f"{where}: {name}.Q"))
-        r_list = list(_get(entry, "R", []))
+        entry = _lookup_class(per_class, aliases, name, where)
+        if not isinstance(entry, Mapping):
+            raise InputError(f"{where}: classes.{name} must be a mapping with P0, Q, R")
+        p0.append(_diag_vector(entry.get("P0"), STATE_DIM, f"{where}: {name}.P0"))
+        q.append(_diag_vector(entry.get("Q"), STATE_DIM, f"{where}: {name}.Q"))
+        r_list = list(entry.get("R") or [])
         if len(r_list) == BOX_OBS:
             r_list = r_list + [unobserved] * (OBS_DIM - BOX_OBS)
         r.append(_diag_vector(r_list, OBS_DIM, f"{where}: {name}.R"))
@@ -176,7 +156,7 @@ def preset(cfg: Any, classes: Sequence[str], where: str = "covariance preset") -
         R=r_arr,
         obs_mask=obs_mask,
         classes=tuple(classes),
-        source=str(_get(cfg, "name", where)),
+        source=str(table.get("name") or where),
     )
 
 
@@ -237,7 +217,7 @@ def write_file(
         "classes": table,
     }
     if extra:
-        doc.update({k: _to_plain(v) for k, v in extra.items()})
+        doc.update(dict(extra))
     atomic_write_text(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=200))
 
 
@@ -245,18 +225,13 @@ def write_file(
 # Estimation (PT-2020 method) on the padded NumPy arrays of the loaders
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """Wrap angles to [-pi, pi)."""
-    return np.mod(a + np.pi, 2.0 * np.pi) - np.pi
-
-
 def _yaw_residual(d: np.ndarray, mode: str) -> np.ndarray:
     """Heading residual det - gt under ``mode`` (see the module docstring)."""
     if mode == "raw":
         return d
-    d = _wrap(d)
+    d = wrap_angle_np(d)
     if mode == "mod_pi":
-        d = np.where(np.abs(d) > 0.5 * np.pi, _wrap(d + np.pi), d)
+        d = np.where(np.abs(d) > 0.5 * np.pi, wrap_angle_np(d + np.pi), d)
     return d
 
 
@@ -292,7 +267,7 @@ def _gt_tables(gt: SceneGT, num_frames: int, cls: int) -> tuple[np.ndarray, np.n
 def _gt_motion(table: np.ndarray) -> np.ndarray:
     """First differences of x, y, z, yaw along T (heading wrapped): [T, K, 7] -> [T-1, K, 4]; NaN at gaps."""
     d = np.diff(table[..., list(MOTION)], axis=0)
-    d[..., YAW] = _wrap(d[..., YAW])
+    d[..., YAW] = wrap_angle_np(d[..., YAW])
     return d
 
 
@@ -350,7 +325,7 @@ def _scene_samples(
     motion = _gt_motion(table)
     # second differences = differences of the (heading-wrapped) first differences
     accel = np.diff(motion, axis=0)
-    accel[..., YAW] = _wrap(accel[..., YAW])
+    accel[..., YAW] = wrap_angle_np(accel[..., YAW])
     return {
         "err": err_table[matched],
         "vel_err": np.concatenate(vel_err) if vel_err else np.zeros((0, 2)),
@@ -373,11 +348,7 @@ def estimate(
     metas: Sequence[Any],
     classes: Sequence[str],
     has_velocity: bool,
-    p0_velocity: str = "pt",
-    yaw_residual: str = "wrap",
-    match_distance_m: float = 2.0,
-    min_samples: int = 10,
-    default_variance: float = 1.0,
+    settings: EstimateCovariance = EstimateCovariance(),
     source: str = "estimated",
 ) -> Covariances:
     """Estimate per-class P0, Q, R from detections and GT of a training split (PT-2020 method).
@@ -390,19 +361,16 @@ def estimate(
       classes: the C class names that ``label`` indexes.
       has_velocity: whether the detector reports velocity (estimate the two velocity rows of R and
         observe them; otherwise ``obs_mask`` switches them off).
-      p0_velocity: "pt" or "gt_motion" (module docstring).
-      yaw_residual: "raw", "wrap" or "mod_pi" (module docstring).
-      match_distance_m: BEV centre distance below which a Hungarian pair counts as matched.
-      min_samples: fewer samples than this -> pooled (then ``default_variance``) fallback.
-      default_variance: last-resort variance.
+      settings: ``p0_velocity`` ("pt" | "gt_motion"), ``yaw_residual`` ("raw" | "wrap" | "mod_pi"; module
+        docstring), ``match_distance_m`` (BEV centre distance below which a Hungarian pair counts as
+        matched), ``min_samples`` (fewer -> the pooled, then ``default_variance``, fallback).
       source: text stored in ``Covariances.source``.
     Returns:
       Covariances (diagonal) with finite, non-negative entries; R positive on observed rows.
     """
-    if yaw_residual not in YAW_MODES:
-        raise InputError(f"covariance.yaw_residual must be one of {YAW_MODES}, got {yaw_residual!r}")
-    if p0_velocity not in P0_VELOCITY_MODES:
-        raise InputError(f"covariance.p0_velocity must be one of {P0_VELOCITY_MODES}, got {p0_velocity!r}")
+    p0_velocity, yaw_residual = settings.p0_velocity, settings.yaw_residual
+    match_distance_m, min_samples = settings.match_distance_m, settings.min_samples
+    default_variance = settings.default_variance
     num_scenes = np.asarray(dets.box).shape[0]
     if len(gts) != num_scenes or len(metas) != num_scenes:
         raise InputError(f"estimate: {num_scenes} detection scenes but {len(gts)} GT / {len(metas)} metas")
@@ -482,59 +450,59 @@ def estimate(
 
 
 # ---------------------------------------------------------------------------------------------
-# Tracker parameters
+# The covariances of a run (the ``covariance`` group)
 
 
-def class_table(table: Any, classes: Sequence[str], default: float, where: str) -> np.ndarray:
-    """Per-class values from a ``{class: value}`` table (case-insensitive, ``default`` key or fallback).
+def estimate_on(train: datasets.Dataset, settings: EstimateCovariance, has_velocity: bool) -> Covariances:
+    """PT-2020 estimation on a loaded training split."""
+    with warnings.catch_warnings():
+        # fallbacks are reported in summary.json / the written file; one warning line is enough
+        warnings.simplefilter("ignore", UserWarning)
+        return estimate(train.dets, train.gts, train.metas, train.classes, has_velocity, settings,
+                        source=f"estimated on {train.name} {train.split}")
 
-    Args:
-      table: mapping class name -> value, or a single number for every class, or None.
-      classes: C class names.
-      default: value for classes absent from the table (and no ``default`` key).
+
+def resolve(
+    settings: st.CovarianceSettings, data: st.DataSettings, classes: tuple[str, ...]
+) -> tuple[Covariances, dict]:
+    """Covariances for the tracked dataset from the ``covariance`` group.
+
+    A preset builds them from the group itself, a file loads ``path``, an estimate estimates on the
+    dataset's training split (never the tracked split); when the dataset has no training split it
+    falls back to the estimate's ``fallback`` preset and says so.
+
     Returns:
-      [C] float64.
+      (Covariances in ``classes`` order, info dict for summary.json).
     """
-    table = _to_plain(table)
-    if table is None:
-        return np.full(len(classes), float(default))
-    if isinstance(table, int | float):
-        return np.full(len(classes), float(table))
-    lower = {str(k).lower(): float(v) for k, v in table.items()}
-    fallback = lower.get("default", float(default))
-    out = np.array([lower.get(c.lower(), fallback) for c in classes])
-    if not np.all(np.isfinite(out)):
-        raise InputError(f"{where}: values must be finite, got {out.tolist()}")
-    return out
+    if isinstance(settings, st.PresetCovariance):
+        cov = preset(as_mapping(settings), classes, where=f"covariance preset {settings.name}")
+        return cov, {"source": f"preset {settings.name}"}
+    if isinstance(settings, st.FileCovariance):
+        cov = load_file(settings.path, classes)
+        return cov, {"source": cov.source}
+    train = datasets.load_data(data, train=True)
+    if train is None:
+        if settings.fallback is None:
+            raise InputError("covariance=estimate: the dataset has no training split and no fallback preset")
+        fallback = settings.fallback
+        cov = preset(as_mapping(fallback), classes, where=f"covariance preset {fallback.name}")
+        reason = "no training split given (data.train_detections / data.train_gt)"
+        return cov, {"source": f"preset {fallback.name}", "fallback": reason}
+    if tuple(train.classes) != tuple(classes):
+        raise InputError(f"training split classes {train.classes} differ from the tracked classes {classes}")
+    cov = estimate_on(train, settings, data.has_velocity)
+    info = {
+        "source": cov.source,
+        "train_scenes": [m.name for m in train.metas],
+        "p0_velocity": settings.p0_velocity,
+        "yaw_residual": settings.yaw_residual,
+        "counts": cov.counts,
+        "fallbacks": list(cov.fallbacks),
+        "absent_classes": list(cov.absent),
+    }
+    return cov, info
 
 
-def make_params(cov: Covariances, tracker_cfg: Any) -> TrackerParams:
-    """Tracker parameters (jnp leaves, float32) from covariances and the tracker config group.
-
-    Args:
-      cov: per-class covariances in the dataset's class order.
-      tracker_cfg: conf/tracker/*.yaml node: threshold, centre_gate ({class: metres} with an
-        optional ``default``), max_age, min_hits, min_score.
-    Returns:
-      TrackerParams with P0/Q [C, 11, 11], R [C, 9, 9], obs_mask [9], centre_gate [C].
-    """
-    import jax.numpy as jnp
-
-    threshold = float(_get(tracker_cfg, "threshold"))
-    if not math.isfinite(threshold):
-        raise InputError(f"tracker.threshold must be finite, got {threshold}")
-    gates = class_table(_get(tracker_cfg, "centre_gate"), cov.classes, math.inf, "tracker.centre_gate")
-    # an absent gate means "no gate": the largest float32 keeps the comparison cost < gate meaningful
-    gates = np.where(np.isfinite(gates), gates, np.finfo(np.float32).max)
-    f32 = jnp.float32
-    return TrackerParams(
-        P0=jnp.asarray(cov.P0, f32),
-        Q=jnp.asarray(cov.Q, f32),
-        R=jnp.asarray(cov.R, f32),
-        obs_mask=jnp.asarray(cov.obs_mask, f32),
-        threshold=jnp.asarray(threshold, f32),
-        centre_gate=jnp.asarray(gates, f32),
-        max_age=jnp.asarray(int(_get(tracker_cfg, "max_age")), jnp.int32),
-        min_hits=jnp.asarray(int(_get(tracker_cfg, "min_hits")), jnp.int32),
-        min_score=jnp.asarray(float(_get(tracker_cfg, "min_score", -math.inf)), f32),
-    )
+def as_mapping(settings: st.PresetCovariance) -> dict:
+    """A preset's settings in the plain layout :func:`preset` reads."""
+    return dataclasses.asdict(settings)

@@ -12,7 +12,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mmot_jax.kalman import YAW, inverse_cholesky_table
+from mmot_jax import geometry
+from mmot_jax.kalman import YAW
 
 INF_COST = 1.0e10  # cost of a non-admissible pair: above any real cost, exact in float32
 DISTANCES = ("mahalanobis", "centre", "iou", "giou")
@@ -37,24 +38,6 @@ def yaw_residual_mod_pi(det_yaw: jax.Array, trk_yaw: jax.Array) -> jax.Array:
     d = det_yaw - trk_yaw
     pi = jnp.asarray(PI, d.dtype)
     return d - pi * jnp.round(d / pi)
-
-
-def mahalanobis_matrix(det_obs: jax.Array, o_hat: jax.Array, s: jax.Array, obs_mask: jax.Array) -> jax.Array:
-    """Mahalanobis distances D[n, m] = sqrt(y^T S_m^-1 y), tracks given row-wise ([M, 9], [M, 9, 9]).
-
-    Converts to the track-table layout and calls :func:`mahalanobis_matrix_table` (the tracker's own
-    path, which already holds its tracks in that layout).
-
-    Args:
-      det_obs: [N, 9] detection observations.
-      o_hat: [M, 9] predicted track observations.
-      s: [M, 9, 9] innovation covariances (masked rows identity-padded, see kalman.innovation).
-      obs_mask: [9] 1 = observed, 0 = switched off.
-    Returns:
-      [N, M] distances (not gated).
-    """
-    linv = inverse_cholesky_table(jnp.moveaxis(s, 0, -1))
-    return mahalanobis_matrix_table(det_obs, o_hat.T, linv, obs_mask)
 
 
 def mahalanobis_matrix_table(
@@ -122,8 +105,6 @@ def iou_cost_matrix(det_box: jax.Array, trk_box: jax.Array, generalised: bool) -
     Returns:
       [N, M] costs in [-1, 0] (IoU) or [-1, 1] (GIoU): smaller is better.
     """
-    from mmot_jax import geometry  # written in parallel by another module owner: import on use
-
     fn = geometry.giou_3d_matrix if generalised else geometry.iou_3d_matrix
     return -fn(det_box, trk_box)
 
@@ -132,28 +113,30 @@ def raw_cost_matrix(
     distance: str,
     det_obs: jax.Array,
     o_hat: jax.Array,
-    s: jax.Array,
+    linv: jax.Array,
     prev_xy: jax.Array,
     obs_mask: jax.Array,
 ) -> jax.Array:
     """The chosen cost between every detection and every track slot, before gating and masking.
 
+    Track quantities come in the tracker's table layout (track axis last).
+
     Args:
       distance: static; one of :data:`DISTANCES`.
       det_obs: [N, 9] detection observations.
-      o_hat: [M, 9] predicted track observations (box = o_hat[:, :7]).
-      s: [M, 9, 9] innovation covariances (used by "mahalanobis" only).
-      prev_xy: [M, 2] track centres at the previous frame (used by "centre" only).
+      o_hat: [9, M] predicted track observations (box = o_hat[:7]).
+      linv: [9, 9, M] L^-1 of the innovation covariances (used by "mahalanobis" only).
+      prev_xy: [2, M] track centres at the previous frame (used by "centre" only).
       obs_mask: [9] observation mask.
     Returns:
       [N, M] costs, smaller is better.
     """
     if distance == "mahalanobis":
-        return mahalanobis_matrix(det_obs, o_hat, s, obs_mask)
+        return mahalanobis_matrix_table(det_obs, o_hat, linv, obs_mask)
     if distance == "centre":
-        return centre_matrix(det_obs, prev_xy, obs_mask)
+        return centre_matrix(det_obs, prev_xy.T, obs_mask)
     if distance in ("iou", "giou"):
-        return iou_cost_matrix(det_obs[:, BOX], o_hat[:, BOX], generalised=distance == "giou")
+        return iou_cost_matrix(det_obs[:, BOX], o_hat[BOX].T, generalised=distance == "giou")
     raise ValueError(f"TrackerConfig.distance must be one of {DISTANCES}, got {distance!r}")
 
 

@@ -44,6 +44,13 @@ def wrap_angle(a: jax.Array) -> jax.Array:
     return jnp.where(wrapped >= math.pi, wrapped - 2.0 * math.pi, wrapped)
 
 
+def wrap_angle_np(a: np.ndarray) -> np.ndarray:
+    """:func:`wrap_angle` for NumPy arrays (host code: loaders, the world generator, estimation)."""
+    a = np.asarray(a)
+    wrapped = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
+    return np.where(wrapped >= np.pi, wrapped - 2.0 * np.pi, wrapped)
+
+
 def _rotated_corners(box: jax.Array) -> jax.Array:
     """[..., 7] boxes -> [..., 4, 2] BEV corners relative to the box centre (counter-clockwise)."""
     signs = jnp.asarray(_CORNER_SIGNS, dtype=box.dtype)  # [4, 2]

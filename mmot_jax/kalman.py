@@ -17,6 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mmot_jax.geometry import wrap_angle
 from mmot_jax.types import OBS_DIM, STATE_DIM
 
 YAW = 3  # index of the heading in both the state and the observation vector
@@ -24,20 +25,6 @@ POS_DIMS = 3  # x, y, z: the dimensions with a linear velocity in the state (dx,
 VEL = 7  # index of dx in the state; dx, dy, dz, dyaw follow
 OBS_STATE_INDEX = (0, 1, 2, 3, 4, 5, 6, 7, 8)  # state index observed by each observation row (H)
 PI = jnp.pi
-
-
-def wrap_angle(a: jax.Array) -> jax.Array:
-    """Wrap angles to [-pi, pi).
-
-    Args:
-      a: [...] angles in radians.
-    Returns:
-      [...] the same angles in [-pi, pi).
-    """
-    two_pi = jnp.asarray(2.0 * PI, a.dtype)
-    wrapped = jnp.mod(a + PI, two_pi) - PI
-    # mod can round a value just below pi up to exactly pi in float32: keep the half-open interval.
-    return jnp.where(wrapped >= PI, wrapped - two_pi, wrapped)
 
 
 def transition_matrix(dtype=jnp.float32) -> jax.Array:

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mmot_jax import kalman
+from mmot_jax.geometry import wrap_angle
 from mmot_jax.matching import UNMATCHED
 from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, OBS_DIM, STATE_DIM
 
@@ -241,7 +242,7 @@ def birth(
         return state, born, overflow
     dtype = state.mean.dtype
     vel = det_obs[:, VEL_OBS] * obs_mask[VEL_OBS].astype(dtype)
-    box = det_obs[:, :BOX_DIM].at[:, kalman.YAW].set(kalman.wrap_angle(det_obs[:, kalman.YAW]))
+    box = det_obs[:, :BOX_DIM].at[:, kalman.YAW].set(wrap_angle(det_obs[:, kalman.YAW]))
     new = born != NO_DET
     src = jnp.clip(born, 0, n - 1)
     label = det_label[src]

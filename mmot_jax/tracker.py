@@ -136,14 +136,6 @@ def _frame_outputs(state: TrackState, report: jax.Array, det_index: jax.Array, o
     )
 
 
-def _cost(config: TrackerConfig, det_obs, o_hat, linv, s, prev_xy, obs_mask) -> jax.Array:
-    """Raw [N, M] cost of ``config.distance`` from the table-layout track quantities."""
-    if config.distance == "mahalanobis":
-        return distances.mahalanobis_matrix_table(det_obs, o_hat, linv, obs_mask)
-    return distances.raw_cost_matrix(config.distance, det_obs, o_hat.T, jnp.moveaxis(s, -1, 0), prev_xy.T,
-                                     obs_mask)
-
-
 def step(
     params: TrackerParams,
     state: TrackState,
@@ -182,7 +174,8 @@ def step(
     prev_xy = state.mean[:2]
     state = lifecycle.predict_tracks(state, params.Q, keep)
     o_hat, s, linv = lifecycle.innovation_factors(state, params.R, obs_mask)
-    cost = jax.lax.optimization_barrier(_cost(config, det_obs, o_hat, linv, s, prev_xy, obs_mask))
+    cost = jax.lax.optimization_barrier(
+        distances.raw_cost_matrix(config.distance, det_obs, o_hat, linv, prev_xy, obs_mask))
     ctx = CostContext(
         det_obs=det_obs,
         det_score=frame.score,
@@ -267,12 +260,16 @@ DEFAULT_SCENE_CHUNK = 16  # scenes vectorised together by track_batch (lax.map o
 
 
 def map_scenes(fn: Callable, xs: Any, scene_chunk: int | None) -> Any:
-    """``fn`` over the leading scene axis of the pytree ``xs``: vmapped ``scene_chunk`` scenes at a
-    time, the chunks one after the other (``lax.map`` with ``batch_size``); None (or a chunk at least
-    the batch) vmaps all. The result does not depend on the chunking; the peak memory is one chunk's."""
+    """``fn`` over the leading axis of the pytree ``xs`` (scenes, or grid points), ``scene_chunk`` items
+    vectorised together and the chunks one after the other (``lax.map`` with ``batch_size``): None
+    (or a chunk at least the batch) vmaps all; 1 is a plain ``lax.map`` without vmap
+    (``batch_size=1`` would still vmap a size-1 batch, a slower program). The result does not depend
+    on the chunking; the peak memory is one chunk's."""
     num = jax.tree.leaves(xs)[0].shape[0]
     if scene_chunk is None or scene_chunk >= num:
         return jax.vmap(fn)(xs)
+    if scene_chunk == 1:
+        return jax.lax.map(fn, xs)
     return jax.lax.map(fn, xs, batch_size=scene_chunk)
 
 

@@ -15,7 +15,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np  # noqa: F401  (host records)
+import numpy as np
 from flax import struct
 
 STATE_DIM = 11
@@ -50,10 +50,6 @@ class Detections:
     def capacity(self) -> int:
         return self.box.shape[-2]
 
-    def observation(self) -> jax.Array:
-        """[T, N, 9] observation vectors o = (x, y, z, yaw, l, w, h, dx, dy)."""
-        return jnp.concatenate([self.box, self.vel], axis=-1)
-
 
 @struct.dataclass
 class TrackerParams:
@@ -81,6 +77,51 @@ class TrackerConfig:
     num_classes: int = 7  # C
     distance: str = "mahalanobis"  # mahalanobis | centre | iou | giou
     matcher: str = "greedy"  # greedy | hungarian
+
+
+def class_table(table: dict | float | None, classes: tuple[str, ...], default: float) -> np.ndarray:
+    """Per-class values from a ``{class: value}`` table (case-insensitive; a ``default`` key, else
+    ``default``), a single number for every class, or None (``default`` everywhere). Returns [C]."""
+    if table is None:
+        return np.full(len(classes), float(default))
+    if isinstance(table, int | float):
+        return np.full(len(classes), float(table))
+    lower = {str(k).lower(): float(v) for k, v in table.items()}
+    fallback = lower.get("default", float(default))
+    return np.array([lower.get(c.lower(), fallback) for c in classes])
+
+
+def tracker_params(cov, tracker) -> TrackerParams:
+    """TrackerParams (float32 jnp leaves) from per-class covariances and the tracker settings.
+
+    Args:
+      cov: :class:`mmot_jax.covariance.Covariances` in the dataset's class order (P0, Q [C, 11, 11],
+        R [C, 9, 9], obs_mask [9], classes).
+      tracker: :class:`mmot_jax.settings.TrackerSettings` (threshold, centre_gate, max_age, min_hits,
+        min_score).
+    """
+    gates = class_table(tracker.centre_gate, tuple(cov.classes), np.inf)
+    # an absent gate means "no gate": the largest float32 keeps the comparison cost < gate meaningful
+    gates = np.where(np.isfinite(gates), gates, np.finfo(np.float32).max)
+    min_score = -np.inf if tracker.min_score is None else tracker.min_score
+    f32 = jnp.float32
+    return TrackerParams(
+        P0=jnp.asarray(cov.P0, f32),
+        Q=jnp.asarray(cov.Q, f32),
+        R=jnp.asarray(cov.R, f32),
+        obs_mask=jnp.asarray(cov.obs_mask, f32),
+        threshold=jnp.asarray(tracker.threshold, f32),
+        centre_gate=jnp.asarray(gates, f32),
+        max_age=jnp.asarray(tracker.max_age, jnp.int32),
+        min_hits=jnp.asarray(tracker.min_hits, jnp.int32),
+        min_score=jnp.asarray(min_score, f32),
+    )
+
+
+def tracker_config(tracker, num_classes: int) -> TrackerConfig:
+    """The static TrackerConfig of :class:`mmot_jax.settings.TrackerSettings` for C classes."""
+    return TrackerConfig(capacity=tracker.capacity, num_classes=int(num_classes), distance=tracker.distance,
+                         matcher=tracker.matcher)
 
 
 @struct.dataclass

@@ -29,6 +29,7 @@ import numpy as np
 from mmot_jax.classes import KITTI_CLASSES, KITTI_TYPE_ID
 from mmot_jax.data.batch import FrameDets, FrameGT, pad_gt, pad_scenes, resolve_capacity, top_rows
 from mmot_jax.errors import InputError
+from mmot_jax.geometry import wrap_angle_np
 from mmot_jax.io import atomic_write_text
 from mmot_jax.types import Detections, SceneGT, SceneMeta
 
@@ -382,11 +383,6 @@ def load_rrc(
 
 # ---------------------------------------------------------------------------------------------
 # Coordinates
-
-
-def wrap_angle_np(a: np.ndarray) -> np.ndarray:
-    """Wrap angles to [-pi, pi) (NumPy; the JAX version lives in ``mmot_jax.geometry``)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def camera_to_tracking(hwl: np.ndarray, xyz: np.ndarray, rot_y: np.ndarray) -> np.ndarray:

@@ -21,6 +21,7 @@ import numpy as np
 
 from mmot_jax.classes import NUSCENES_CLASS_RANGE, NUSCENES_CLASSES
 from mmot_jax.data.synthetic_config import WorldConfig
+from mmot_jax.geometry import wrap_angle_np
 
 SPLIT_IDS: dict[str, int] = {"train": 0, "val": 1, "test": 2}
 MAX_SCENES_PER_SPLIT = 10_000  # keeps timestamps of different splits apart
@@ -61,11 +62,6 @@ def scene_rng(seed: int, split: str, scene_index: int) -> np.random.Generator:
 def make_token(*parts: object) -> str:
     """A nuScenes-style 32-hex token, deterministic in ``parts``."""
     return hashlib.md5("/".join(str(p) for p in ("mmot-world", *parts)).encode()).hexdigest()
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap to [-pi, pi)."""
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def speed_profile(t, v0, accel, stop_centre, stop_half, decel, vmax):
@@ -340,7 +336,7 @@ def _occlusion(cfg, x, y, yaw, size, label, ego_xy):
     across = size[:, 0, None] * np.abs(np.sin(yaw - az)) + size[:, 1, None] * np.abs(np.cos(yaw - az))
     half = np.arctan(0.5 * across / r)  # [A, T]
     # pairwise (occluder i, occluded j) per frame: [A, A, T]
-    d_az = wrap_angle(az[:, None] - az[None, :])
+    d_az = wrap_angle_np(az[:, None] - az[None, :])
     lo = np.maximum(d_az - half[:, None], -half[None, :])
     hi = np.minimum(d_az + half[:, None], half[None, :])
     share = np.clip(hi - lo, 0.0, None) / np.maximum(2 * half[None, :], 1e-6)
@@ -472,7 +468,7 @@ def generate_scene(cfg: WorldConfig, seed: int, split: str, index: int) -> Scene
     gx, gy = to_global(x, y)
     gz = z0 + grade * x + size[:, 2:3] / 2
     lwh = [np.broadcast_to(size[:, i : i + 1], gx.shape) for i in range(3)]
-    box = np.stack([gx, gy, gz, wrap_angle(yaw + phi), *lwh], -1)
+    box = np.stack([gx, gy, gz, wrap_angle_np(yaw + phi), *lwh], -1)
     vel = np.stack([c * vx - s * vy, s * vx + c * vy], -1)
     ex, ey = to_global(ego_xy[:, 0], ego_xy[:, 1])
     ego = np.stack([ex, ey, z0 + grade * ego_xy[:, 0]], -1)
@@ -482,7 +478,7 @@ def generate_scene(cfg: WorldConfig, seed: int, split: str, index: int) -> Scene
         token=token, index=index,
         frame_tokens=tuple(make_token(seed, split, index, f) for f in range(T)),
         timestamps=base_us + np.arange(T, dtype=np.int64) * mo.frame_interval_us,
-        ego=ego, ego_yaw=np.full(T, wrap_angle(phi)), box=box, vel=vel, label=label,
+        ego=ego, ego_yaw=np.full(T, wrap_angle_np(phi)), box=box, vel=vel, label=label,
         visibility=vis, num_pts=num_pts.astype(np.int64),
         annotated=ego_range <= cfg.detector.annotation_range, ego_range=ego_range,
     )

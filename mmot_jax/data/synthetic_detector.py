@@ -22,7 +22,8 @@ import dataclasses
 import numpy as np
 
 from mmot_jax.classes import NUSCENES_CLASSES
-from mmot_jax.data.synthetic import SceneTruth, class_range_array, sample_sizes, wrap_angle
+from mmot_jax.data.synthetic import SceneTruth, class_range_array, sample_sizes
+from mmot_jax.geometry import wrap_angle_np
 from mmot_jax.data.synthetic_config import PT2020_R_STD, WorldConfig
 
 # Detection kinds (diagnostics stored beside the latents; never an input of the tracker).
@@ -229,7 +230,7 @@ def detect_scene(cfg: WorldConfig, truth: SceneTruth, rng: np.random.Generator,
     gt = truth.box[ai, ti]
     box = gt.copy()
     box[:, :3] += e[:, :3]
-    box[:, 3] = wrap_angle(gt[:, 3] + e[:, 3] + np.pi * flips[ai, ti])
+    box[:, 3] = wrap_angle_np(gt[:, 3] + e[:, 3] + np.pi * flips[ai, ti])
     box[:, 4:7] = np.maximum(gt[:, 4:7] + e[:, 4:7], 0.1 * gt[:, 4:7])
     vel = truth.vel[ai, ti] + e[:, 7:9]
     pts = truth.num_pts[ai, ti]

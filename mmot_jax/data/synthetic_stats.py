@@ -19,7 +19,8 @@ from scipy.optimize import linear_sum_assignment
 from mmot_jax.classes import NUSCENES_CLASSES
 from mmot_jax.data import features as feat_lib
 from mmot_jax.data import nuscenes
-from mmot_jax.data.synthetic import class_range_array, wrap_angle
+from mmot_jax.data.synthetic import class_range_array
+from mmot_jax.geometry import wrap_angle_np
 from mmot_jax.data.synthetic_config import PT2020_R_STD, WorldConfig
 from mmot_jax.data.synthetic_detector import (
     KIND_CLUTTER,
@@ -136,7 +137,7 @@ def detector_stats(cfg: WorldConfig, split: _Split) -> dict:
         s_i, t_i, n_i = np.nonzero(m)
         gi = det_gt0[s_i, t_i, n_i]
         err = d.box[s_i, t_i, n_i] - g["box"][s_i, t_i, gi]
-        yaw = wrap_angle(err[:, 3])
+        yaw = wrap_angle_np(err[:, 3])
         flipped = np.abs(yaw) > np.pi / 2
         r_std = np.array(PT2020_R_STD[name])
         row.update({

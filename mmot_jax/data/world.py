@@ -16,7 +16,7 @@ A split directory holds:
   features.json     the feature model: seed, latent and feature sizes, the npz layout.
   world.json        generation summary (config, counts, seconds).
 
-``ensure_split(data_cfg, split)`` generates a split into a cache directory keyed by a hash of
+``ensure_split(data, split)`` generates a split into a cache directory keyed by a hash of
 (preset, scene count, world config, seed, generator version) unless it is already there; writes go to
 a temporary directory renamed into place, so concurrent or killed runs never leave a partial split.
 """
@@ -51,6 +51,7 @@ from mmot_jax.data.synthetic_detector import (
 )
 from mmot_jax.errors import InputError
 from mmot_jax.io import atomic_write_json
+from mmot_jax.settings import WorldData
 
 SPLITS = ("train", "val", "test")
 DETECTION_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
@@ -267,26 +268,6 @@ def split_files(split_dir: str | os.PathLike) -> dict[str, Path]:
 # Cache
 
 
-def _get(cfg, key, default=None):
-    if cfg is None:
-        return default
-    if isinstance(cfg, Mapping):
-        return cfg.get(key, default)
-    return getattr(cfg, key, default) if hasattr(cfg, key) else default
-
-
-def _plain(obj):
-    """OmegaConf containers -> plain Python (no hard OmegaConf dependency here)."""
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(obj, DictConfig | ListConfig):
-            return OmegaConf.to_container(obj, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return obj
-
-
 def cache_key(preset: str, num_scenes: int, cfg: WorldConfig, seed: int, split: str) -> str:
     """Hash of everything that determines a split's files."""
     blob = json.dumps({"preset": preset, "scenes": num_scenes, "config": config_to_dict(cfg), "seed": seed,
@@ -294,33 +275,30 @@ def cache_key(preset: str, num_scenes: int, cfg: WorldConfig, seed: int, split: 
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def ensure_split(data_cfg, split: str | None = None, progress: bool = False) -> dict[str, Path]:
+def ensure_split(data: WorldData, split: str | None = None, progress: bool = False) -> dict[str, Path]:
     """Generate a world split into the cache unless present; return its file paths.
 
     Args:
-      data_cfg: mapping / DictConfig like conf/data/<preset>.yaml: preset, seed, split, cache_dir,
-        optional ``scenes`` ({split: n}) and ``world`` (config overrides).
-      split: train | val | test (default: data_cfg.split).
+      data: the world's settings (conf/data/<preset>.yaml): preset, seed, split, cache_dir, ``scenes``
+        ({split: n}) and ``world`` (WorldConfig overrides).
+      split: train | val | test (default: ``data.split``).
     Returns:
       {"detections": Path, "gt": Path, "features": Path, "feature_model": Path, "dir": Path}.
     """
-    preset_name = _get(data_cfg, "preset", "tiny")
-    split = split or _get(data_cfg, "split", "val")
+    split = split or data.split
     if split not in SPLITS:
         raise InputError(f"unknown split {split!r}; expected one of {list(SPLITS)}")
-    seed = int(_get(data_cfg, "seed", 0))
-    preset, cfg = preset_config(preset_name, _plain(_get(data_cfg, "world")) or {})
-    scenes = dict(preset.scenes)
-    scenes.update(_plain(_get(data_cfg, "scenes")) or {})
+    preset, cfg = preset_config(data.preset, dict(data.world))
+    scenes = {**preset.scenes, **data.scenes}
     num = int(scenes[split])
-    root = Path(_get(data_cfg, "cache_dir", None) or Path(os.environ.get("MMOT_CACHE", ".cache")) / "worlds")
-    final = root / f"{preset_name}-s{seed}-{split}-{cache_key(preset_name, num, cfg, seed, split)}"
+    root = Path(data.cache_dir or Path(os.environ.get("MMOT_CACHE", ".cache")) / "worlds")
+    final = root / f"{data.preset}-s{data.seed}-{split}-{cache_key(data.preset, num, cfg, data.seed, split)}"
     files = split_files(final)
     if not all(p.exists() for p in files.values()):
         root.mkdir(parents=True, exist_ok=True)
         tmp = root / f".tmp-{final.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         try:
-            write_split(cfg, seed, split, num, tmp, progress=progress)
+            write_split(cfg, data.seed, split, num, tmp, progress=progress)
             try:
                 os.rename(tmp, final)
             except OSError:  # another process won the race: its split is identical

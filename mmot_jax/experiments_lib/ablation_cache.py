@@ -1,7 +1,7 @@
 """Trained-checkpoint cache of the ablation job, keyed by a hash of what determines the weights.
 
 The learned modules of one ``model.mode`` are trained once (both switches on) through
-:func:`mmot_jax.nn.run.run_train` into ``<cache_dir>/<hash>.partial/`` and renamed to
+:func:`mmot_jax.experiments_lib.learned.run_train` into ``<cache_dir>/<hash>.partial/`` and renamed to
 ``<cache_dir>/<hash>/`` when training finished (``train_metrics.json`` written last), so a killed run
 never leaves a directory that looks complete; an interrupted one resumes from its partial checkpoints
 (run_train resumes) the next time. ``<hash>/key.json`` holds the hashed config for people.
@@ -14,10 +14,10 @@ import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
-
+from mmot_jax import settings as st
+from mmot_jax.config import Settings, as_dict
+from mmot_jax.experiments_lib import learned
 from mmot_jax.io import atomic_write_json
 
 # Bump when the meaning of a cached checkpoint changes without any config key changing.
@@ -40,50 +40,33 @@ IGNORED_KEYS = {
 HASHED_GROUPS = ("data", "covariance", "tracker", "model", "train", "pairs")
 
 
-def _plain(node: Any) -> Any:
-    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
-
-
-def training_config(row_cfg: DictConfig, progress: bool) -> DictConfig:
-    """The ``train`` command's config for the modules of a learned row (both switches on).
+def training_settings(row: Settings, progress: bool) -> Settings:
+    """The ``train`` command's settings for the modules of a learned row (both switches on).
 
     Args:
-      row_cfg: a composed ablation row config (groups data, tracker, covariance, model, train; pairs).
+      row: a learned row's settings (data, tracker, covariance, model, train, pairs).
       progress: show the training's tqdm bars.
-    Returns:
-      A DictConfig accepted by :func:`mmot_jax.nn.run.run_train`.
     """
-    model = _plain(row_cfg.model)
-    model.update(use_dc=True, use_ti=True, checkpoint=None)
-    train = _plain(row_cfg.train)
-    train["progress"] = bool(progress)
-    return OmegaConf.create(
-        {
-            "data": _plain(row_cfg.data),
-            "tracker": _plain(row_cfg.tracker),
-            "covariance": _plain(row_cfg.covariance),
-            "model": model,
-            "train": train,
-            "pairs": _plain(row_cfg.pairs),
-            "output": {"dir": None, "checkpoints": CHECKPOINTS, "metrics": METRICS_FILE},
-        }
-    )
+    model = st.LearnedModel(**{**as_dict(row.model), "use_dc": True, "use_ti": True, "checkpoint": None})
+    train = st.TrainConfig(**{**as_dict(row.train), "progress": bool(progress)})
+    return Settings(data=row.data, tracker=row.tracker, covariance=row.covariance, model=model, train=train,
+                    pairs=row.pairs, output=st.TrainOutput(checkpoints=CHECKPOINTS, metrics=METRICS_FILE))
 
 
-def hashed_content(train_cfg: DictConfig) -> dict:
+def hashed_content(train: Settings) -> dict:
     """The part of a training config that determines the weights (what :func:`checkpoint_key` hashes)."""
     content: dict = {"version": CACHE_VERSION}
     for group in HASHED_GROUPS:
-        node = dict(_plain(train_cfg[group]) or {})
+        node = dict(as_dict(getattr(train, group)) or {})
         for key in IGNORED_KEYS.get(group, ()):
             node.pop(key, None)
         content[group] = node
     return content
 
 
-def checkpoint_key(train_cfg: DictConfig) -> str:
+def checkpoint_key(train: Settings) -> str:
     """Hex hash of :func:`hashed_content` (stable: sorted keys, plain JSON)."""
-    blob = json.dumps(hashed_content(train_cfg), sort_keys=True, default=str)
+    blob = json.dumps(hashed_content(train), sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -93,28 +76,26 @@ def cached_dir(cache_dir: str | os.PathLike, key: str) -> Path | None:
     return final if (final / METRICS_FILE).is_file() and (final / CHECKPOINTS).is_dir() else None
 
 
-def ensure_trained(row_cfg: DictConfig, cache_dir: str | os.PathLike, progress: bool) -> tuple[Path, bool]:
-    """Train the modules of ``row_cfg``'s ``model.mode`` unless the cache holds them.
+def ensure_trained(row: Settings, cache_dir: str | os.PathLike, progress: bool) -> tuple[Path, bool]:
+    """Train the modules of the row's ``model.mode`` unless the cache holds them.
 
     Args:
-      row_cfg: a composed learned-row config.
+      row: a learned row's settings.
       cache_dir: the checkpoint cache root.
       progress: show the training's progress bars.
     Returns:
       (the entry's folder holding ``checkpoints/`` and ``train_metrics.json``, whether it was cached).
     """
-    from mmot_jax.nn import run as nn_run
-
-    train_cfg = training_config(row_cfg, progress)
-    key = checkpoint_key(train_cfg)
+    train = training_settings(row, progress)
+    key = checkpoint_key(train)
     hit = cached_dir(cache_dir, key)
     if hit is not None:
         return hit, True
     final = Path(cache_dir) / key
     partial = Path(cache_dir) / f"{key}{PARTIAL_SUFFIX}"
     partial.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(partial / KEY_FILE, hashed_content(train_cfg))
-    nn_run.run_train(train_cfg, partial)
+    atomic_write_json(partial / KEY_FILE, hashed_content(train))
+    learned.run_train(train, partial)
     # run_train records where it wrote; after the rename that path is the final entry.
     metrics = json.loads((partial / METRICS_FILE).read_text())
     metrics["checkpoints"] = str(final / CHECKPOINTS)

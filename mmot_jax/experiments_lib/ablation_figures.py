@@ -8,9 +8,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
 
 from mmot_jax import figures
+from mmot_jax.config import Settings
 from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import ablation_cache as cache
 from mmot_jax.experiments_lib import ablation_tables as tables_lib
@@ -34,17 +34,17 @@ def reported_tracks(outputs: Any, scene: int, class_index: int) -> dict[int, np.
     return figures.track_points(np.asarray(outputs.box[scene]), np.asarray(outputs.track_id[scene]), keep)
 
 
-def bev_figure(results: Mapping, cfg: DictConfig, labels: Mapping[str, str], fig_dir: Path,
+def bev_figure(results: Mapping, s: Settings, labels: Mapping[str, str], fig_dir: Path,
                style: figures.FigureStyle) -> Path | None:
     """Fig. 3: detections | baseline | ours | GT of one scene and class; None if a row is missing."""
-    bev = cfg.figures.bev
-    category = str(bev.kitti_class_name) if str(cfg.data.name) == "kitti" else None
-    base = results.get((str(bev.baseline_row), category))
-    ours = results.get((str(bev.ours_row), category))
+    bev = s.job.figures.bev
+    category = bev.kitti_class_name if s.data.name == "kitti" else None
+    base = results.get((bev.baseline_row, category))
+    ours = results.get((bev.ours_row, category))
     if base is None or ours is None:
         return None
     ds = base.dataset
-    name = category if category is not None else str(bev.class_name)
+    name = category if category is not None else bev.class_name
     if name not in ds.classes:
         raise InputError(f"figures.bev.class_name={name!r}: not a class of the data {list(ds.classes)}")
     c = ds.classes.index(name)
@@ -80,21 +80,21 @@ def loss_figure(results: Mapping, fig_dir: Path, style: figures.FigureStyle) -> 
     return figures.loss_curves(histories, fig_dir / "train_loss.png", title, style)
 
 
-def make_figures(cfg: DictConfig, tables: Mapping[str, Mapping], labels: Mapping[str, str],
+def make_figures(s: Settings, tables: Mapping[str, Mapping], labels: Mapping[str, str],
                  results: Mapping, fig_dir: Path) -> list[str]:
     """Write the configured figures into ``fig_dir``; returns their paths."""
-    style = figures.style_from(OmegaConf.to_container(cfg.figures.style, resolve=True))
-    kitti = str(cfg.data.name) == "kitti"
+    style = figures.style_from(s.job.figures.style)
+    kitti = s.data.name == "kitti"
     written: list[Path] = []
-    for table in cfg.figures.bars:
-        if str(table) not in tables:
+    for table in s.job.figures.bars:
+        if table not in tables:
             continue
-        groups, series = tables_lib.bar_series(tables[str(table)], kitti)
+        groups, series = tables_lib.bar_series(tables[table], kitti)
         named = {labels.get(r, r): v for r, v in series.items()}
         ylabel = "sAMOTA (%)" if kitti else "AMOTA"
         path = fig_dir / f"bars_{table}.png"
         written.append(figures.ablation_bars(groups, named, path, ylabel, str(table), style))
-    for path in (bev_figure(results, cfg, labels, fig_dir, style), loss_figure(results, fig_dir, style)):
+    for path in (bev_figure(results, s, labels, fig_dir, style), loss_figure(results, fig_dir, style)):
         if path is not None:
             written.append(path)
     return [str(p) for p in written]

@@ -365,11 +365,14 @@ def evaluate(
     return evaluate_boxes(prepared.boxes, pred_boxes, config)
 
 
-def _read_json(path: str | os.PathLike, what: str) -> dict:
+def read_json(path: str | os.PathLike, what: str) -> dict:
+    """A JSON object file (a submission or the GT), with errors that name ``what`` and the path."""
+    if not os.path.isfile(path):
+        raise InputError(f"{what} {path}: file not found")
     try:
         with open(path) as f:
             data = json.load(f)
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise InputError(f"{what} {path}: not valid JSON ({err})") from None
     if not isinstance(data, dict):
         raise InputError(f"{what} {path}: expected a JSON object at the top level")
@@ -385,8 +388,8 @@ def evaluate_files(
       FileNotFoundError: a path does not exist.
       InputError: invalid JSON or content; the message names the file.
     """
-    pred = _read_json(results_path, "results")
-    gt = _read_json(gt_path, "GT")
+    pred = read_json(results_path, "results")
+    gt = read_json(gt_path, "GT")
     try:
         return evaluate(pred, gt, config)
     except InputError as err:

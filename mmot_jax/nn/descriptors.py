@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from mmot_jax.data import batch, kitti
 from mmot_jax.errors import InputError
 
 # The evaluator's neighbour class per category (metrics/kitti.py NEIGHBOUR_TYPE, exact label spelling):
@@ -126,25 +127,22 @@ def rrc_descriptor(
 
 
 def _load_rrc(root: Any, seq: str, category: str, subset: str):
-    from mmot_jax.data import kitti
-
     try:
         return kitti.load_rrc(root, seq, category, subset)
     except (InputError, FileNotFoundError):
         return None  # Cyclist (no RRC release) or a missing file: the 2D branch reports "no RRC"
 
 
-def kitti_inputs(data_cfg: Any, ds: Any, dcfg: DescriptorConfig = DescriptorConfig()):
-    """Descriptor inputs of a loaded KITTI split (``mmot_jax.pipeline.load_kitti``).
+def kitti_latents(root: str | None, ds: Any, dcfg: DescriptorConfig = DescriptorConfig()) -> dict:
+    """Descriptor latents of a loaded KITTI split (``mmot_jax.datasets.load_kitti``).
 
+    Args:
+      root: the KITTI folder (None: ``mmot_jax.data.kitti.default_root()``), for the RRC detections.
+      ds: the loaded split (dets [S, T, N, ...], metas with the detection rows).
     Returns:
-      ``mmot_jax.nn.run.FeatureInputs`` with latents {"f3d": [S, T, N, D3, 1, 1], "f2d": [S, T, N, D2]}
-      and the identity feature function.
+      {"f3d": [S, T, N, D3, 1, 1], "f2d": [S, T, N, D2]} float32: the features themselves (no
+      expansion inside jit).
     """
-    from mmot_jax.nn.run import FeatureInputs
-    from mmot_jax.nn.train import RawFeatures
-
-    root = data_cfg.get("root") if hasattr(data_cfg, "get") else None
     box = np.asarray(ds.dets.box)
     num_s, num_t, n = box.shape[:3]
     f3d = np.zeros((num_s, num_t, n, D3), np.float32)
@@ -167,14 +165,10 @@ def kitti_inputs(data_cfg: Any, ds: Any, dcfg: DescriptorConfig = DescriptorConf
             else:
                 sel = rrc.frame == t
                 f2d[s, t, slots] = rrc_descriptor(rows.bbox[r], rrc.bbox[sel], rrc.score[sel], dcfg)
-    return FeatureInputs(
-        latents={"f3d": f3d[..., None, None], "f2d": f2d},
-        feature_fn=RawFeatures(),
-        feature_params=None,
-        f3d_shape=(D3, 1, 1),
-        f2d_dim=D2,
-        description="KITTI descriptors (geometry + RRC agreement; not deep features)",
-    )
+    return {"f3d": f3d[..., None, None], "f2d": f2d}
+
+
+DESCRIPTION = "KITTI descriptors (geometry + RRC agreement; not deep features)"
 
 
 def training_gt(ds: Any, neighbours: dict[str, tuple[str, ...]] = NEIGHBOUR_TYPES) -> list:
@@ -185,13 +179,11 @@ def training_gt(ds: Any, neighbours: dict[str, tuple[str, ...]] = NEIGHBOUR_TYPE
     an object of its own identity.
 
     Args:
-      ds: ``mmot_jax.pipeline.load_kitti`` of a labelled split (``meta.extra["labels"]`` present).
+      ds: ``mmot_jax.datasets.load_kitti`` of a labelled split (``meta.extra["labels"]`` present).
       neighbours: {category: label types added}.
     Returns:
       [S] ``SceneGT`` (tracking frame), padded like ``ds.gts``.
     """
-    from mmot_jax.data import batch, kitti
-
     category = ds.extra.get("category", "Car")
     wanted = (category, *neighbours.get(category, ()))
     label = ds.classes.index(category)

@@ -32,17 +32,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mmot_jax import distances, lifecycle, tracker
+from mmot_jax.settings import PairConfig
 from mmot_jax.types import Detections, SceneGT, TrackerConfig, TrackerParams
 
 NO_GT = -1  # identity of "no GT box of the class in this frame"
-
-
-@dataclasses.dataclass(frozen=True)
-class PairConfig:
-    """How training pairs are recorded (defaults: the paper's 2 m association radius)."""
-
-    match_radius: float = 2.0  # metres, GT association radius for K and for the G4 target
-    record_gate: float | None = None  # record a pair iff D_mah < this; None: every same-class pair
 
 
 @dataclasses.dataclass

@@ -33,32 +33,11 @@ from mmot_jax.errors import InputError
 from mmot_jax.nn import checkpoint, losses
 from mmot_jax.nn import modules as mod
 from mmot_jax.nn.pairs import PairDataset, pair_list_size, take
+from mmot_jax.settings import TrainConfig
 
 STAGE1, STAGE2 = 1, 2
 STAGE1_MODULES = ("g1", "g2", "g4")
 STAGE2_MODULES = ("g3",)
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Training settings (paper defaults). The margins are traced in the step: no recompile to sweep."""
-
-    seed: int = 0
-    learning_rate: float = 1.0e-3
-    stage1_epochs: int = 10
-    stage2_epochs: int = 10
-    batch_size: int = 16  # frame examples per step
-    max_pos_weight: float = 100.0  # clip of the class-balancing weight n_neg / n_pos
-    threshold: float = 11.0  # T of L_pos / L_neg
-    c_contr: float = 6.0
-    c_pos: float = 3.0
-    c_neg: float = 3.0
-    max_to_keep: int = 2  # checkpoints kept
-    progress: bool = True  # tqdm bars with the running loss
-    # Data-sufficiency guard (see :func:`data_guard`; conf/train/paper.yaml gives the evidence): with
-    # fewer positive training examples than this, the module is trained but not used when tracking.
-    min_positive_pairs: int = 600  # G2/G3 (distance combination): positive track-detection pairs
-    min_positive_births: int = 30  # G4 (track initialisation): unmatched detections with target 1
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,130 @@
+"""The ``track`` and ``estimate_covariance`` commands (experiments/track.py, estimate_covariance.py).
+
+load data -> covariances (preset, file, or estimated on the same dataset's train split) -> tracker
+params -> one compiled call over the whole padded batch (baseline, or the learned modules of
+``model.checkpoint``) -> results in the dataset's own format + ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mmot_jax import covariance as cov_lib
+from mmot_jax import datasets, runner
+from mmot_jax import settings as st
+from mmot_jax.config import Settings
+from mmot_jax.errors import InputError
+from mmot_jax.experiments_lib import learned
+from mmot_jax.io import atomic_write_json
+from mmot_jax.types import SceneMeta, TrackOutputs, tracker_config, tracker_params
+
+
+def overflow_summary(outputs: TrackOutputs, metas: list[SceneMeta]) -> dict:
+    """Births that did not fit the track table: total, frames with any, and per scene."""
+    per_scene = np.asarray(outputs.overflow).sum(axis=1)
+    return {
+        "total": int(per_scene.sum()),
+        "frames": int((np.asarray(outputs.overflow) > 0).sum()),
+        "per_scene": {m.name: int(n) for m, n in zip(metas, per_scene, strict=True) if n},
+    }
+
+
+def run_track(s: Settings, out_dir: str | Path) -> dict:
+    """The ``track`` command: load, covariances, one compiled tracking call, write results + summary.
+
+    Args:
+      s: settings of conf/track.yaml (data, tracker, covariance, model, run; output: TrackOutput).
+      out_dir: folder receiving the results, ``summary.json`` and the covariances used.
+    Returns:
+      The summary dict (also written to ``out_dir/<output.summary>``).
+    """
+    out_dir = Path(out_dir)
+    t_load = time.perf_counter()
+    ds = datasets.load_data(s.data)
+    if not ds.metas:
+        raise InputError(f"{ds.split}: no scenes to track")
+    cov, cov_info = cov_lib.resolve(s.covariance, s.data, ds.classes)
+    load_s = time.perf_counter() - t_load
+    config = tracker_config(s.tracker, len(ds.classes))
+    params = tracker_params(cov, s.tracker)
+    model = learned.load_model(s.model)
+    inputs = learned.tracker_inputs(model, s.data, ds, config)
+    outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
+    written = datasets.write_outputs(ds, outputs, out_dir)
+    if s.output.covariance:
+        cov_lib.write_file(out_dir / s.output.covariance, cov, name="used",
+                           description=f"covariances used: {cov.source}")
+    frames = int(sum(m.num_frames for m in ds.metas))
+    shape = np.asarray(ds.dets.box).shape
+    run_s = timing["run_s"]
+    summary = {
+        "dataset": ds.name,
+        "split": ds.split,
+        "category": ds.extra.get("category"),
+        "num_scenes": len(ds.metas),
+        "scenes": [m.name for m in ds.metas],
+        "classes": list(ds.classes),
+        "frames": frames,
+        "padded_shape": {"S": shape[0], "T": shape[1], "N": shape[2], "M": config.capacity},
+        "compile_s": timing["compile_s"],
+        "run_s": run_s,
+        "frames_per_s": frames / run_s if run_s > 0 else math.inf,
+        "padded_scene_frames_per_s": shape[0] * shape[1] / run_s if run_s > 0 else math.inf,
+        "load_and_covariance_s": load_s,
+        "device": runner.device_name(),
+        "overflow": overflow_summary(outputs, ds.metas),
+        "reported_boxes": int(np.asarray(outputs.reported).sum()),
+        "covariance": cov_info,
+        "tracker": {
+            "distance": config.distance,
+            "matcher": config.matcher,
+            "threshold": float(params.threshold),
+            "max_age": int(params.max_age),
+            "min_hits": int(params.min_hits),
+            "min_score": float(params.min_score),
+            "capacity": config.capacity,
+            "batch_mode": s.run.batch_mode,
+        },
+        "learned": None if model is None else {
+            "checkpoint": str(s.model.checkpoint),
+            "mode": model.cfg.mode,
+            "use_dc": bool(model.cfg.use_dc),
+            "use_ti": bool(model.cfg.use_ti),
+        },
+        "written": written,
+    }
+    atomic_write_json(out_dir / s.output.summary, summary)
+    return summary
+
+
+def run_estimate(s: Settings, out_path: str | Path) -> dict:
+    """The ``estimate_covariance`` command: estimate on the train split and write a covariance file.
+
+    Args:
+      s: settings of conf/estimate_covariance.yaml (data, covariance: an EstimateCovariance).
+      out_path: YAML file to write (loadable with ``covariance=file covariance.path=...``).
+    Returns:
+      {"path", "source", "counts", "fallbacks"}.
+    """
+    if not isinstance(s.covariance, st.EstimateCovariance):
+        raise InputError("estimate_covariance: covariance must be an estimate (covariance=estimate)")
+    train = datasets.load_data(s.data, train=True)
+    if train is None:
+        raise InputError("estimate_covariance needs a training split (data.train_detections / data.train_gt)")
+    cov = cov_lib.estimate_on(train, s.covariance, s.data.has_velocity)
+    settings = {k: getattr(s.covariance, k) for k in ("p0_velocity", "yaw_residual", "match_distance_m",
+                                                       "min_samples")}
+    extra = {
+        "estimated_on": {"dataset": train.name, "split": train.split, "scenes": [m.name for m in train.metas]},
+        "settings": settings,
+        "counts": {k: dict(v) for k, v in cov.counts.items()},
+        "fallbacks": list(cov.fallbacks),
+        "absent_classes": list(cov.absent),
+    }
+    name = f"estimated_{train.name}_{train.extra.get('category', '')}".rstrip("_")
+    cov_lib.write_file(out_path, cov, name=name, description=cov.source, extra=extra)
+    return {"path": str(out_path), "source": cov.source, **{k: extra[k] for k in ("counts", "fallbacks")}}

@@ -1,0 +1,143 @@
+"""One tracking runner: every command's compiled call, its scene layout, and its timing.
+
+Every path that tracks a padded batch — ``experiments/track.py`` (baseline or learned), the ablation
+rows, the sweep's pointwise check and both grid layouts — goes through the pieces here:
+
+- a per-scene tracking function ``scene_fn(params, scene dets [T, ...], scene aux, shared aux) ->
+  TrackOutputs [T, ...]`` with its traced extra inputs (:class:`TrackerInputs`: none for the baseline;
+  the latents and the model weights for the learned modules, passed as arguments so that the weights are
+  not baked into the program);
+- :func:`batched`: that function over the scenes of a batch in the layout of ``run.batch_mode``
+  (:func:`mmot_jax.tracker.map_scenes`: ``chunk`` scenes vectorised together, ``vmap`` all at once,
+  ``map`` one at a time);
+- :func:`compile_timed` / :func:`timed_call`: one compiled call, compile and steady state timed apart.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mmot_jax import tracker
+from mmot_jax.errors import InputError
+from mmot_jax.nn import learned_tracker as lt
+from mmot_jax.settings import RunSettings
+from mmot_jax.types import Detections, TrackerConfig, TrackerParams, TrackOutputs
+
+# (params, scene dets [T, ...], scene aux [T, ...] or None, shared aux) -> TrackOutputs [T, ...]
+SceneFn = Callable[[TrackerParams, Detections, Any, Any], TrackOutputs]
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerInputs:
+    """A per-scene tracker and its traced extra inputs.
+
+    Attributes:
+      scene_fn: static per-scene tracking function (:data:`SceneFn`).
+      scene_aux: traced per-scene inputs, leaves [S, ...] (learned: the latents), or None.
+      shared_aux: traced inputs shared by all scenes (learned: model and feature params), or None.
+      max_chunk: the most scenes vectorised together (the learned working set is ~40x a baseline
+        scene's: two [N, M, K] pairwise tensors and the G1 hidden layer per frame).
+    """
+
+    scene_fn: SceneFn
+    scene_aux: Any = None
+    shared_aux: Any = None
+    max_chunk: int | None = None
+
+
+def baseline_inputs(config: TrackerConfig) -> TrackerInputs:
+    """The baseline tracker (no learned modules, no extra inputs)."""
+    return TrackerInputs(lambda params, dets, scene_aux, shared: tracker.track_scene(params, dets, config))
+
+
+def learned_inputs(model: lt.LearnedModel, feats: Any, config: TrackerConfig) -> TrackerInputs:
+    """The tracker with the learned modules of ``model`` on the features ``feats``
+    (:class:`mmot_jax.nn.inputs.FeatureInputs` of the tracked split).
+
+    Raises:
+      InputError: the checkpoint was trained on other feature sizes, or DC is on without the
+        Mahalanobis distance (G3 combines D_mah).
+    """
+    want = (model.cfg.f3d_channels, model.cfg.f3d_size, model.cfg.f2d_dim)
+    if tuple(feats.sizes) != want:
+        raise InputError(f"model.checkpoint: trained on features {want}, the data has {tuple(feats.sizes)}")
+    if model.cfg.use_dc and config.distance != "mahalanobis":
+        raise InputError(
+            f"tracker.distance={config.distance!r}: the learned distance combination needs mahalanobis"
+        )
+    cfg, feature_fn = model.cfg, feats.feature_fn
+
+    def scene_fn(params, dets, latents, shared):
+        model_params, feature_params = shared
+        return lt.track_scene(params, dets, config, cfg, model_params, latents, feature_fn, feature_params)
+
+    latents = jax.tree.map(jnp.asarray, feats.latents)
+    return TrackerInputs(scene_fn, latents, (model.params, feats.feature_params), lt.DEFAULT_SCENE_CHUNK)
+
+
+def scene_chunk(inputs: TrackerInputs, run: RunSettings) -> int | None:
+    """Scenes vectorised together in ``run.batch_mode`` (None: all; 1: one at a time, no vmap)."""
+    if run.batch_mode == "map":
+        return 1
+    chunk = None if run.batch_mode == "vmap" else run.scene_chunk
+    if inputs.max_chunk is None:
+        return chunk
+    return inputs.max_chunk if chunk is None else min(chunk, inputs.max_chunk)
+
+
+def batched(inputs: TrackerInputs, run: RunSettings) -> Callable:
+    """``(params, dets [S, ...], scene aux [S, ...], shared aux) -> TrackOutputs [S, ...]`` in the
+    scene layout of ``run`` (outputs do not depend on the layout)."""
+    chunk = scene_chunk(inputs, run)
+
+    def fn(params, dets, scene_aux, shared_aux):
+        one = lambda xs: inputs.scene_fn(params, xs[0], xs[1], shared_aux)  # noqa: E731
+        return tracker.map_scenes(one, (dets, scene_aux), chunk)
+
+    return fn
+
+
+def compile_timed(fn: Callable, *args: Any) -> tuple[Any, float]:
+    """(the jit-compiled ``fn`` for ``args``, seconds to lower and compile it)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def timed_call(fn: Callable, *args: Any) -> tuple[Any, dict[str, float]]:
+    """Compile ``fn`` for ``args`` and run it once: (outputs as NumPy, {"compile_s", "run_s"})."""
+    compiled, compile_s = compile_timed(fn, *args)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    run_s = time.perf_counter() - t0
+    return jax.device_get(out), {"compile_s": compile_s, "run_s": run_s}
+
+
+def track(
+    params: TrackerParams, dets: Detections, config: TrackerConfig, inputs: TrackerInputs, run: RunSettings
+) -> tuple[TrackOutputs, dict[str, float]]:
+    """Track the whole padded batch in ONE compiled call; compile and steady state timed apart.
+
+    Args:
+      params: tracker parameters (jnp leaves).
+      dets: Detections with NumPy or jnp leaves [S, T, N, ...] (validated on the host first).
+      config: static tracker config.
+      inputs: the per-scene tracker (:func:`baseline_inputs` / :func:`learned_inputs`).
+      run: the scene layout.
+    Returns:
+      (TrackOutputs with NumPy leaves [S, T, M, ...], {"compile_s", "run_s"}).
+    """
+    tracker.validate_detections(dets, config)
+    dets = jax.tree.map(jnp.asarray, dets)
+    return timed_call(batched(inputs, run), params, dets, inputs.scene_aux, inputs.shared_aux)
+
+
+def device_name() -> str:
+    """The device the runs use, for summaries (e.g. "cpu x1")."""
+    return f"{jax.devices()[0].platform} x{jax.device_count()}"
