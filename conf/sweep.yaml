@@ -25,11 +25,9 @@ pairs:
 
 run:
   batch_mode: map  # scenes of the whole-batch tracker (pointwise check, points layout): lax.map | vmap
-  # How the grid call lays out G points x S scenes (mmot_jax/experiments_lib/sweep.py). items: the
+  # How the grid call lays out G points x S scenes (mmot_jax/experiments_lib/sweep_grid.py). items: the
   # (point, scene) pairs scanned one by one in grid_lanes independent scans (the cores); points: chunks
-  # of sweep.chunk_size points vmapped together. Medium val, 64 values of T, 2 loaded cores, grid call
-  # vs the pointwise loop in the same run: items 45.9 s vs 47.7 s; points, chunk_size null 57.5 s vs
-  # 48.0 s (209 s vs 67.6 s with the earlier tracker core); points, chunk_size 4 281 s vs 224 s (heavier load).
+  # of sweep.chunk_size points vmapped together. Their measured costs: benchmarks/RESULTS.md.
   grid_layout: items
   grid_lanes: 2
 progress: false  # tqdm over the grid points' evaluations

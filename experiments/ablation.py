@@ -22,6 +22,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from mmot_jax.config import Settings, to_settings  # (importing it registers the schemas)
+from mmot_jax.console import quiet_library_logs
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib.ablation import run_ablation
 from mmot_jax.settings import AblationJob, AblationOutput
@@ -32,6 +33,7 @@ CONFIG_NAME = "ablation"
 @hydra.main(version_base="1.3", config_path="../conf", config_name=CONFIG_NAME)
 @clean_exit
 def main(cfg: DictConfig) -> None:
+    quiet_library_logs()
     hydra_cfg = HydraConfig.get()
     task_overrides = list(hydra_cfg.overrides.task)
 

@@ -11,6 +11,7 @@ from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
+from mmot_jax.console import quiet_library_logs
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib.track_command import run_estimate
 
@@ -18,6 +19,7 @@ from mmot_jax.experiments_lib.track_command import run_estimate
 @hydra.main(version_base="1.3", config_path="../conf", config_name="estimate_covariance")
 @clean_exit
 def main(cfg: DictConfig) -> None:
+    quiet_library_logs()
     run_estimate(to_settings(cfg), to_absolute_path(str(cfg.out)))
 
 

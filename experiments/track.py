@@ -16,6 +16,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
+from mmot_jax.console import quiet_library_logs
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib.track_command import run_track
 from mmot_jax.settings import TrackOutput
@@ -24,6 +25,7 @@ from mmot_jax.settings import TrackOutput
 @hydra.main(version_base="1.3", config_path="../conf", config_name="track")
 @clean_exit
 def main(cfg: DictConfig) -> None:
+    quiet_library_logs()
     s = to_settings(cfg, output=TrackOutput)
     run_track(s, s.output.dir or HydraConfig.get().runtime.output_dir)
 

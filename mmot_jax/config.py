@@ -68,7 +68,9 @@ BLOCKS: dict[str, type] = {
 }
 # Groups with several schemas: the key that tells which.
 DATA_KINDS = {st.WORLD: st.WorldData, st.KITTI: st.KittiData, st.NUSCENES_JSON: st.NuscenesJsonData}
-COVARIANCE_KINDS = {"preset": st.PresetCovariance, "estimate": st.EstimateCovariance, "file": st.FileCovariance}
+COVARIANCE_KINDS = {
+    "preset": st.PresetCovariance, "estimate": st.EstimateCovariance, "file": st.FileCovariance,
+}
 
 
 def schema_class(group: str, option: str) -> type:

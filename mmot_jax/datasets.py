@@ -72,7 +72,8 @@ def load_nuscenes_json(det_path: str, gt_path: str, name: str = NUSCENES_JSON) -
     dets, metas, gts = nuscenes.scenes_from_json(det_results, gt)
     classes = tuple(metas[0].classes) if metas else ()
     meta_header = det_results.get("meta") if isinstance(det_results, dict) else None
-    return Dataset(dets, metas, gts, classes, name, f"{det_path}", {"meta": meta_header, "detections": det_path})
+    extra = {"meta": meta_header, "detections": det_path}
+    return Dataset(dets, metas, gts, classes, name, f"{det_path}", extra)
 
 
 def load_data(data: st.DataSettings, train: bool = False) -> Dataset | None:

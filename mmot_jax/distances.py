@@ -46,7 +46,8 @@ def mahalanobis_matrix_table(
     """Mahalanobis distances D[n, m] = ||L_m^-1 y_nm|| from track-table inputs (track axis last).
 
     The whitened form never expands the quadratic into products of large terms, which in float32 would
-    flip gate decisions away from the origin (STYLE.md). Coordinates are per-scene centred upstream.
+    flip gate decisions away from the origin (tests/test_distances.py checks a 2 km offset).
+    Coordinates are per-scene centred upstream.
     The residual channels and the triangular product are unrolled over the (static) observation size
     so that XLA fuses the whole [N, M] computation into one elementwise loop over contiguous track
     rows: a batched 9x9 matmul per track was ~10x slower on CPU, and [M, 9, 9] factors (strided

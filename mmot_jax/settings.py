@@ -65,7 +65,8 @@ class TrackerSettings:
     def __post_init__(self) -> None:
         _require(self.distance in DISTANCES, "tracker.distance", f"expected one of {DISTANCES}, got "
                  f"{self.distance!r}")
-        _require(self.matcher in MATCHERS, "tracker.matcher", f"expected one of {MATCHERS}, got {self.matcher!r}")
+        _require(self.matcher in MATCHERS, "tracker.matcher",
+                 f"expected one of {MATCHERS}, got {self.matcher!r}")
         _require(self.capacity >= 1, "tracker.capacity", f"must be >= 1, got {self.capacity}")
         _require(self.max_age >= 1, "tracker.max_age", f"must be >= 1, got {self.max_age}")
         _require(self.min_hits >= 0, "tracker.min_hits", f"must be >= 0, got {self.min_hits}")
@@ -75,7 +76,8 @@ class TrackerSettings:
         _require(math.isfinite(self.threshold) and low < self.threshold <= high, "tracker.threshold",
                  f"must be {text} for distance={self.distance}, got {self.threshold}")
         if self.min_score is not None:
-            _require(math.isfinite(self.min_score), "tracker.min_score", f"must be finite, got {self.min_score}")
+            _require(math.isfinite(self.min_score), "tracker.min_score",
+                     f"must be finite, got {self.min_score}")
         for name, gate in (self.centre_gate or {}).items():
             _require(gate > 0, f"tracker.centre_gate.{name}", f"must be > 0, got {gate}")
 
@@ -260,7 +262,8 @@ class SweepSettings:
     metric: str = "amota"
 
     def __post_init__(self) -> None:
-        _require(self.mode in ("grid", "summarize"), "sweep.mode", f"expected grid | summarize, got {self.mode!r}")
+        _require(self.mode in ("grid", "summarize"), "sweep.mode",
+                 f"expected grid | summarize, got {self.mode!r}")
         _require(self.chunk_size is None or self.chunk_size >= 1, "sweep.chunk_size",
                  f"expected null or an integer >= 1, got {self.chunk_size}")
 
@@ -335,7 +338,8 @@ class SweepOutput:
     files: Dict[str, str] = dataclasses.field(default_factory=lambda: {
         "json": "sweep.json", "markdown": "sweep.md", "csv": "sweep.csv", "figure": "sweep.png"})
     summary_files: Dict[str, str] = dataclasses.field(default_factory=lambda: {
-        "json": "summary.json", "markdown": "summary.md", "csv": "summary.csv", "figure": "summary_heatmap.png"})
+        "json": "summary.json", "markdown": "summary.md", "csv": "summary.csv",
+        "figure": "summary_heatmap.png"})
     style: Dict[str, float] = dataclasses.field(default_factory=dict)  # mmot_jax.figures.FigureStyle fields
     checkpoints: str = "checkpoints"  # sweep.learned: OUT/<sweep.train_dir>/checkpoints
     metrics: str = "train_metrics.json"

@@ -1,4 +1,8 @@
-"""Shared test settings: CPU JAX, paths to the optional data and the devkit venv."""
+"""Shared test settings: CPU JAX, paths to the optional data and the devkit venv.
+
+Where each library module is tested (``TEST_INDEX``; tests/test_index.py checks that it names every
+module of ``mmot_jax`` and only files that exist). A module with a file of its own name is listed too.
+"""
 
 import os
 from pathlib import Path
@@ -8,6 +12,60 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 REPO = Path(__file__).resolve().parents[1]
+
+TEST_INDEX: dict[str, tuple[str, ...]] = {
+    "mmot_jax.classes": ("test_metrics_nuscenes.py", "test_world.py"),
+    "mmot_jax.config": ("test_config.py",),
+    "mmot_jax.console": ("test_track_cli.py",),
+    "mmot_jax.covariance": ("test_covariance.py", "test_track_cli.py"),
+    "mmot_jax.data.batch": ("test_data_batch.py",),
+    "mmot_jax.data.features": ("test_features.py",),
+    "mmot_jax.data.kitti": ("test_data_kitti.py",),
+    "mmot_jax.data.nuscenes": ("test_data_nuscenes.py",),
+    "mmot_jax.data.nuscenes_export": ("test_data_nuscenes.py",),
+    "mmot_jax.data.synthetic": ("test_world.py",),
+    "mmot_jax.data.synthetic_config": ("test_world.py",),
+    "mmot_jax.data.synthetic_detector": ("test_world.py",),
+    "mmot_jax.data.synthetic_stats": ("test_world.py",),
+    "mmot_jax.data.world": ("test_world.py",),
+    "mmot_jax.datasets": ("test_track_cli.py", "test_descriptors_kitti.py", "test_sweep.py"),
+    "mmot_jax.distances": ("test_distances.py", "test_properties.py"),
+    "mmot_jax.errors": ("test_faults.py", "test_track_cli.py", "test_evaluate_cli.py"),
+    "mmot_jax.experiments_lib.ablation": ("test_ablation.py",),
+    "mmot_jax.experiments_lib.ablation_cache": ("test_ablation.py",),
+    "mmot_jax.experiments_lib.ablation_figures": ("test_ablation.py", "test_figures.py"),
+    "mmot_jax.experiments_lib.ablation_tables": ("test_ablation.py",),
+    "mmot_jax.experiments_lib.learned": ("test_nn_experiment.py", "test_nn_train.py"),
+    "mmot_jax.experiments_lib.sweep": ("test_sweep.py",),
+    "mmot_jax.experiments_lib.sweep_grid": ("test_sweep.py",),
+    "mmot_jax.experiments_lib.sweep_report": ("test_sweep.py",),
+    "mmot_jax.experiments_lib.track_command": ("test_track_cli.py",),
+    "mmot_jax.figures": ("test_figures.py",),
+    "mmot_jax.geometry": ("test_geometry.py",),
+    "mmot_jax.io": ("test_faults.py",),
+    "mmot_jax.kalman": ("test_kalman.py",),
+    "mmot_jax.lifecycle": ("test_tracker.py", "test_properties.py"),
+    "mmot_jax.matching": ("test_matching.py", "test_properties.py"),
+    "mmot_jax.metrics.kitti": ("test_metrics_kitti.py",),
+    "mmot_jax.metrics.kitti_clear": ("test_metrics_kitti.py",),
+    "mmot_jax.metrics.nuscenes": ("test_metrics_nuscenes.py",),
+    "mmot_jax.metrics.nuscenes_clear": ("test_metrics_nuscenes.py",),
+    "mmot_jax.metrics.nuscenes_parse": ("test_metrics_nuscenes.py",),
+    "mmot_jax.metrics.nuscenes_prep": ("test_metrics_nuscenes.py",),
+    "mmot_jax.nn.checkpoint": ("test_nn_train.py", "test_faults.py"),
+    "mmot_jax.nn.descriptors": ("test_descriptors_kitti.py",),
+    "mmot_jax.nn.guard": ("test_nn_train.py", "test_ablation.py"),
+    "mmot_jax.nn.inputs": ("test_nn_experiment.py",),
+    "mmot_jax.nn.learned_tracker": ("test_nn_learned_tracker.py",),
+    "mmot_jax.nn.losses": ("test_nn_losses.py",),
+    "mmot_jax.nn.modules": ("test_nn_modules.py",),
+    "mmot_jax.nn.pairs": ("test_nn_learned_tracker.py", "test_nn_train.py"),
+    "mmot_jax.nn.train": ("test_nn_train.py",),
+    "mmot_jax.runner": ("test_track_cli.py", "test_sweep.py", "test_nn_learned_tracker.py"),
+    "mmot_jax.settings": ("test_config.py",),
+    "mmot_jax.tracker": ("test_tracker.py", "test_properties.py"),
+    "mmot_jax.types": ("test_tracker.py", "test_covariance.py"),
+}
 
 
 def kitti_root() -> Path:

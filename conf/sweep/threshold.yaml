@@ -9,8 +9,7 @@ learned: false  # true: track with the learned modules (trained first unless mod
 axes:  # axis -> list of values or {start, stop, num} (inclusive); several axes = their Cartesian product
   threshold: {start: 1.0, stop: 32.0, num: 64}
 # run.grid_layout=points only: grid points vmapped together, the chunks scanned in the same call. 1: no
-# vmap; null: all points at once. Medium val, 8 points, CPU s per point (2 loaded cores): pointwise loop
-# 3.1-3.6, chunks of 1: 4.1, 2: 3.6, 4: 2.3, all 8: 3.1 (64 points, chunks of 4: 0.8x the loop's speed).
+# vmap; null: all points at once (costs: benchmarks/RESULTS.md).
 chunk_size: 4
 pointwise: true  # also run the points one by one (timing + bitwise equality in sweep.json)
 equality_atol: 1.0e-4  # metres: box / velocity tolerance of the pointwise check (decisions: bitwise)

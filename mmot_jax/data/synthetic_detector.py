@@ -23,8 +23,8 @@ import numpy as np
 
 from mmot_jax.classes import NUSCENES_CLASSES
 from mmot_jax.data.synthetic import SceneTruth, class_range_array, sample_sizes
-from mmot_jax.geometry import wrap_angle_np
 from mmot_jax.data.synthetic_config import PT2020_R_STD, WorldConfig
+from mmot_jax.geometry import wrap_angle_np
 
 # Detection kinds (diagnostics stored beside the latents; never an input of the tracker).
 KIND_TRUE = 0  # a detection of a real object with its own class

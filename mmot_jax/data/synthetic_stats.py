@@ -20,7 +20,6 @@ from mmot_jax.classes import NUSCENES_CLASSES
 from mmot_jax.data import features as feat_lib
 from mmot_jax.data import nuscenes
 from mmot_jax.data.synthetic import class_range_array
-from mmot_jax.geometry import wrap_angle_np
 from mmot_jax.data.synthetic_config import PT2020_R_STD, WorldConfig
 from mmot_jax.data.synthetic_detector import (
     KIND_CLUTTER,
@@ -29,6 +28,7 @@ from mmot_jax.data.synthetic_detector import (
     KIND_GHOST,
     KIND_TRUE,
 )
+from mmot_jax.geometry import wrap_angle_np
 
 MATCH_DISTANCE = 2.0  # metres
 SCORE_THRESHOLDS = (0.0, 0.1, 0.3)

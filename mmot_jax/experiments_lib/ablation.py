@@ -5,7 +5,8 @@ For every distinct row (a row shared by two tables runs once; KITTI: once per ca
 compose the row's config -> load the tracked split and covariances (both cached in memory across rows
 with the same data / covariance config) -> for a learned row, the trained modules of its
 ``model.mode`` from the checkpoint cache (:mod:`.ablation_cache`, training through
-:func:`mmot_jax.experiments_lib.learned.run_train` on a miss) switched to the row's ``use_dc`` / ``use_ti`` -> one
+:func:`mmot_jax.experiments_lib.learned.run_train` on a miss) switched to the row's ``use_dc`` /
+``use_ti`` -> one
 compiled tracking call -> results in the dataset's own format -> metrics (nuScenes AMOTA per class,
 or KITTI sAMOTA / MOTA) -> the tables, Markdown + CSV + ``tables.json``, and the figures.
 
@@ -28,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import logging
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -163,7 +163,9 @@ def evaluate_row(s: Settings, ds: datasets.Dataset, row_dir: Path, session: Sess
     return entry, {**table.to_json(), "recall_points": nusc_metrics.recall_points(table)}
 
 
-def track_row(s: Settings, spec: RowSpec, session: Session, progress: bool) -> tuple[datasets.Dataset, Any, dict]:
+def track_row(
+    s: Settings, spec: RowSpec, session: Session, progress: bool
+) -> tuple[datasets.Dataset, Any, dict]:
     """Track the row's split with its tracker (and trained modules): (dataset, TrackOutputs, info)."""
     ds = session.dataset(s.data)
     cov, cov_info = session.covariances(s, ds.classes)
@@ -263,9 +265,6 @@ def run_ablation(s: Settings, compose_row: ComposeRow, out_dir: str | Path) -> d
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
-    # orbax logs every checkpoint save at INFO through absl: dozens of lines per training that would
-    # bury the progress bar and the tables
-    logging.getLogger("absl").setLevel(logging.WARNING)
     job = s.job
     kitti = is_kitti(s)
     layout = table_layout(s)

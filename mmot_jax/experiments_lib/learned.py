@@ -126,11 +126,13 @@ def run_train(s: Settings, out_dir: str | Path) -> dict:
     ckpt = out_dir / s.output.checkpoints
     result = train_lib.train(
         examples, feats.latents, feats.feature_fn, model_cfg, s.train, checkpoint_dir=ckpt,
-        feature_params=feats.feature_params, extra_meta={"data": as_dict(s.data), "features": feats.description},
+        feature_params=feats.feature_params,
+        extra_meta={"data": as_dict(s.data), "features": feats.description},
     )
     t3 = time.perf_counter()
     data_guard = result.data_stats["guard"]
-    message = guard.guard_message(data_guard, model_cfg.use_dc, model_cfg.use_ti, _data_label(s.data, model_cfg))
+    where = _data_label(s.data, model_cfg)
+    message = guard.guard_message(data_guard, model_cfg.use_dc, model_cfg.use_ti, where)
     if message:
         logger.warning(message)
     counts = {k: mod.count_params(v) for k, v in result.params.items()}

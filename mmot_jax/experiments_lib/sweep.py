@@ -50,7 +50,8 @@ def _learned_inputs(s: Settings, ds: datasets.Dataset, out_dir: Path, config: An
 
 
 def _equality(outputs: Any, singles: list, atol: float) -> dict:
-    checks = [grid_lib.compare_outputs(grid_lib.take_point(outputs, g), o, atol) for g, o in enumerate(singles)]
+    take = grid_lib.take_point
+    checks = [grid_lib.compare_outputs(take(outputs, g), o, atol) for g, o in enumerate(singles)]
     return {
         "equal": all(c["equal"] for c in checks),
         "decisions_identical": all(c["decisions_identical"] for c in checks),
@@ -60,7 +61,9 @@ def _equality(outputs: Any, singles: list, atol: float) -> dict:
     }
 
 
-def run_grid_command(s: Settings, out_dir: str | Path, job_overrides: Mapping[str, Any] | None = None) -> dict:
+def run_grid_command(
+    s: Settings, out_dir: str | Path, job_overrides: Mapping[str, Any] | None = None
+) -> dict:
     """``experiments/sweep.py`` with ``sweep.mode=grid``: track + evaluate a parameter grid, report the best.
 
     Args:

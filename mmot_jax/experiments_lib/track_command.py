@@ -119,7 +119,8 @@ def run_estimate(s: Settings, out_path: str | Path) -> dict:
     settings = {k: getattr(s.covariance, k) for k in ("p0_velocity", "yaw_residual", "match_distance_m",
                                                        "min_samples")}
     extra = {
-        "estimated_on": {"dataset": train.name, "split": train.split, "scenes": [m.name for m in train.metas]},
+        "estimated_on": {"dataset": train.name, "split": train.split,
+                         "scenes": [m.name for m in train.metas]},
         "settings": settings,
         "counts": {k: dict(v) for k, v in cov.counts.items()},
         "fallbacks": list(cov.fallbacks),

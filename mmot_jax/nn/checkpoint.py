@@ -4,9 +4,9 @@ Layout (orbax ``CheckpointManager``): ``<dir>/<step>/state`` (StandardSave of
 ``{"params", "opt_state"}``) and ``<dir>/<step>/meta`` (JSON: format tag, model and training config,
 stage, epochs done, metrics so far). ``step`` counts the training epochs done over both stages.
 
-Restoring needs the exact target structure (without one, optax NamedTuples come back as lists —
-FACTS.md), so :func:`restore` first reads the JSON meta, lets the caller build the abstract state from
-it, then restores into that target. Every failure (no checkpoint, a partial or corrupt folder, a
+Restoring needs the exact target structure (without one, optax NamedTuples come back as lists), so
+:func:`restore` first reads the JSON meta, lets the caller build the abstract state from it, then
+restores into that target. Every failure (no checkpoint, a partial or corrupt folder, a
 config or shape mismatch) surfaces as one :class:`mmot_jax.errors.InputError` naming the folder.
 """
 

@@ -83,7 +83,8 @@ def model_config(model: st.LearnedModel, feats: FeatureInputs) -> mod.ModelConfi
         value = getattr(model, key)
         if value is not None and int(value) != size:
             raise InputError(f"model.{key}={value} differs from the data's features ({size})")
-    kwargs = {f.name: getattr(model, f.name) for f in dataclasses.fields(mod.ModelConfig) if f.name not in sizes}
+    names = [f.name for f in dataclasses.fields(mod.ModelConfig) if f.name not in sizes]
+    kwargs = {name: getattr(model, name) for name in names}
     try:
         return mod.ModelConfig(**kwargs, **sizes)
     except ValueError as err:

@@ -236,7 +236,8 @@ def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: Tra
 @functools.partial(jax.jit, static_argnames=("config", "pcfg"))
 def _record_batch(params, dets, gt, config, pcfg):
     # lax.map, not vmap: scenes are independent sequential scans and batching them gains nothing on
-    # CPU (FACTS.md); a vmapped chunk of 4 long KITTI scenes (T = 837) also stalled XLA:CPU here.
+    # CPU (docs/DESIGN.md, runtime constraints); a vmapped chunk of 4 long KITTI scenes (T = 837) also
+    # stalled XLA:CPU here.
     return jax.lax.map(lambda xs: _record_scene(params, xs[0], xs[1], config, pcfg), (dets, gt))
 
 
