@@ -29,6 +29,32 @@ kitti:
   categories: [Car, Pedestrian, Cyclist]
   iou_threshold: "0.25"  # metrics/kitti.py key: 3D IoU of a true positive (AB3DMOT's sAMOTA/MOTA setting)
 
+ablation:
+  tune: true  # every row's free knobs tuned on held-out data (`tuning`); false: the configs' fixed knobs
+  seeds: 1  # learned rows trained with train.seed, +1, ...: tables print mean ± std over the seeds
+  baseline: pt_baseline  # the row the others' gaps and ordering claims are measured against
+
+# Held-out tuning (mmot_jax/experiments_lib/ablation_tune.py): per row ONE compiled grid sweep on the
+# tuning split (never the split the modules train on, never the reported split), each class taking its
+# best point; then one tracking of the reported split at the chosen knobs. A grid per tracker.distance.
+tuning:
+  split: tune  # the world preset's tuning split (conf/data/*.yaml scenes.tune)
+  per_class: true
+  grids:
+    mahalanobis: {threshold: [8.0, 11.0, 14.0], min_hits: [1, 2, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+    centre: {centre_gate_scale: [0.75, 1.0, 1.5], min_hits: [1, 2, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+    iou: {threshold: [-0.3, -0.1, -0.01], min_hits: [1, 2, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+    giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 2, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+  # KITTI has no third split: kitti_folds-fold cross-validation over the train sequences (covariances and
+  # modules fitted on the other folds, each grid point scored by sAMOTA on the held-out fold, averaged).
+  # PointRCNN scores are logits: -1e9 keeps every detection.
+  kitti_folds: 2
+  kitti_grids:
+    mahalanobis: {threshold: [8.0, 11.0, 14.0], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
+    iou: {threshold: [-0.25, -0.1, -0.01], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
+    centre: {centre_gate_scale: [0.75, 1.0, 1.5], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
+    giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
+
 # What a row may set (conf/experiment/<row>.yaml): a label, whether it tracks with the learned modules
 # of model.mode, and the tracking-time switches of those modules.
 row:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from mmot_jax.errors import InputError
+
 # Order of the nuscenes-devkit's TRACKING_NAMES: the class index used in every array.
 NUSCENES_CLASSES: tuple[str, ...] = (
     "bicycle",
@@ -31,8 +33,6 @@ KITTI_TYPE_ID: dict[int, str] = {1: "Pedestrian", 2: "Car", 3: "Cyclist"}
 
 def class_index(names: tuple[str, ...], name: str, where: str) -> int:
     """Index of ``name`` in ``names``; a clear error naming ``where`` otherwise."""
-    from mmot_jax.errors import InputError
-
     try:
         return names.index(name)
     except ValueError:

@@ -8,9 +8,22 @@ import logging
 # initialize backend 'tpu'" on every CPU machine, logged at INFO, which Hydra's job logging prints),
 # and orbax's per-save / per-restore INFO lines (through absl).
 QUIET_LOGGERS = ("jax._src.xla_bridge", "absl", "orbax")
+# orbax warns on every read-only restore that it opened the folder read-only, which is what a restore
+# for tracking asks for (mmot_jax.nn.checkpoint): not news to a user.
+EXPECTED_WARNINGS = ("CheckpointManagerOptions.read_only=True", "Given directory is read only")
+
+
+class _DropExpected(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return not any(text in message for text in EXPECTED_WARNINGS)
 
 
 def quiet_library_logs(level: int = logging.WARNING) -> None:
-    """Raise the level of the libraries' chatty loggers (call once at the start of a command)."""
+    """Raise the level of the libraries' chatty loggers and drop orbax's expected read-only warnings
+    (call once at the start of a command; idempotent)."""
     for name in QUIET_LOGGERS:
-        logging.getLogger(name).setLevel(level)
+        logger = logging.getLogger(name)
+        logger.setLevel(level)
+        if not any(isinstance(f, _DropExpected) for f in logger.filters):
+            logger.addFilter(_DropExpected())

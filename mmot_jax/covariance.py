@@ -42,12 +42,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from scipy.optimize import linear_sum_assignment
 
 from mmot_jax import datasets
 from mmot_jax import settings as st
 from mmot_jax.errors import InputError
 from mmot_jax.geometry import wrap_angle_np
+from mmot_jax.io import atomic_write_text
 from mmot_jax.settings import EstimateCovariance
 from mmot_jax.types import OBS_DIM, STATE_DIM, Detections, SceneGT
 
@@ -169,8 +171,6 @@ def load_file(path: str | Path, classes: Sequence[str]) -> Covariances:
     Returns:
       Covariances; ``source`` is the path.
     """
-    import yaml
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"covariance file not found: {path}")
@@ -198,10 +198,6 @@ def write_file(
       description: free text (``description`` key).
       extra: more top-level keys (e.g. the estimation settings and sample counts).
     """
-    import yaml
-
-    from mmot_jax.io import atomic_write_text
-
     table = {}
     for c, cls in enumerate(cov.classes):
         table[cls] = {

@@ -83,6 +83,8 @@ def load_data(data: st.DataSettings, train: bool = False) -> Dataset | None:
       Dataset, or None (train only) when the dataset has no training split configured.
     """
     if isinstance(data, st.KittiData):
+        if train and data.train_sequences:
+            return load_kitti(dataclasses.replace(data, sequences=data.train_sequences), data.train_split)
         if train:
             return load_kitti(data, data.train_split, explicit_sequences=False)
         return load_kitti(data, data.split)

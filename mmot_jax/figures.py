@@ -321,3 +321,45 @@ def sweep_heatmap(
     if title:
         ax.set_title(title)
     return _save(fig, path, style)
+
+
+def gap_heatmap(
+    values_x: Sequence[Any],
+    values_y: Sequence[Any],
+    gap: Any,
+    spread: Any,
+    xlabel: str,
+    ylabel: str,
+    path: str | os.PathLike,
+    title: str = "",
+    style: FigureStyle | None = None,
+) -> Path:
+    """A signed difference over a 2-D grid (diverging colours centred at 0), each cell "gap ± spread".
+
+    Args:
+      values_x, values_y: [nx] / [ny] axis values.
+      gap: [ny, nx] differences (NaN: not evaluated); spread: [ny, nx] their uncertainty (NaN: none).
+    Returns:
+      The written path.
+    """
+    style = style or FigureStyle()
+    gap, spread = np.asarray(gap, np.float64), np.asarray(spread, np.float64)
+    if gap.shape != (len(values_y), len(values_x)) or spread.shape != gap.shape:
+        raise ValueError(f"gap_heatmap: grids {gap.shape} / {spread.shape} != "
+                         f"({len(values_y)}, {len(values_x)})")
+    fig, ax = _new_figure(style)
+    limit = float(np.nanmax(np.abs(gap))) if np.isfinite(gap).any() else 1.0
+    image = ax.imshow(gap, origin="lower", aspect="auto", cmap="RdBu", vmin=-limit, vmax=limit)
+    fig.colorbar(image, ax=ax, label=title or "difference")
+    ax.set_xticks(np.arange(len(values_x)), [_tick_label(v) for v in values_x])
+    ax.set_yticks(np.arange(len(values_y)), [_tick_label(v) for v in values_y])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    for (iy, ix), v in np.ndenumerate(gap):
+        if math.isfinite(v):
+            sd = spread[iy, ix]
+            text = f"{v:+.3f}" + (f"\n± {sd:.3f}" if math.isfinite(sd) else "")
+            ax.text(ix, iy, text, ha="center", va="center", fontsize="small")
+    if title:
+        ax.set_title(title)
+    return _save(fig, path, style)

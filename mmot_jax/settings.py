@@ -169,6 +169,7 @@ class KittiData:
     category: str = "Car"  # Car | Pedestrian | Cyclist
     sequences: Optional[List[str]] = None  # e.g. ["0001"]
     train_split: str = "train"
+    train_sequences: Optional[List[str]] = None  # explicit training sequences (null: train_split's)
     has_velocity: bool = False
 
 
@@ -409,6 +410,39 @@ class AblationOutput:
 
 
 @dataclasses.dataclass
+class TuneSettings:
+    """``tuning``: held-out tuning of every row's free tracker knobs (mmot_jax.experiments_lib.ablation_tune).
+
+    Each row's knobs are chosen by one compiled grid sweep on ``split`` (neither the split the modules
+    train on nor the reported split), then the row is evaluated once on the reported split.
+    """
+
+    split: str = "tune"  # world: the tuning split of the preset; KITTI: see kitti_folds
+    per_class: bool = True  # nuScenes: each class takes its own best point (AMOTA averages the classes)
+    # {tracker.distance: {axis: [values]}}: the grid of each distance (axes of sweep_grid.AXIS_NAMES)
+    grids: Dict[str, Dict[str, List[float]]] = dataclasses.field(default_factory=dict)
+    # KITTI has no third split: k-fold cross-validation over the train sequences (covariances and
+    # modules fitted on the other folds, knobs scored on the held-out fold, scores averaged)
+    kitti_folds: int = 2
+    kitti_grids: Dict[str, Dict[str, List[float]]] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _require(self.kitti_folds >= 2, "tuning.kitti_folds", f"must be >= 2, got {self.kitti_folds}")
+
+
+@dataclasses.dataclass
+class AblationSwitches:
+    """``ablation``: the job's two switches."""
+
+    tune: bool = True  # false: every row with its config's fixed knobs
+    seeds: int = 1  # learned rows: train.seed, train.seed + 1, ... (tables: mean ± std over seeds)
+    baseline: str = "pt_baseline"  # the row the others' gaps (and ordering claims) are measured against
+
+    def __post_init__(self) -> None:
+        _require(self.seeds >= 1, "ablation.seeds", f"must be >= 1, got {self.seeds}")
+
+
+@dataclasses.dataclass
 class AblationJob:
     """The ablation job's own top-level keys (conf/ablation.yaml documents them)."""
 
@@ -420,3 +454,28 @@ class AblationJob:
     jax_cache_dir: Optional[str] = None
     progress: bool = True
     figures: AblationFigures = dataclasses.field(default_factory=AblationFigures)
+    ablation: AblationSwitches = dataclasses.field(default_factory=AblationSwitches)
+    tuning: TuneSettings = dataclasses.field(default_factory=TuneSettings)
+
+
+@dataclasses.dataclass
+class SensitivityJob:
+    """conf/sensitivity.yaml: where the learned modules pay off, over two world axes."""
+
+    # overrides of conf/ablation.yaml applied to every cell (the world, schedule, seeds, rows)
+    base: List[str] = dataclasses.field(default_factory=list)
+    # feature informativeness k: the latent nuisance terms divided by k and the objectness shifts
+    # multiplied by k (k = 1: the preset's world)
+    informativeness: List[float] = dataclasses.field(default_factory=lambda: [1.0, 2.0, 4.0])
+    covariance: List[str] = dataclasses.field(default_factory=lambda: ["estimate", "pt2020"])  # groups
+    baseline: str = "pt_baseline"
+    learned_rows: List[str] = dataclasses.field(default_factory=list)  # candidates for "best learned"
+    progress: bool = True
+
+
+@dataclasses.dataclass
+class SensitivityOutput:
+    dir: Optional[str] = None
+    json: str = "sensitivity.json"
+    figure: str = "sensitivity.png"
+    cells: str = "cells"  # each cell's ablation run folder

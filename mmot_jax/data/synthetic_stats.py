@@ -14,7 +14,7 @@ import dataclasses
 
 import jax
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+from scipy.optimize import linear_sum_assignment, minimize
 
 from mmot_jax.classes import NUSCENES_CLASSES
 from mmot_jax.data import features as feat_lib
@@ -264,8 +264,6 @@ def feature_stats(split: _Split, rng: np.random.Generator, lag: int = 1) -> dict
 
 def _logistic_probe(x_tr, y_tr, x_te, y_te) -> float:
     """Test AUC of a class-balanced, L2-regularised logistic regression (L-BFGS on standardised inputs)."""
-    from scipy.optimize import minimize
-
     mu, sd = x_tr.mean(0), x_tr.std(0) + 1e-6
     x_tr, x_te = (x_tr - mu) / sd, (x_te - mu) / sd
     wt = np.where(y_tr > 0, 0.5 / max(y_tr.mean(), 1e-6), 0.5 / max(1 - y_tr.mean(), 1e-6))

@@ -34,6 +34,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from mmot_jax.classes import NUSCENES_CLASSES
 from mmot_jax.data.synthetic import SPLIT_IDS, SceneTruth, generate_scene
@@ -206,8 +207,6 @@ def write_split(cfg: WorldConfig, seed: int, split: str, num_scenes: int, out_di
     n_gt = n_det = 0
     scenes: Iterable[int] = range(num_scenes)
     if progress:
-        from tqdm import tqdm
-
         scenes = tqdm(scenes, desc=f"world {split}", unit="scene")
     det_tmp, gt_tmp = out / ".detections.json.tmp", out / ".gt.json.tmp"
     with open(det_tmp, "w") as fd, open(gt_tmp, "w") as fg:

@@ -45,6 +45,7 @@ from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import ablation_cache as cache
 from mmot_jax.experiments_lib import ablation_figures, learned
 from mmot_jax.experiments_lib import ablation_tables as tables_lib
+from mmot_jax.experiments_lib import ablation_tune as tune_lib
 from mmot_jax.io import atomic_write_json, atomic_write_text
 from mmot_jax.metrics import kitti as kitti_metrics
 from mmot_jax.metrics import nuscenes as nusc_metrics
@@ -163,10 +164,30 @@ def evaluate_row(s: Settings, ds: datasets.Dataset, row_dir: Path, session: Sess
     return entry, {**table.to_json(), "recall_points": nusc_metrics.recall_points(table)}
 
 
+def row_model(s: Settings, spec: RowSpec, session: Session, progress: bool) -> tuple[Any, dict]:
+    """The trained modules of a learned row (trained on a cache miss), with the row's switches less
+    those the data guard turns off: (model, info for the row's summary)."""
+    entry, hit = cache.ensure_trained(s, s.job.cache_dir, progress)
+    model = session.model(entry / cache.CHECKPOINTS).with_switches(spec.use_dc, spec.use_ti)
+    category = getattr(s.data, "category", None)
+    model, data_guard = guard_lib.apply_data_guard(model, spec.name if category is None else
+                                                   f"{spec.name} {category}")
+    info = {
+        "checkpoint": str(entry / cache.CHECKPOINTS),
+        "checkpoint_cached": hit,
+        "mode": s.model.mode,
+        "use_dc": bool(model.cfg.use_dc),  # what tracked: the row's switches less the guard's
+        "use_ti": bool(model.cfg.use_ti),
+        "data_guard": data_guard,
+    }
+    return model, info
+
+
 def track_row(
-    s: Settings, spec: RowSpec, session: Session, progress: bool
+    s: Settings, spec: RowSpec, session: Session, progress: bool, row_dir: Path
 ) -> tuple[datasets.Dataset, Any, dict]:
-    """Track the row's split with its tracker (and trained modules): (dataset, TrackOutputs, info)."""
+    """Track the row's split with its tracker (and trained modules), at its tuned knobs when
+    ``ablation.tune``: (dataset, TrackOutputs, info)."""
     ds = session.dataset(s.data)
     cov, cov_info = session.covariances(s, ds.classes)
     config = tracker_config(s.tracker, len(ds.classes))
@@ -174,21 +195,28 @@ def track_row(
     info: dict = {"covariance": cov_info.get("source"), "tracker": as_dict(s.tracker)}
     model = None
     if spec.learned:
-        entry, hit = cache.ensure_trained(s, s.job.cache_dir, progress)
-        model = session.model(entry / cache.CHECKPOINTS).with_switches(spec.use_dc, spec.use_ti)
-        category = ds.extra.get("category")
-        where = spec.name if category is None else f"{spec.name} {category}"
-        model, data_guard = guard_lib.apply_data_guard(model, where)
-        info.update(
-            checkpoint=str(entry / cache.CHECKPOINTS),
-            checkpoint_cached=hit,
-            mode=s.model.mode,
-            use_dc=bool(model.cfg.use_dc),  # what tracked: the row's switches less the guard's
-            use_ti=bool(model.cfg.use_ti),
-            data_guard=data_guard,
-        )
+        model, model_info = row_model(s, spec, session, progress)
+        info.update(model_info)
     inputs = learned.tracker_inputs(model, s.data, ds, config)
-    outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
+    if not s.job.ablation.tune:
+        outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
+    else:
+        if ds.name == datasets.KITTI:
+            def setup(fold_data: Any) -> tuple:
+                fold_ds = datasets.load_data(fold_data)
+                fold_cov, _ = cov_lib.resolve(s.covariance, fold_data, fold_ds.classes)
+                fold_model = None
+                if spec.learned:  # the modules too are fitted on the other folds only
+                    fold_model, _ = row_model(s.replace(data=fold_data), spec, session, progress)
+                fold_inputs = learned.tracker_inputs(fold_model, fold_data, fold_ds, config)
+                return tracker_params(fold_cov, s.tracker), config, fold_inputs, fold_ds
+
+            choice = tune_lib.tune_kitti(s, setup, s.run, s.job.kitti.iou_threshold, row_dir / "tuning")
+        else:
+            choice = tune_lib.tune_world(s, params, config, lambda d, split_ds: learned.tracker_inputs(
+                model, d, split_ds, config), s.run, ds.classes)
+        outputs, timing = tune_lib.track_choice(choice, params, ds.dets, config, inputs, s.run)
+        info["tuned"] = choice.record
     info.update(timing)
     info["overflow"] = int(np.asarray(outputs.overflow).sum())
     return ds, outputs, info
@@ -209,9 +237,11 @@ def run_row(s: Settings, spec: RowSpec, session: Session, row_dir: Path, progres
     t0 = time.perf_counter()
     if spec.learned and s.tracker.distance != "mahalanobis":
         raise InputError(f"row {spec.name}: the learned rows track with tracker=mahalanobis")
-    ds, outputs, info = track_row(s, spec, session, progress)
+    ds, outputs, info = track_row(s, spec, session, progress, row_dir)
     info["written"] = datasets.write_outputs(ds, outputs, row_dir)
     entry, metrics = evaluate_row(s, ds, row_dir, session)
+    if "tuned" in info:
+        entry["tuned"] = {k: info["tuned"][k] for k in ("split", "params", "score")}
     info["seconds"] = time.perf_counter() - t0
     category = ds.extra.get("category")
     atomic_write_json(row_dir / "metrics.json", metrics)
@@ -219,6 +249,25 @@ def run_row(s: Settings, spec: RowSpec, session: Session, row_dir: Path, progres
                                                  "entry": entry, **info})
     atomic_write_text(row_dir / "config.yaml", settings_yaml(s))
     return RowResult(spec, category, entry, info, ds, outputs)
+
+
+def run_seeds(s: Settings, spec: RowSpec, session: Session, row_dir: Path, progress: bool,
+              seeds: int) -> RowResult:
+    """A row once, or a learned row once per training seed (``train.seed``, ``train.seed + 1``, ...,
+    each under ``row_dir/seed<k>``): the entry is then the mean over seeds with ``"std"`` and
+    ``"seeds"`` (:func:`.ablation_tables.mean_std`); every seed is tuned on its own."""
+    if not spec.learned or seeds == 1:
+        return run_row(s, spec, session, row_dir, progress)
+    runs = []
+    for k in range(seeds):
+        train = dataclasses.replace(s.train, seed=s.train.seed + k)
+        runs.append(run_row(s.replace(train=train), spec, session, row_dir / f"seed{k}", progress))
+    entry = tables_lib.mean_std([{k: v for k, v in r.entry.items() if k != "tuned"} for r in runs])
+    if "tuned" in runs[0].entry:
+        entry["tuned"] = {**runs[0].entry["tuned"], "seeds": [r.entry["tuned"] for r in runs]}
+        entry["tuned"]["score"] = float(np.mean([r.entry["tuned"]["score"] for r in runs]))
+    info = {**runs[0].info, "seeds": [r.info for r in runs]}
+    return RowResult(spec, runs[0].category, entry, info, runs[0].dataset, runs[0].outputs)
 
 
 def settings_yaml(s: Settings) -> str:
@@ -280,7 +329,7 @@ def run_ablation(s: Settings, compose_row: ComposeRow, out_dir: str | Path) -> d
         row_cfg = row_cfgs[(name, category)]
         spec = row_spec(name, row_cfg)
         row_dir = out_dir / s.output.rows / (name if category is None else f"{name}/{category}")
-        result = run_row(row_cfg, spec, session, row_dir, job.progress)
+        result = run_seeds(row_cfg, spec, session, row_dir, job.progress, job.ablation.seeds)
         if name not in (job.figures.bev.baseline_row, job.figures.bev.ours_row):
             result.outputs = None  # only the BEV figure's rows need their tracks after evaluation
         results[(name, category)] = result
@@ -299,10 +348,13 @@ def run_ablation(s: Settings, compose_row: ComposeRow, out_dir: str | Path) -> d
     notes = guard_notes(results)
     markdown = {}
     decimals = job.format.kitti_decimals if kitti else job.format.amota_decimals
+    column = "sAMOTA" if kitti else tables_lib.OVERALL
     for table, content in tables.items():
         table_notes = {r: notes[r] for r in content if r in notes}
+        extra = [*tables_lib.ordering_notes(content, labels, job.ablation.baseline, column, decimals),
+                 *tables_lib.tuned_notes(content, labels, decimals)]
         markdown[table] = tables_lib.to_markdown(
-            content, labels, _title(table, s), decimals, kitti, notes=table_notes
+            content, labels, _title(table, s), decimals, kitti, notes=table_notes, extra=extra
         )
         atomic_write_text(out_dir / f"{table}.md", markdown[table])
         atomic_write_text(out_dir / f"{table}.csv", tables_lib.to_csv(content, labels, kitti))

@@ -7,6 +7,7 @@ params -> one compiled call over the whole padded batch (baseline, or the learne
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from pathlib import Path
@@ -21,6 +22,8 @@ from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import learned
 from mmot_jax.io import atomic_write_json
 from mmot_jax.types import SceneMeta, TrackOutputs, tracker_config, tracker_params
+
+logger = logging.getLogger(__name__)
 
 
 def overflow_summary(outputs: TrackOutputs, metas: list[SceneMeta]) -> dict:
@@ -55,6 +58,11 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
     inputs = learned.tracker_inputs(model, s.data, ds, config)
     outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
     written = datasets.write_outputs(ds, outputs, out_dir)
+    overflow = overflow_summary(outputs, ds.metas)
+    if overflow["total"]:
+        logger.warning("capacity: %d new tracks did not fit tracker.capacity=%d (in %d frames; summary.json "
+                       "'overflow' lists the scenes): raise tracker.capacity", overflow["total"],
+                       config.capacity, overflow["frames"])
     if s.output.covariance:
         cov_lib.write_file(out_dir / s.output.covariance, cov, name="used",
                            description=f"covariances used: {cov.source}")
@@ -76,7 +84,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
         "padded_scene_frames_per_s": shape[0] * shape[1] / run_s if run_s > 0 else math.inf,
         "load_and_covariance_s": load_s,
         "device": runner.device_name(),
-        "overflow": overflow_summary(outputs, ds.metas),
+        "overflow": overflow,
         "reported_boxes": int(np.asarray(outputs.reported).sum()),
         "covariance": cov_info,
         "tracker": {

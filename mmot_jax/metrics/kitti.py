@@ -37,6 +37,7 @@ import numpy as np
 
 from mmot_jax import geometry
 from mmot_jax.classes import KITTI_CLASSES
+from mmot_jax.data import kitti as kitti_data
 from mmot_jax.errors import InputError
 from mmot_jax.metrics.kitti_clear import KittiEvalInputs, evaluate_class
 
@@ -457,8 +458,6 @@ def load_results(
 
 
 def _resolve(root: str | os.PathLike | None, seqs: Sequence[str] | str | None) -> tuple[Path, list[str]]:
-    from mmot_jax.data import kitti as kitti_data  # lazy: the data module is heavier
-
     base = kitti_data.default_root() if root is None else Path(root)
     if not (base / "labels").is_dir():
         raise InputError(f"{base}: KITTI folder without labels/ (set MMOT_KITTI_ROOT or data.root)")

@@ -27,6 +27,7 @@ from mmot_jax import tracker
 from mmot_jax.errors import InputError
 from mmot_jax.nn import checkpoint
 from mmot_jax.nn import modules as mod
+from mmot_jax.nn import train as train_lib
 from mmot_jax.types import Detections, TrackerConfig, TrackerParams, TrackOutputs
 
 
@@ -96,8 +97,6 @@ def load_for_tracking(checkpoint_dir: str | Path, step: int | None = None) -> Le
     Raises:
       InputError: missing, partial, corrupt or incompatible checkpoint (the folder is named).
     """
-    from mmot_jax.nn import train as train_lib  # train imports this module's siblings only
-
     where = str(checkpoint_dir)
 
     def abstract(meta):
