@@ -41,10 +41,10 @@ tuning:
   split: tune  # the world preset's tuning split (conf/data/*.yaml scenes.tune)
   per_class: true
   grids:
-    mahalanobis: {threshold: [8.0, 11.0, 14.0], min_hits: [1, 2, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
-    centre: {centre_gate_scale: [0.75, 1.0, 1.5], min_hits: [1, 2, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
-    iou: {threshold: [-0.3, -0.1, -0.01], min_hits: [1, 2, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
-    giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 2, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+    mahalanobis: {threshold: [8.0, 11.0, 14.0], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+    centre: {centre_gate_scale: [0.75, 1.0, 1.5], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+    iou: {threshold: [-0.3, -0.1, -0.01], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+    giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
   # KITTI has no third split: kitti_folds-fold cross-validation over the train sequences (covariances and
   # modules fitted on the other folds, each grid point scored by sAMOTA on the held-out fold, averaged).
   # PointRCNN scores are logits: -1e9 keeps every detection.

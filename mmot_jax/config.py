@@ -104,6 +104,8 @@ def settings_from(cls: type, node: Any, where: str) -> Any:
             node = OmegaConf.merge(OmegaConf.structured(cls), node if node is not None else {})
         return OmegaConf.to_object(node)
     except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None)
+        where = f"{where}.{key}" if key and where != "config" else (key or where)
         raise InputError(f"{where}: {str(err).splitlines()[0]}") from None
 
 

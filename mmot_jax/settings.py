@@ -419,12 +419,16 @@ class TuneSettings:
 
     split: str = "tune"  # world: the tuning split of the preset; KITTI: see kitti_folds
     per_class: bool = True  # nuScenes: each class takes its own best point (AMOTA averages the classes)
+    # learned rows: also tune the baseline's rules (modules off) and keep the modules only if they score
+    # higher on the tuning data (the held-out form of the data guard; the ablation sets the guard's
+    # count thresholds, which were chosen on KITTI val, to 0)
+    module_switch: bool = True
     # {tracker.distance: {axis: [values]}}: the grid of each distance (axes of sweep_grid.AXIS_NAMES)
-    grids: Dict[str, Dict[str, List[float]]] = dataclasses.field(default_factory=dict)
+    grids: Dict[str, Dict[str, List[Any]]] = dataclasses.field(default_factory=dict)
     # KITTI has no third split: k-fold cross-validation over the train sequences (covariances and
     # modules fitted on the other folds, knobs scored on the held-out fold, scores averaged)
     kitti_folds: int = 2
-    kitti_grids: Dict[str, Dict[str, List[float]]] = dataclasses.field(default_factory=dict)
+    kitti_grids: Dict[str, Dict[str, List[Any]]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _require(self.kitti_folds >= 2, "tuning.kitti_folds", f"must be >= 2, got {self.kitti_folds}")

@@ -113,6 +113,7 @@ class Session:
         self._covariances: dict[str, tuple[Any, dict]] = {}
         self._gt: dict[str, Any] = {}
         self._models: dict[str, Any] = {}
+        self._tuned: dict[str, Any] = {}
 
     def dataset(self, data: Any) -> datasets.Dataset:
         key = _key(data)
@@ -134,6 +135,13 @@ class Session:
         if key not in self._gt:
             self._gt[key] = nusc_metrics.prepare_gt(nusc_metrics.read_json(gt_path, "GT"))
         return self._gt[key]
+
+    def tuned_baseline(self, s: Settings, make: Callable[[], Any]) -> Any:
+        """The tuning of the baseline's rules for the data, covariances and tracker of ``s`` (once)."""
+        key = _key(s.data, s.covariance, s.tracker, s.job.tuning)
+        if key not in self._tuned:
+            self._tuned[key] = make()
+        return self._tuned[key]
 
     def model(self, checkpoint_dir: Path) -> Any:
         key = str(checkpoint_dir)
@@ -170,8 +178,13 @@ def row_model(s: Settings, spec: RowSpec, session: Session, progress: bool) -> t
     entry, hit = cache.ensure_trained(s, s.job.cache_dir, progress)
     model = session.model(entry / cache.CHECKPOINTS).with_switches(spec.use_dc, spec.use_ti)
     category = getattr(s.data, "category", None)
-    model, data_guard = guard_lib.apply_data_guard(model, spec.name if category is None else
-                                                   f"{spec.name} {category}")
+    if s.job.ablation.tune and s.job.tuning.module_switch:
+        # the held-out module switch of the tuning decides instead of the guard's count thresholds
+        data_guard = {**guard_lib.checkpoint_guard(model), "replaced_by": "tuning.module_switch",
+                      "warning": None}
+    else:
+        model, data_guard = guard_lib.apply_data_guard(model, spec.name if category is None else
+                                                       f"{spec.name} {category}")
     info = {
         "checkpoint": str(entry / cache.CHECKPOINTS),
         "checkpoint_cached": hit,
@@ -181,6 +194,29 @@ def row_model(s: Settings, spec: RowSpec, session: Session, progress: bool) -> t
         "data_guard": data_guard,
     }
     return model, info
+
+
+def tune(s: Settings, spec: RowSpec | None, session: Session, progress: bool, row_dir: Path, params: Any,
+         config: Any, ds: datasets.Dataset) -> tune_lib.Choice:
+    """The row's knobs from its tuning data (``spec`` None: the baseline's rules, no modules)."""
+    def fitted_model(data: Any) -> Any:
+        if spec is None:
+            return None
+        return row_model(s.replace(data=data), spec, session, progress)[0]
+
+    if ds.name == datasets.KITTI:
+        def setup(fold_data: Any) -> tuple:
+            fold_ds = datasets.load_data(fold_data)
+            fold_cov, _ = cov_lib.resolve(s.covariance, fold_data, fold_ds.classes)
+            # the modules too are fitted on the other folds only
+            fold_inputs = learned.tracker_inputs(fitted_model(fold_data), fold_data, fold_ds, config)
+            return tracker_params(fold_cov, s.tracker), config, fold_inputs, fold_ds
+
+        scratch = row_dir / ("tuning" if spec is not None else "tuning_baseline")
+        return tune_lib.tune_kitti(s, setup, s.run, s.job.kitti.iou_threshold, scratch)
+    model = fitted_model(s.data)
+    return tune_lib.tune_world(s, params, config, lambda d, split_ds: learned.tracker_inputs(
+        model, d, split_ds, config), s.run, ds.classes)
 
 
 def track_row(
@@ -201,20 +237,20 @@ def track_row(
     if not s.job.ablation.tune:
         outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
     else:
-        if ds.name == datasets.KITTI:
-            def setup(fold_data: Any) -> tuple:
-                fold_ds = datasets.load_data(fold_data)
-                fold_cov, _ = cov_lib.resolve(s.covariance, fold_data, fold_ds.classes)
-                fold_model = None
-                if spec.learned:  # the modules too are fitted on the other folds only
-                    fold_model, _ = row_model(s.replace(data=fold_data), spec, session, progress)
-                fold_inputs = learned.tracker_inputs(fold_model, fold_data, fold_ds, config)
-                return tracker_params(fold_cov, s.tracker), config, fold_inputs, fold_ds
-
-            choice = tune_lib.tune_kitti(s, setup, s.run, s.job.kitti.iou_threshold, row_dir / "tuning")
-        else:
-            choice = tune_lib.tune_world(s, params, config, lambda d, split_ds: learned.tracker_inputs(
-                model, d, split_ds, config), s.run, ds.classes)
+        # the baseline's rules on this data, covariance and tracker are tuned once (shared by the
+        # baseline row and the learned rows' module switch)
+        base_choice = session.tuned_baseline(s, lambda: tune(s, None, session, progress, row_dir, params,
+                                                             config, ds))
+        choice = base_choice
+        if model is not None:
+            choice = tune(s, spec, session, progress, row_dir, params, config, ds)
+        if model is not None and s.job.tuning.module_switch:
+            # the held-out form of the data guard: the modules only where they beat the baseline's rules
+            if base_choice.score > choice.score:
+                choice = dataclasses.replace(base_choice, record={
+                    **base_choice.record, "modules": "off", "modules_score": choice.score})
+                inputs = runner.baseline_inputs(config)
+                info.update(use_dc=False, use_ti=False)
         outputs, timing = tune_lib.track_choice(choice, params, ds.dets, config, inputs, s.run)
         info["tuned"] = choice.record
     info.update(timing)
@@ -241,7 +277,8 @@ def run_row(s: Settings, spec: RowSpec, session: Session, row_dir: Path, progres
     info["written"] = datasets.write_outputs(ds, outputs, row_dir)
     entry, metrics = evaluate_row(s, ds, row_dir, session)
     if "tuned" in info:
-        entry["tuned"] = {k: info["tuned"][k] for k in ("split", "params", "score")}
+        keep = ("split", "params", "score", "modules", "modules_score")
+        entry["tuned"] = {k: info["tuned"][k] for k in keep if k in info["tuned"]}
     info["seconds"] = time.perf_counter() - t0
     category = ds.extra.get("category")
     atomic_write_json(row_dir / "metrics.json", metrics)

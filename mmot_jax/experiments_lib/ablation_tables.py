@@ -195,8 +195,12 @@ def tuned_notes(table: Mapping[str, Mapping], labels: Mapping[str, str], decimal
         for group, value in groups.items():
             tuned = value["tuned"]
             where = labels.get(key, key) + ("" if group is None else f", {group}")
+            off = ""
+            if tuned.get("modules") == "off":
+                off = (f" — modules OFF: the baseline's rules scored higher on the tuning data (modules "
+                       f"{float(tuned['modules_score']):.{decimals}f})")
             lines.append(f"{where}: tuned on {tuned['split']} (score {float(tuned['score']):.{decimals}f}): "
-                         f"{_knobs(tuned['params'])}")
+                         f"{_knobs(tuned['params'])}{off}")
     return lines
 
 
