@@ -270,7 +270,7 @@ def camera_to_tracking_boxes(hwl: np.ndarray, xyz: np.ndarray, rot_y: np.ndarray
     return np.stack([xyz[:, 0], xyz[:, 2], 0.5 * h - xyz[:, 1], -rot_y, length, w, h], axis=1)
 
 
-def _frame_pairs(frame_a: np.ndarray, frame_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def frame_pairs(frame_a: np.ndarray, frame_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All (i, j) with frame_a[i] == frame_b[j] (vectorised). Returns index arrays [P], [P]."""
     order_b = np.argsort(frame_b, kind="stable")
     sorted_b = frame_b[order_b]
@@ -299,7 +299,7 @@ def pair_iou_3d(box_a: np.ndarray, box_b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _may_overlap(box_a: np.ndarray, box_b: np.ndarray) -> np.ndarray:
+def may_overlap(box_a: np.ndarray, box_b: np.ndarray) -> np.ndarray:
     """[P] False where the BEV circumcircles are disjoint (IoU certainly 0), to skip exact geometry."""
     radius_a = 0.5 * np.hypot(box_a[:, 4], box_a[:, 5])
     radius_b = 0.5 * np.hypot(box_b[:, 4], box_b[:, 5])
@@ -310,7 +310,7 @@ def _may_overlap(box_a: np.ndarray, box_b: np.ndarray) -> np.ndarray:
 def _dontcare_covered(trk_key: np.ndarray, trk_box2d: np.ndarray, dc_key: np.ndarray, dc_box2d: np.ndarray):
     """[K] True where a tracker box is more than half inside some DontCare region of its frame."""
     covered = np.zeros(trk_key.size, bool)
-    it, idc = _frame_pairs(trk_key, dc_key)
+    it, idc = frame_pairs(trk_key, dc_key)
     if it.size == 0:
         return covered
     a, d = trk_box2d[it], dc_box2d[idc]
@@ -381,8 +381,8 @@ def _flatten(labels: list[SeqLabels], tracks: list[SeqTracks], slots: list[int])
     trk_ign = cat(trk_ign).astype(bool) | in_dontcare
     order = np.lexsort((gt_key, gt_traj))  # trajectory-major, frame-minor: the devkit's per-GT lists
     gt_key, gt_traj, gt_ign, gt_box = gt_key[order], gt_traj[order], gt_ign[order], gt_box[order]
-    ig, it = _frame_pairs(gt_key, trk_key)
-    near = _may_overlap(gt_box[ig], trk_box[it])
+    ig, it = frame_pairs(gt_key, trk_key)
+    near = may_overlap(gt_box[ig], trk_box[it])
     ig, it = ig[near], it[near]
     return _Flat(
         gt_traj=gt_traj.astype(np.int64),
@@ -456,7 +456,8 @@ def load_results(
     return out, missing
 
 
-def _resolve(root: str | os.PathLike | None, seqs: Sequence[str] | str | None) -> tuple[Path, list[str]]:
+def resolve_sequences(root: str | os.PathLike | None, seqs: Sequence[str] | str | None) -> tuple[Path, list[str]]:
+    """(KITTI folder, sequence ids) from a root (None = default) and ids or a split name (None = val)."""
     from mmot_jax.data import kitti as kitti_data  # lazy: the data module is heavier
 
     base = kitti_data.default_root() if root is None else Path(root)
@@ -492,7 +493,7 @@ def evaluate(
       "num_thresholds", "missing_sequences"}}.
     """
     category = _check_category(category)
-    base, seq_list = _resolve(root, seqs)
+    base, seq_list = resolve_sequences(root, seqs)
     if isinstance(results, Mapping):
         missing = [s for s in seq_list if s not in results]
         if missing and not allow_missing:

@@ -1,0 +1,136 @@
+"""Maximum-weight matchings of many small independent bipartite problems, given as one edge list.
+
+The TrackEval metrics solve one Hungarian problem per frame (and one per sequence for IDF1). Each
+frame's similarity matrix is sparse: most GT/tracker pairs do not overlap, and only the pairs with a
+positive weight can be part of a match. So the problems are taken as the connected components of
+the graph of positive-weight edges over every frame at once:
+
+* a component of one edge is matched as it is (most of them, found with two bincounts);
+* a component with one row or one column (a "star") takes its heaviest edge (one lexsort);
+* only the rest are solved with ``scipy.optimize.linear_sum_assignment``, each on its own small
+  dense matrix.
+
+The positive edges of a maximum-weight assignment of a frame's dense matrix are a maximum-weight
+matching of its positive edges, and such a matching is the union of one per component. Where the
+optimum is unique (any continuous similarity) this is the same set of pairs that the Hungarian on the
+whole frame returns; only exact ties between different matchings can be broken differently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse
+import scipy.sparse.csgraph
+
+
+@dataclasses.dataclass(frozen=True)
+class Components:
+    """Edges grouped into connected components, with component-local row/column indices.
+
+    order: [E'] edge indices sorted by component; start: [C + 1] slice bounds into ``order``;
+    local_row, local_col: [E'] local indices of the sorted edges; num_rows, num_cols: [C].
+    """
+
+    order: np.ndarray
+    start: np.ndarray
+    local_row: np.ndarray
+    local_col: np.ndarray
+    num_rows: np.ndarray
+    num_cols: np.ndarray
+
+    def problems(self, which: np.ndarray | None = None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, int, int]]:
+        """Yield (edge indices, local rows, local cols, num rows, num cols) per component (all or ``which``)."""
+        comps = range(self.num_rows.size) if which is None else which
+        for c in comps:
+            lo, hi = self.start[c], self.start[c + 1]
+            yield (self.order[lo:hi], self.local_row[lo:hi], self.local_col[lo:hi],
+                   int(self.num_rows[c]), int(self.num_cols[c]))
+
+
+def _local_index(comp: np.ndarray, node: np.ndarray, num_comps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rank of each node within its component (nodes of a component numbered 0..n-1) and n per component."""
+    span = int(node.max()) + 1
+    keys, inverse = np.unique(comp * span + node, return_inverse=True)
+    key_comp = keys // span
+    first = np.searchsorted(key_comp, np.arange(num_comps))
+    return inverse - first[comp], np.bincount(key_comp, minlength=num_comps)
+
+
+def components(row: np.ndarray, col: np.ndarray, num_rows: int, num_cols: int) -> Components:
+    """Connected components of the bipartite graph with edges (row[e], col[e]).
+
+    Args:
+      row: [E] row node of each edge, in 0..num_rows-1.
+      col: [E] column node of each edge, in 0..num_cols-1.
+      num_rows, num_cols: node counts.
+    Returns:
+      ``Components``; components are numbered by their lowest row node.
+    """
+    num_edges = row.size
+    graph = scipy.sparse.coo_matrix(
+        (np.ones(num_edges, np.int8), (row, num_rows + col)), shape=(num_rows + num_cols,) * 2
+    )
+    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    # Renumber the components that hold edges 0..C-1 (labels of isolated nodes are dropped).
+    used, comp = np.unique(labels[row], return_inverse=True)
+    num_comps = used.size
+    order = np.argsort(comp, kind="stable")
+    start = np.concatenate([[0], np.cumsum(np.bincount(comp, minlength=num_comps))])
+    local_row, rows_per = _local_index(comp, row, num_comps)
+    local_col, cols_per = _local_index(comp, col, num_comps)
+    return Components(order, start, local_row[order], local_col[order], rows_per, cols_per)
+
+
+def solve_dense(rows: np.ndarray, cols: np.ndarray, weight: np.ndarray, num_rows: int, num_cols: int) -> np.ndarray:
+    """Maximum-weight matching of one small problem: [n] bool, which of the n edges are matched."""
+    dense = np.zeros((num_rows, num_cols))
+    dense[rows, cols] = weight
+    edge = np.full((num_rows, num_cols), -1)
+    edge[rows, cols] = np.arange(rows.size)
+    match_r, match_c = scipy.optimize.linear_sum_assignment(dense, maximize=True)
+    picked = edge[match_r, match_c]
+    matched = np.zeros(rows.size, bool)
+    matched[picked[picked >= 0]] = True
+    return matched
+
+
+def max_weight_matching(row: np.ndarray, col: np.ndarray, weight: np.ndarray, num_rows: int, num_cols: int) -> np.ndarray:
+    """Maximum-weight bipartite matching of a sparse graph of many small independent problems.
+
+    Args:
+      row: [E] int row node of each edge (e.g. a GT detection; the rows of one frame form one problem).
+      col: [E] int column node (e.g. a tracker detection).
+      weight: [E] float, > 0 (edges of weight <= 0 are never matched: leave them out).
+      num_rows, num_cols: node counts.
+    Returns:
+      matched: [E] bool, one edge at most per row and per column, of maximum total weight.
+    """
+    row, col = np.asarray(row, np.int64), np.asarray(col, np.int64)
+    weight = np.asarray(weight, np.float64)
+    matched = np.zeros(row.size, bool)
+    if row.size == 0:
+        return matched
+    single = (np.bincount(row, minlength=num_rows)[row] == 1) & (np.bincount(col, minlength=num_cols)[col] == 1)
+    matched[single] = True
+    rest = np.flatnonzero(~single)
+    if rest.size == 0:
+        return matched
+    comps = components(row[rest], col[rest], num_rows, num_cols)
+    is_star = (comps.num_rows == 1) | (comps.num_cols == 1)
+    # Stars: the heaviest edge of each (lowest edge index among equal weights).
+    comp_of = np.repeat(np.arange(is_star.size), np.diff(comps.start))
+    edges = rest[comps.order]
+    star_edges = is_star[comp_of]
+    e_star, c_star = edges[star_edges], comp_of[star_edges]
+    by_weight = np.lexsort((e_star, -weight[e_star], c_star))
+    first = np.ones(by_weight.size, bool)
+    first[1:] = c_star[by_weight][1:] != c_star[by_weight][:-1]
+    matched[e_star[by_weight[first]]] = True
+    for idx, lr, lc, nr, nc in comps.problems(np.flatnonzero(~is_star)):
+        e = rest[idx]
+        matched[e[solve_dense(lr, lc, weight[e], nr, nc)]] = True
+    return matched
