@@ -7,6 +7,8 @@ the graph of positive-weight edges over every frame at once:
 
 * a component of one edge is matched as it is (most of them, found with two bincounts);
 * a component with one row or one column (a "star") takes its heaviest edge (one lexsort);
+* components of one small shape (at most ``MAX_CANDIDATES`` one-to-one assignments of the smaller
+  side, e.g. 2 x 2 up to 4 x 4) are solved together by scoring every candidate assignment;
 * only the rest are solved with ``scipy.optimize.linear_sum_assignment``, each on its own small
   dense matrix.
 
@@ -19,12 +21,16 @@ whole frame returns; only exact ties between different matchings can be broken d
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 from collections.abc import Iterator
 
 import numpy as np
 import scipy.optimize
 import scipy.sparse
 import scipy.sparse.csgraph
+
+MAX_CANDIDATES = 24  # brute force a shape if it has at most this many injections (4 x 4: 24)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,8 +48,8 @@ class Components:
     num_rows: np.ndarray
     num_cols: np.ndarray
 
-    def problems(self, which: np.ndarray | None = None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, int, int]]:
-        """Yield (edge indices, local rows, local cols, num rows, num cols) per component (all or ``which``)."""
+    def problems(self, which: np.ndarray | None = None) -> Iterator[tuple[np.ndarray, ...]]:
+        """Per component (all, or those in ``which``): (edge indices, local rows, local cols, rows, cols)."""
         comps = range(self.num_rows.size) if which is None else which
         for c in comps:
             lo, hi = self.start[c], self.start[c + 1]
@@ -85,7 +91,8 @@ def components(row: np.ndarray, col: np.ndarray, num_rows: int, num_cols: int) -
     return Components(order, start, local_row[order], local_col[order], rows_per, cols_per)
 
 
-def solve_dense(rows: np.ndarray, cols: np.ndarray, weight: np.ndarray, num_rows: int, num_cols: int) -> np.ndarray:
+def solve_dense(rows: np.ndarray, cols: np.ndarray, weight: np.ndarray, num_rows: int,
+                num_cols: int) -> np.ndarray:
     """Maximum-weight matching of one small problem: [n] bool, which of the n edges are matched."""
     dense = np.zeros((num_rows, num_cols))
     dense[rows, cols] = weight
@@ -98,7 +105,43 @@ def solve_dense(rows: np.ndarray, cols: np.ndarray, weight: np.ndarray, num_rows
     return matched
 
 
-def max_weight_matching(row: np.ndarray, col: np.ndarray, weight: np.ndarray, num_rows: int, num_cols: int) -> np.ndarray:
+@functools.cache
+def _injections(num_small: int, num_large: int) -> np.ndarray:
+    """All one-to-one maps of 0..num_small-1 into 0..num_large-1: [P, num_small]."""
+    return np.asarray(list(itertools.permutations(range(num_large), num_small)), np.int64)
+
+
+def _num_injections(num_small: int, num_large: int) -> int:
+    count = 1
+    for k in range(num_small):
+        count *= num_large - k
+    return count
+
+
+def _solve_same_shape(edge: np.ndarray, comp: np.ndarray, lr: np.ndarray, lc: np.ndarray,
+                      weight: np.ndarray, num_comps: int, nr: int, nc: int) -> np.ndarray:
+    """Maximum-weight matchings of components of one shape by scoring every injection; matched edges."""
+    if nr > nc:  # score injections of the smaller side
+        lr, lc, nr, nc = lc, lr, nc, nr
+    dense = np.zeros((num_comps, nr, nc))
+    dense[comp, lr, lc] = weight
+    edge_at = np.full((num_comps, nr, nc), -1)
+    edge_at[comp, lr, lc] = edge
+    cand = _injections(nr, nc)  # [P, nr]
+    rows = np.arange(nr)
+    score = dense[:, rows[None, :], cand].sum(axis=2)  # [n, P]
+    best = cand[np.argmax(score, axis=1)]  # [n, nr]
+    picked = edge_at[np.arange(num_comps)[:, None], rows[None, :], best]
+    return picked[picked >= 0]
+
+
+def single_edges(row: np.ndarray, col: np.ndarray, num_rows: int, num_cols: int) -> np.ndarray:
+    """[E] True for an edge whose row and column have no other edge (a component of its own)."""
+    return (np.bincount(row, minlength=num_rows)[row] == 1) & (np.bincount(col, minlength=num_cols)[col] == 1)
+
+
+def max_weight_matching(row: np.ndarray, col: np.ndarray, weight: np.ndarray, num_rows: int,
+                        num_cols: int) -> np.ndarray:
     """Maximum-weight bipartite matching of a sparse graph of many small independent problems.
 
     Args:
@@ -114,7 +157,7 @@ def max_weight_matching(row: np.ndarray, col: np.ndarray, weight: np.ndarray, nu
     matched = np.zeros(row.size, bool)
     if row.size == 0:
         return matched
-    single = (np.bincount(row, minlength=num_rows)[row] == 1) & (np.bincount(col, minlength=num_cols)[col] == 1)
+    single = single_edges(row, col, num_rows, num_cols)
     matched[single] = True
     rest = np.flatnonzero(~single)
     if rest.size == 0:
@@ -130,7 +173,18 @@ def max_weight_matching(row: np.ndarray, col: np.ndarray, weight: np.ndarray, nu
     first = np.ones(by_weight.size, bool)
     first[1:] = c_star[by_weight][1:] != c_star[by_weight][:-1]
     matched[e_star[by_weight[first]]] = True
-    for idx, lr, lc, nr, nc in comps.problems(np.flatnonzero(~is_star)):
+    general = ~is_star
+    for nr, nc in set(zip(comps.num_rows[general].tolist(), comps.num_cols[general].tolist(), strict=True)):
+        if _num_injections(min(nr, nc), max(nr, nc)) > MAX_CANDIDATES:
+            continue
+        group = (comps.num_rows == nr) & (comps.num_cols == nc)
+        in_group = group[comp_of]
+        rank = np.cumsum(group) - 1
+        matched[_solve_same_shape(edges[in_group], rank[comp_of[in_group]], comps.local_row[in_group],
+                                  comps.local_col[in_group], weight[edges[in_group]], int(group.sum()),
+                                  nr, nc)] = True
+        general &= ~group
+    for idx, lr, lc, nr, nc in comps.problems(np.flatnonzero(general)):
         e = rest[idx]
         matched[e[solve_dense(lr, lc, weight[e], nr, nc)]] = True
     return matched

@@ -33,7 +33,7 @@ import dataclasses
 import numpy as np
 
 from mmot_jax.errors import InputError
-from mmot_jax.metrics.assignment import components, max_weight_matching, solve_dense
+from mmot_jax.metrics.assignment import components, max_weight_matching, single_edges, solve_dense
 
 ALPHAS = np.arange(0.05, 0.99, 0.05)  # TrackEval's array_labels: 19 values 0.05 ... 0.95
 EPS = np.finfo(float).eps  # TrackEval compares with this slack
@@ -172,12 +172,13 @@ def clear_matches(data: MatchInputs, threshold: float = CLEAR_THRESHOLD) -> np.n
     order = np.lexsort((gt_rank, data.gt_id))
     order = order[in_active[order]]
     prev_gt = np.full(data.num_gt, NO_ID)
-    follows = (data.gt_id[order][1:] == data.gt_id[order][:-1]) & (gt_rank[order][1:] == gt_rank[order][:-1] + 1)
+    ids, ranks = data.gt_id[order], gt_rank[order]
+    follows = (ids[1:] == ids[:-1]) & (ranks[1:] == ranks[:-1] + 1)
     prev_gt[order[1:][follows]] = order[:-1][follows]
 
     matched = np.zeros(edges.size, bool)
     matched_trk_id = np.full(data.num_gt, NO_ID)  # tracker id matched to each GT detection
-    single = (np.bincount(pg, minlength=data.num_gt)[pg] == 1) & (np.bincount(pt, minlength=data.num_trk)[pt] == 1)
+    single = single_edges(pg, pt, data.num_gt, data.num_trk)
     matched[single] = True
     matched_trk_id[pg[single]] = data.trk_id[pt[single]]
     rest = np.flatnonzero(~single)
@@ -241,8 +242,11 @@ def clear(data: MatchInputs, threshold: float = CLEAR_THRESHOLD) -> dict[str, fl
 def _clear_frames(data: MatchInputs) -> int:
     """Frames of the sequences with both GT and tracker detections (TrackEval counts no others)."""
     num_seqs = data.seq_bounds.size - 1
-    has_gt = np.bincount(np.searchsorted(data.seq_bounds, data.gt_frame, side="right") - 1, minlength=num_seqs)
-    has_trk = np.bincount(np.searchsorted(data.seq_bounds, data.trk_frame, side="right") - 1, minlength=num_seqs)
+
+    def seqs_of(frame: np.ndarray) -> np.ndarray:
+        return np.bincount(np.searchsorted(data.seq_bounds, frame, side="right") - 1, minlength=num_seqs)
+
+    has_gt, has_trk = seqs_of(data.gt_frame), seqs_of(data.trk_frame)
     return int(np.sum(np.diff(data.seq_bounds)[(has_gt > 0) & (has_trk > 0)]))
 
 
@@ -293,7 +297,8 @@ def _identity_final(res: dict) -> dict:
     return res
 
 
-SUMMARY_KEYS = ("HOTA", "DetA", "AssA", "DetRe", "DetPr", "AssRe", "AssPr", "LocA", "MOTA", "MOTP", "IDSW", "IDF1")
+SUMMARY_KEYS = ("HOTA", "DetA", "AssA", "DetRe", "DetPr", "AssRe", "AssPr", "LocA",
+                "MOTA", "MOTP", "IDSW", "IDF1")
 
 
 def evaluate(data: MatchInputs, threshold: float = CLEAR_THRESHOLD) -> dict[str, dict]:

@@ -456,7 +456,9 @@ def load_results(
     return out, missing
 
 
-def resolve_sequences(root: str | os.PathLike | None, seqs: Sequence[str] | str | None) -> tuple[Path, list[str]]:
+def resolve_sequences(
+    root: str | os.PathLike | None, seqs: Sequence[str] | str | None
+) -> tuple[Path, list[str]]:
     """(KITTI folder, sequence ids) from a root (None = default) and ids or a split name (None = val)."""
     from mmot_jax.data import kitti as kitti_data  # lazy: the data module is heavier
 

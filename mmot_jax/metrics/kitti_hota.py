@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
+import operator
 import os
 import warnings
 from collections.abc import Sequence
@@ -82,6 +83,48 @@ class KittiRows:
         return KittiRows(*(getattr(self, f.name)[keep] for f in dataclasses.fields(self)))
 
 
+def _tokens(text: str, columns: Sequence[int], path: Path) -> tuple[list[str], int, np.ndarray]:
+    """All tokens of a file, its column count and the line number of each row.
+
+    Fast path: tokens separated by single spaces (as KITTI's tools write them): a line with
+    ``ncols - 1`` spaces and no other separator holds at most ``ncols`` tokens, so if every line
+    does and the total is ``ncols`` per line, every line holds exactly ``ncols``.  Anything else is
+    split line by line.
+    """
+    lines = text.splitlines()
+    tokens = text.split()
+    num = len(lines) - lines.count("")
+    # ASCII without tab or unit separator: a space is the only separator within a line.
+    single_spaced = text.isascii() and "\t" not in text and "\x1f" not in text
+    for ncols in columns:
+        if not single_spaced or len(tokens) != ncols * num:
+            continue
+        spaces = map(str.count, filter(None, lines), itertools.repeat(" "))
+        if all(map((ncols - 1).__eq__, spaces)):
+            line = np.arange(1, len(lines) + 1)
+            if num < len(lines):
+                line = line[np.asarray(list(map(bool, lines)), bool)]
+            return tokens, ncols, line
+    rows = [ln.split() for ln in lines]
+    lengths = np.fromiter(map(len, rows), np.int64, len(rows))
+    line = np.flatnonzero(lengths > 0) + 1
+    lengths = lengths[line - 1]
+    ncols = int(lengths[0]) if line.size else columns[0]
+    bad = ~np.isin(lengths, columns) | (lengths != ncols)
+    if np.any(bad):
+        first = int(np.argmax(bad))
+        raise InputError(f"{path}: line {line[first]}: expected {' or '.join(map(str, columns))} columns "
+                         f"(the same in every line), got {lengths[first]}")
+    return list(itertools.chain.from_iterable(rows)), ncols, line
+
+
+def _gather(items: list[str], index: np.ndarray) -> list[str] | tuple[str, ...]:
+    """items[index] for a list (one C-level call)."""
+    if index.size < 2:
+        return [items[i] for i in index.tolist()]
+    return operator.itemgetter(*index.tolist())(items)
+
+
 def _bad_float(tokens: list[str]) -> int:
     for i, tok in enumerate(tokens):
         try:
@@ -91,9 +134,15 @@ def _bad_float(tokens: list[str]) -> int:
     return -1
 
 
-def read_rows(path: str | os.PathLike, columns: Sequence[int] = RESULT_COLUMNS) -> KittiRows:
+def read_rows(path: str | os.PathLike, columns: Sequence[int] = RESULT_COLUMNS,
+              class_ids: Sequence[int] | None = None) -> KittiRows:
     """Parse a KITTI tracking label or result file (space separated, one box per line).
 
+    Args:
+      path: the file.
+      columns: the allowed column counts.
+      class_ids: keep only rows of these ``CLASS_IDS`` values (None = all); the numbers of the
+        other rows are not read.
     Raises InputError (file and line named) on a wrong column count, an unknown type, a non-numeric
     or non-finite value in a column the protocol reads, or a negative frame.
     """
@@ -102,31 +151,22 @@ def read_rows(path: str | os.PathLike, columns: Sequence[int] = RESULT_COLUMNS) 
         text = path.read_text()
     except UnicodeDecodeError as err:
         raise InputError(f"{path}: not a text file ({err})") from None
-    rows = list(map(str.split, text.splitlines()))
-    lengths = np.fromiter(map(len, rows), np.int64, len(rows))
-    line = np.flatnonzero(lengths > 0) + 1
-    if line.size < len(rows):
-        rows = [r for r in rows if r]
-        lengths = lengths[line - 1]
+    flat, ncols, line = _tokens(text, columns, path)
     num = line.size
-    ncols = int(lengths[0]) if num else columns[0]
-    bad = ~np.isin(lengths, columns) | (lengths != ncols)
-    if np.any(bad):
-        first = int(np.argmax(bad))
-        raise InputError(f"{path}: line {line[first]}: expected {' or '.join(map(str, columns))} columns "
-                         f"(the same in every line), got {lengths[first]}")
-    flat = list(itertools.chain.from_iterable(rows))
     types = flat[_COL_TYPE::ncols]
-    names = sorted(set(types))
-    lookup = {name: CLASS_IDS.get(name.lower(), -1) for name in names}
+    lookup = {name: CLASS_IDS.get(name.lower(), -1) for name in set(types)}
     class_id = np.fromiter(map(lookup.__getitem__, types), np.int64, num)
     if np.any(class_id < 0):
         first = int(np.argmax(class_id < 0))
         raise InputError(f"{path}: line {line[first]}: unknown type {types[first]!r}; expected one of "
                          f"{sorted(CLASS_IDS)} (any case)")
+    rows = None
+    if class_ids is not None:
+        rows = np.flatnonzero(np.isin(class_id, class_ids))
+        class_id, line, num = class_id[rows], line[rows], rows.size
     table = np.empty((num, len(_COLUMNS)))
     for j, col in enumerate(_COLUMNS):
-        tokens = flat[col::ncols]
+        tokens = flat[col::ncols] if rows is None else _gather(flat, rows * ncols + col)
         try:
             table[:, j] = np.fromiter(map(float, tokens), np.float64, num)
         except ValueError:
@@ -142,17 +182,22 @@ def read_rows(path: str | os.PathLike, columns: Sequence[int] = RESULT_COLUMNS) 
 
 
 @functools.lru_cache(maxsize=64)
-def _labels_cached(path: str, mtime_ns: int) -> KittiRows:
+def _labels_cached(path: str, mtime_ns: int, class_ids: tuple[int, ...] | None) -> KittiRows:
     del mtime_ns  # part of the cache key only: an edited label file is read again
-    return read_rows(path, LABEL_COLUMNS)
+    return read_rows(path, LABEL_COLUMNS, class_ids)
 
 
-def read_labels(root: Path, seq: str) -> KittiRows:
-    """``<root>/labels/<seq>.txt`` (cached per file and modification time)."""
+def read_labels(root: Path, seq: str, category: str | None = None) -> KittiRows:
+    """``<root>/labels/<seq>.txt`` (cached per file, modification time and category).
+
+    category: "Car" / "Pedestrian" keeps the rows the 2D protocol reads for it (the class, its
+    distractor and DontCare); None keeps every row.
+    """
     path = root / "labels" / f"{seq}.txt"
     if not path.is_file():
         raise InputError(f"{path}: label file not found (sequence {seq})")
-    return _labels_cached(str(path.resolve()), path.stat().st_mtime_ns)
+    class_ids = None if category is None else (*(CLASS_IDS[n] for n in CLASSES_2D[category]), DONTCARE_ID)
+    return _labels_cached(str(path.resolve()), path.stat().st_mtime_ns, class_ids)
 
 
 @functools.lru_cache(maxsize=8)
@@ -223,7 +268,8 @@ class ProtocolInputs:
     where: tuple[str, ...]
 
 
-def _dense_ids(frame: np.ndarray, seq_id: np.ndarray, inputs: ProtocolInputs, what: str) -> tuple[np.ndarray, int]:
+def _dense_ids(frame: np.ndarray, seq_id: np.ndarray, inputs: ProtocolInputs,
+               what: str) -> tuple[np.ndarray, int]:
     """Renumber ids 0..n-1; InputError if an id occurs twice in one frame (TrackEval's check)."""
     ids, dense = np.unique(seq_id, return_inverse=True)
     key = frame * max(ids.size, 1) + dense
@@ -284,7 +330,8 @@ def _check_frames(frame: np.ndarray, frames: int, where: str, line: np.ndarray |
     if np.any(bad):
         i = int(np.argmax(bad))
         at = f"line {line[i]}: " if line is not None else ""
-        raise InputError(f"{where}: {at}frame {frame[i]} outside the sequence's {frames} frames (0..{frames - 1})")
+        raise InputError(f"{where}: {at}frame {frame[i]} outside the sequence's {frames} frames "
+                         f"(0..{frames - 1})")
 
 
 def _cat(parts: list[np.ndarray], shape: tuple[int, ...] = (), dtype=np.float64) -> np.ndarray:
@@ -305,7 +352,7 @@ def _flatten_2d(labels: list[KittiRows], tracks: list[KittiRows], frames: list[i
         t = res.take((res.track_id >= 0) & (res.class_id == cls_id))
         _check_frames(g.frame, frames[s], f"{where[s]} (labels)")
         _check_frames(t.frame, frames[s], where[s], t.line)
-        distractor = ((g.class_id != cls_id) | (g.occlusion > MAX_OCCLUSION) | (g.truncation > MAX_TRUNCATION))
+        distractor = (g.class_id != cls_id) | (g.occlusion > MAX_OCCLUSION) | (g.truncation > MAX_TRUNCATION)
         gt.append((g.frame + off, g.track_id + span, distractor, g.box2d))
         trk.append((t.frame + off, t.track_id + span, t.box2d))
         dc.append((d.frame + off, d.box2d))
@@ -326,7 +373,8 @@ def _flatten_2d(labels: list[KittiRows], tracks: list[KittiRows], frames: list[i
     )
 
 
-def _load_results(results_dir: str | os.PathLike, seqs: list[str], allow_missing: bool, read) -> tuple[list, list]:
+def _load_results(results_dir: str | os.PathLike, seqs: list[str], allow_missing: bool,
+                  read) -> tuple[list, list]:
     base = Path(results_dir)
     if not base.is_dir():
         raise InputError(f"{base}: results folder not found")
@@ -341,7 +389,8 @@ def _load_results(results_dir: str | os.PathLike, seqs: list[str], allow_missing
         else:
             raise InputError(f"{path}: result file of sequence {seq} not found")
     if missing:
-        warnings.warn(f"KITTI results: no result file for sequences {missing}; evaluated as empty", stacklevel=3)
+        warnings.warn(f"KITTI results: no result file for sequences {missing}; evaluated as empty",
+                      stacklevel=3)
     return out, missing
 
 
@@ -367,9 +416,12 @@ def evaluate_2d(results_dir: str | os.PathLike, root: str | os.PathLike | None =
         raise InputError(f"KITTI 2D protocol: category {category!r}; TrackEval's Kitti2DBox evaluates "
                          f"{sorted(CLASSES_2D)}")
     base, seq_list = kitti.resolve_sequences(root, seqs)
-    labels = [read_labels(base, s) for s in seq_list]
-    frames = [num_frames(base, s, lab.frame) for s, lab in zip(seq_list, labels, strict=True)]
-    tracks, missing = _load_results(results_dir, seq_list, allow_missing, read_rows)
+    labels = [read_labels(base, s, category) for s in seq_list]
+    frames = [num_frames(base, s, read_labels(base, s).frame if s not in _seqmap_frames(str(base.resolve()))
+                         else lab.frame) for s, lab in zip(seq_list, labels, strict=True)]
+    cls_id = (CLASS_IDS[CLASSES_2D[category][0]],)
+    tracks, missing = _load_results(results_dir, seq_list, allow_missing,
+                                    lambda p: read_rows(p, RESULT_COLUMNS, cls_id))
     tracks = [_EMPTY_ROWS if t is None else t for t in tracks]
     where = [str(Path(results_dir) / f"{s}.txt") for s in seq_list]
     data = preprocess(_flatten_2d(labels, tracks, frames, where, category), PREPROCESS_IOU)
@@ -390,7 +442,8 @@ def _flatten_3d(labels: list[kitti.SeqLabels], tracks: list[kitti.SeqTracks], fr
         distractor = lab.neighbour | (lab.occluded > MAX_OCCLUSION) | (lab.truncated > MAX_TRUNCATION)
         dc = lab.dc_frame < frames[s]
         parts.append(dict(
-            gt_frame=lab.frame + bounds[s], gt_seq_id=lab.track_id + s * _SEQ_ID_SPAN, gt_distractor=distractor,
+            gt_frame=lab.frame + bounds[s], gt_seq_id=lab.track_id + s * _SEQ_ID_SPAN,
+            gt_distractor=distractor,
             gt_box=kitti.camera_to_tracking_boxes(lab.hwl, lab.xyz, lab.rot_y),
             trk_frame=trk.frame + bounds[s], trk_seq_id=trk.track_id + s * _SEQ_ID_SPAN,
             trk_box2d=trk.box2d, trk_removable=trk.neighbour,
@@ -443,5 +496,6 @@ def format_summary(summary: dict, title: str) -> str:
     """One table row of ``hota.summary`` output under a title."""
     keys = hota_lib.SUMMARY_KEYS
     header = " ".join(f"{k:>7}" for k in keys)
-    cells = " ".join(f"{summary[k]:7d}" if isinstance(summary[k], int) else f"{summary[k]:7.2f}" for k in keys)
+    cells = " ".join(f"{summary[k]:7d}" if isinstance(summary[k], int) else f"{summary[k]:7.2f}"
+                     for k in keys)
     return f"{title}\n{header}\n{cells}"

@@ -38,14 +38,15 @@ def _layout(case, work):
     os.makedirs(data)
     lines = []
     for seq, num_frames in case["seqmap"]:
-        shutil.copyfile(os.path.join(case["labels"], seq + ".txt"), os.path.join(gt, "label_02", seq + ".txt"))
+        name = seq + ".txt"
+        shutil.copyfile(os.path.join(case["labels"], name), os.path.join(gt, "label_02", name))
         src = os.path.join(case["results"], seq + ".txt")
         dst = os.path.join(data, seq + ".txt")
         if os.path.isfile(src):
             shutil.copyfile(src, dst)
         else:
             open(dst, "w").close()
-        lines.append("%s empty 000000 %06d" % (seq, int(num_frames)))
+        lines.append(f"{seq} empty 000000 {int(num_frames):06d}")
     with open(os.path.join(gt, "evaluate_tracking.seqmap." + SPLIT), "w") as f:
         f.write("\n".join(lines) + "\n")
     return gt, os.path.join(work, "trackers")
@@ -101,7 +102,7 @@ def main(cases_path, out_path):
         try:
             out[case["name"]] = run_case(case)
         except Exception as err:  # noqa: BLE001 - the reference's failure is a result to compare
-            out[case["name"]] = {"error": "%s: %s" % (type(err).__name__, err)}
+            out[case["name"]] = {"error": f"{type(err).__name__}: {err}"}
     with open(out_path, "w") as f:
         json.dump(out, f)
 
