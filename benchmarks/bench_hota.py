@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     root = default_root()
-    seqmap = [[s, kitti_hota.num_frames(root, s, kitti_hota.read_labels(root, s).frame)]
+    seqmap = [[s, kitti_hota.num_frames(root, s)]
               for s in kitti_hota.kitti.resolve_sequences(root, "val")[1]]
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

@@ -1,4 +1,4 @@
-"""Shared test settings: CPU JAX, paths to the optional data and the devkit venv."""
+"""Shared test settings: CPU JAX, paths to the optional data, the devkit and TrackEval venvs."""
 
 import os
 from pathlib import Path
@@ -35,4 +35,18 @@ def devkit_python() -> Path:
         if os.environ.get("CI"):
             pytest.fail(f"nuscenes-devkit venv not found at {py} (set MMOT_NUSC_PYTHON)")
         pytest.skip(f"nuscenes-devkit venv not found at {py}")
+    return py
+
+
+def trackeval_python_path() -> Path:
+    return Path(os.environ.get("MMOT_TRACKEVAL_PYTHON", REPO / ".venv-trackeval" / "bin" / "python"))
+
+
+@pytest.fixture(scope="session")
+def trackeval_python() -> Path:
+    py = trackeval_python_path()
+    if not py.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"TrackEval venv not found at {py} (set MMOT_TRACKEVAL_PYTHON)")
+        pytest.skip(f"TrackEval venv not found at {py}")
     return py

@@ -215,10 +215,13 @@ def _seqmap_frames(root: str) -> dict[str, int]:
     return frames
 
 
-def num_frames(root: Path, seq: str, label_frames: np.ndarray) -> int:
+def num_frames(root: Path, seq: str) -> int:
     """Frames of a sequence: its seqmap line's last field; without one, the last labelled frame + 1."""
-    fallback = int(label_frames.max()) + 1 if label_frames.size else 0
-    return _seqmap_frames(str(root.resolve())).get(seq, fallback)
+    frames = _seqmap_frames(str(root.resolve()))
+    if seq in frames:
+        return frames[seq]
+    labelled = read_labels(root, seq).frame
+    return int(labelled.max()) + 1 if labelled.size else 0
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -397,6 +400,27 @@ def _load_results(results_dir: str | os.PathLike, seqs: list[str], allow_missing
 _EMPTY_ROWS = KittiRows(*(np.zeros(0, np.int64) for _ in range(5)), np.zeros((0, 4)), np.zeros(0, np.int64))
 
 
+def match_inputs_2d(results_dir: str | os.PathLike, root: str | os.PathLike | None = None,
+                    seqs: Sequence[str] | str | None = None, category: str = "Car",
+                    allow_missing: bool = True) -> tuple[hota_lib.MatchInputs, list[str]]:
+    """The detections the metrics see under the 2D protocol, and the sequences without a result file.
+
+    Args as ``evaluate_2d``.
+    """
+    if category not in CLASSES_2D:
+        raise InputError(f"KITTI 2D protocol: category {category!r}; TrackEval's Kitti2DBox evaluates "
+                         f"{sorted(CLASSES_2D)}")
+    base, seq_list = kitti.resolve_sequences(root, seqs)
+    labels = [read_labels(base, s, category) for s in seq_list]
+    frames = [num_frames(base, s) for s in seq_list]
+    cls_id = (CLASS_IDS[CLASSES_2D[category][0]],)
+    tracks, missing = _load_results(results_dir, seq_list, allow_missing,
+                                    lambda p: read_rows(p, RESULT_COLUMNS, cls_id))
+    tracks = [_EMPTY_ROWS if t is None else t for t in tracks]
+    where = [str(Path(results_dir) / f"{s}.txt") for s in seq_list]
+    return preprocess(_flatten_2d(labels, tracks, frames, where, category), PREPROCESS_IOU), missing
+
+
 def evaluate_2d(results_dir: str | os.PathLike, root: str | os.PathLike | None = None,
                 seqs: Sequence[str] | str | None = None, category: str = "Car",
                 allow_missing: bool = True) -> dict:
@@ -412,19 +436,7 @@ def evaluate_2d(results_dir: str | os.PathLike, root: str | os.PathLike | None =
       {"HOTA": {...}, "CLEAR": {...}, "Identity": {...}} (``hota.evaluate``, fractions and
       per-alpha arrays) plus "summary" (``hota.summary``, percent) and "missing_sequences".
     """
-    if category not in CLASSES_2D:
-        raise InputError(f"KITTI 2D protocol: category {category!r}; TrackEval's Kitti2DBox evaluates "
-                         f"{sorted(CLASSES_2D)}")
-    base, seq_list = kitti.resolve_sequences(root, seqs)
-    labels = [read_labels(base, s, category) for s in seq_list]
-    frames = [num_frames(base, s, read_labels(base, s).frame if s not in _seqmap_frames(str(base.resolve()))
-                         else lab.frame) for s, lab in zip(seq_list, labels, strict=True)]
-    cls_id = (CLASS_IDS[CLASSES_2D[category][0]],)
-    tracks, missing = _load_results(results_dir, seq_list, allow_missing,
-                                    lambda p: read_rows(p, RESULT_COLUMNS, cls_id))
-    tracks = [_EMPTY_ROWS if t is None else t for t in tracks]
-    where = [str(Path(results_dir) / f"{s}.txt") for s in seq_list]
-    data = preprocess(_flatten_2d(labels, tracks, frames, where, category), PREPROCESS_IOU)
+    data, missing = match_inputs_2d(results_dir, root, seqs, category, allow_missing)
     return _report(hota_lib.evaluate(data, hota_lib.CLEAR_THRESHOLD), missing)
 
 
@@ -470,6 +482,21 @@ def _flatten_3d(labels: list[kitti.SeqLabels], tracks: list[kitti.SeqTracks], fr
     )
 
 
+def match_inputs_3d(results_dir: str | os.PathLike, root: str | os.PathLike | None = None,
+                    seqs: Sequence[str] | str | None = None, category: str = "Car",
+                    allow_missing: bool = True,
+                    threshold: float = THRESHOLD_3D) -> tuple[hota_lib.MatchInputs, list[str]]:
+    """The detections the metrics see under the 3D variant, and the sequences without a result file."""
+    base, seq_list = kitti.resolve_sequences(root, seqs)
+    labels = [kitti.load_labels(base, s, category) for s in seq_list]
+    frames = [num_frames(base, s) for s in seq_list]
+    tracks, missing = _load_results(results_dir, seq_list, allow_missing,
+                                    lambda p: kitti.load_result_file(p, category))
+    tracks = [kitti.SeqTracks.empty() if t is None else t for t in tracks]
+    where = [str(Path(results_dir) / f"{s}.txt") for s in seq_list]
+    return preprocess(_flatten_3d(labels, tracks, frames, where), threshold), missing
+
+
 def evaluate_3d(results_dir: str | os.PathLike, root: str | os.PathLike | None = None,
                 seqs: Sequence[str] | str | None = None, category: str = "Car",
                 allow_missing: bool = True, threshold: float = THRESHOLD_3D) -> dict:
@@ -478,14 +505,7 @@ def evaluate_3d(results_dir: str | os.PathLike, root: str | os.PathLike | None =
     Args and Returns as ``evaluate_2d`` (category also "Cyclist"); threshold: 3D IoU of the step-2
     matching and of CLEAR / Identity.
     """
-    base, seq_list = kitti.resolve_sequences(root, seqs)
-    labels = [kitti.load_labels(base, s, category) for s in seq_list]
-    frames = [num_frames(base, s, lab.frame) for s, lab in zip(seq_list, labels, strict=True)]
-    tracks, missing = _load_results(results_dir, seq_list, allow_missing,
-                                    lambda p: kitti.load_result_file(p, category))
-    tracks = [kitti.SeqTracks.empty() if t is None else t for t in tracks]
-    where = [str(Path(results_dir) / f"{s}.txt") for s in seq_list]
-    data = preprocess(_flatten_3d(labels, tracks, frames, where), threshold)
+    data, missing = match_inputs_3d(results_dir, root, seqs, category, allow_missing, threshold)
     return _report(hota_lib.evaluate(data, threshold), missing)
 
 

@@ -1,18 +1,24 @@
-"""Reference KITTI 2D-box tracking metrics computed by TrackEval's own code (run in .venv-trackeval).
+"""Reference tracking metrics computed by TrackEval's own code (run in .venv-trackeval).
 
 Usage: python kitti2d_reference.py CASES.json OUT.json
 
-CASES.json: [{"name", "labels": folder of <seq>.txt KITTI label files, "results": folder of <seq>.txt
-tracker files (a sequence without one is given an empty file), "seqmap": [[seq, num_frames], ...],
-"classes": ["car", "pedestrian"]}, ...].
+CASES.json: a list of cases of two kinds.
+* KITTI 2D boxes: {"name", "labels": folder of <seq>.txt KITTI label files, "results": folder of
+  <seq>.txt tracker files (a sequence without one is given an empty file), "seqmap":
+  [[seq, num_frames], ...], "classes": ["car", "pedestrian"]}.  The case's files are laid out as
+  TrackEval's ``Kitti2DBox`` dataset expects (``gt/label_02/<seq>.txt``,
+  ``gt/evaluate_tracking.seqmap.val``, ``trackers/<name>/data/<seq>.txt``) and
+  ``trackeval.Evaluator.evaluate`` runs HOTA, CLEAR and Identity on them.
+* Preprocessed data: {"name", "kind": "metrics", "sequences": [{"num_gt_ids", "num_tracker_ids",
+  "gt_ids": [[id, ...] per frame], "tracker_ids": [...], "similarity": [[[row], ...] per frame]}]}.
+  Each sequence goes through the metrics' ``eval_sequence`` and the results through their
+  ``combine_sequences`` (what the Evaluator does after a dataset's preprocessing).
 OUT.json: {name: {"classes": {cls: {"HOTA": {...}, "CLEAR": {...}, "Identity": {...}}}, "seconds"}}
-with the combined-sequence results at full precision (arrays over alpha as lists), or
-{name: {"error": "..."}}.
+(a "metrics" case has the one class "all") with the combined-sequence results at full precision
+(arrays over alpha as lists), or {name: {"error": "..."}}.  ``seconds`` is the wall time of the
+evaluation alone (no import, no file layout).
 
-Everything is TrackEval's, unmodified: the case's files are laid out as its ``Kitti2DBox`` dataset
-expects (``gt/label_02/<seq>.txt``, ``gt/evaluate_tracking.seqmap.val``,
-``trackers/<name>/data/<seq>.txt``) and ``trackeval.Evaluator.evaluate`` runs HOTA, CLEAR and
-Identity on them. ``seconds`` is the wall time of that call alone (no import, no file layout).
+Everything is TrackEval's, unmodified.
 """
 
 import contextlib
@@ -74,8 +80,7 @@ def run_case(case):
             "CLASSES_TO_EVAL": list(case["classes"]), "SPLIT_TO_EVAL": SPLIT, "PRINT_CONFIG": False,
             "OUTPUT_FOLDER": os.path.join(work, "out"),
         })
-        metrics = [trackeval.metrics.HOTA(), trackeval.metrics.CLEAR({"PRINT_CONFIG": False}),
-                   trackeval.metrics.Identity({"PRINT_CONFIG": False})]
+        metrics = _metrics()
         with contextlib.redirect_stdout(io.StringIO()):
             dataset = trackeval.datasets.Kitti2DBox(dataset_config)
             evaluator = trackeval.Evaluator(eval_config)
@@ -94,13 +99,42 @@ def run_case(case):
     return {"classes": classes, "seconds": seconds}
 
 
+def _metrics():
+    return [trackeval.metrics.HOTA(), trackeval.metrics.CLEAR({"PRINT_CONFIG": False}),
+            trackeval.metrics.Identity({"PRINT_CONFIG": False})]
+
+
+def run_metrics_case(case):
+    metrics = _metrics()
+    per_seq = {}
+    start = time.perf_counter()
+    for i, seq in enumerate(case["sequences"]):
+        gt_ids = [np.asarray(ids, int) for ids in seq["gt_ids"]]
+        tracker_ids = [np.asarray(ids, int) for ids in seq["tracker_ids"]]
+        sims = [np.asarray(sim, float).reshape(len(g), len(t))
+                for sim, g, t in zip(seq["similarity"], gt_ids, tracker_ids, strict=True)]
+        data = {
+            "num_timesteps": len(gt_ids), "gt_ids": gt_ids, "tracker_ids": tracker_ids,
+            "similarity_scores": sims, "num_gt_ids": seq["num_gt_ids"],
+            "num_tracker_ids": seq["num_tracker_ids"], "num_gt_dets": sum(len(g) for g in gt_ids),
+            "num_tracker_dets": sum(len(t) for t in tracker_ids), "seq": str(i),
+        }
+        per_seq[str(i)] = {m.get_name(): m.eval_sequence(data) for m in metrics}
+    combined = {m.get_name(): m.combine_sequences({k: v[m.get_name()] for k, v in per_seq.items()})
+                for m in metrics}
+    seconds = time.perf_counter() - start
+    plain = {name: {k: _plain(v) for k, v in res.items()} for name, res in combined.items()}
+    return {"classes": {"all": plain}, "seconds": seconds}
+
+
 def main(cases_path, out_path):
     with open(cases_path) as f:
         cases = json.load(f)
     out = {}
     for case in cases:
         try:
-            out[case["name"]] = run_case(case)
+            run = run_metrics_case if case.get("kind") == "metrics" else run_case
+            out[case["name"]] = run(case)
         except Exception as err:  # noqa: BLE001 - the reference's failure is a result to compare
             out[case["name"]] = {"error": f"{type(err).__name__}: {err}"}
     with open(out_path, "w") as f:
