@@ -12,7 +12,8 @@ CASES.json: a list of cases of two kinds.
 * Preprocessed data: {"name", "kind": "metrics", "sequences": [{"num_gt_ids", "num_tracker_ids",
   "gt_ids": [[id, ...] per frame], "tracker_ids": [...], "similarity": [[[row], ...] per frame]}]}.
   Each sequence goes through the metrics' ``eval_sequence`` and the results through their
-  ``combine_sequences`` (what the Evaluator does after a dataset's preprocessing).
+  ``combine_sequences`` (what the Evaluator does after a dataset's preprocessing); an optional
+  "threshold" is CLEAR's and Identity's THRESHOLD (default 0.5).
 OUT.json: {name: {"classes": {cls: {"HOTA": {...}, "CLEAR": {...}, "Identity": {...}}}, "seconds"}}
 (a "metrics" case has the one class "all") with the combined-sequence results at full precision
 (arrays over alpha as lists), or {name: {"error": "..."}}.  ``seconds`` is the wall time of the
@@ -99,13 +100,13 @@ def run_case(case):
     return {"classes": classes, "seconds": seconds}
 
 
-def _metrics():
-    return [trackeval.metrics.HOTA(), trackeval.metrics.CLEAR({"PRINT_CONFIG": False}),
-            trackeval.metrics.Identity({"PRINT_CONFIG": False})]
+def _metrics(threshold=0.5):
+    config = {"THRESHOLD": threshold, "PRINT_CONFIG": False}
+    return [trackeval.metrics.HOTA(), trackeval.metrics.CLEAR(config), trackeval.metrics.Identity(config)]
 
 
 def run_metrics_case(case):
-    metrics = _metrics()
+    metrics = _metrics(case.get("threshold", 0.5))
     per_seq = {}
     start = time.perf_counter()
     for i, seq in enumerate(case["sequences"]):
