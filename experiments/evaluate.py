@@ -4,6 +4,9 @@
         hydra.run.dir=OUT
         -> OUT/metrics.json {"0.25": {sAMOTA, AMOTA, AMOTP, MOTA, MOTP, IDS, FRAG, FP, FN, ...}, "0.5": ...,
            "0.7": ...} (AB3DMOT protocol, percentages in [0, 100])
+    python experiments/evaluate.py data=kitti ... metrics=[clear3d,hota2d,hota3d]
+        -> the same plus "hota2d" (TrackEval's Kitti2DBox: the leaderboard's HOTA) and "hota3d" (its
+           steps on 3D IoU): {HOTA, DetA, AssA, DetRe, DetPr, AssRe, AssPr, LocA, MOTA, MOTP, IDSW, IDF1}
     python experiments/evaluate.py data=nuscenes_json data.gt=GT.json results=PRED.json hydra.run.dir=OUT
         -> OUT/metrics.json {"overall": {...}, "per_class": {class: {...}}} (nuscenes-devkit names)
 """
@@ -29,7 +32,7 @@ def _required_path(value: str | None, key: str) -> Path:
     return Path(to_absolute_path(str(value)))
 
 
-def _evaluate_kitti(cfg: DictConfig) -> tuple[dict, str]:
+def _evaluate_kitti_clear3d(cfg: DictConfig) -> tuple[dict, str]:
     from mmot_jax.metrics import kitti
 
     results_dir = _required_path(cfg.results_dir, "results_dir")
@@ -54,6 +57,32 @@ def _evaluate_kitti(cfg: DictConfig) -> tuple[dict, str]:
         thr: {k: v for k, v in row.items() if k != "missing_sequences"} for thr, row in metrics.items()
     }
     return numeric, text
+
+
+KITTI_METRICS = ("clear3d", "hota2d", "hota3d")
+
+
+def _evaluate_kitti(cfg: DictConfig) -> tuple[dict, str]:
+    """The KITTI metrics listed in ``cfg.metrics``: clear3d at the top level, HOTA protocols by name."""
+    from mmot_jax.metrics import kitti_hota
+
+    names = [str(m) for m in cfg.metrics]
+    if not names or any(m not in KITTI_METRICS for m in names):
+        raise InputError(f"metrics={names}: expected a non-empty list of {list(KITTI_METRICS)}")
+    numeric, texts = {}, []
+    if "clear3d" in names:
+        numeric, text = _evaluate_kitti_clear3d(cfg)
+        texts.append(text)
+    hota_names = [m for m in names if m != "clear3d"]
+    if hota_names:
+        results_dir = _required_path(cfg.results_dir, "results_dir")
+        root = to_absolute_path(str(cfg.data.root)) if cfg.data.get("root") else None
+        seqs = [str(s) for s in cfg.data.sequences] if cfg.data.get("sequences") else str(cfg.data.split)
+        rows, text = kitti_hota.evaluate_named(hota_names, results_dir, root, seqs, str(cfg.data.category),
+                                               bool(cfg.allow_missing))
+        numeric.update(rows)
+        texts.append(text)
+    return numeric, "\n".join(texts)
 
 
 def _read_json(path: Path, what: str) -> dict:

@@ -125,3 +125,39 @@ def test_nuscenes_branch_writes_the_library_table(tmp_path):
     assert metrics == json.loads(json.dumps(nuscenes.evaluate(pred, gt).to_json()))
     assert set(metrics) == {"overall", "per_class"}
     assert metrics["per_class"]["car"]["ids"] == 0
+
+
+HOTA_KEYS = {"HOTA", "DetA", "AssA", "DetRe", "DetPr", "AssRe", "AssPr", "LocA",
+             "MOTA", "MOTP", "IDSW", "IDF1"}
+
+
+def test_kitti_hota_metrics_keys(kitti_dir, tmp_path):
+    if not REFERENCE.is_dir():
+        pytest.skip(f"reference results not found at {REFERENCE}")
+    out = tmp_path / "out"
+    proc = _run(
+        ["data=kitti", "data.split=val", "data.category=Car", f"results_dir={REFERENCE}",
+         "metrics=[clear3d,hota2d,hota3d]", f"hydra.run.dir={out}"],
+        kitti_dir,
+    )
+    assert proc.returncode == 0, proc.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert sorted(metrics) == sorted([*OFFICIAL, "hota2d", "hota3d"])
+    for name in ("hota2d", "hota3d"):
+        assert set(metrics[name]) == HOTA_KEYS
+        assert isinstance(metrics[name]["IDSW"], int)
+        assert all(0.0 < metrics[name][k] <= 100.0 for k in HOTA_KEYS - {"IDSW", "MOTA"})
+    assert metrics["0.25"]["MOTA"] == pytest.approx(OFFICIAL["0.25"]["MOTA"], abs=0.01)  # clear3d unchanged
+    assert "hota2d (2D boxes" in proc.stdout and "hota3d (3D IoU variant" in proc.stdout
+
+
+@pytest.mark.parametrize("args,message", [
+    (["metrics=[hota4d]"], "metrics=['hota4d']"),
+    (["metrics=[hota2d]", "data.category=Cyclist"], "Kitti2DBox"),
+])
+def test_kitti_hota_bad_arguments(kitti_dir, tmp_path, args, message):
+    res = tmp_path / "res"
+    res.mkdir()
+    proc = _run(["data=kitti", f"results_dir={res}", *args, f"hydra.run.dir={tmp_path / 'out'}"], kitti_dir)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and message in proc.stderr

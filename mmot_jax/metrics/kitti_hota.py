@@ -510,6 +510,8 @@ def evaluate_3d(results_dir: str | os.PathLike, root: str | os.PathLike | None =
 
 
 PROTOCOLS = {"hota2d": evaluate_2d, "hota3d": evaluate_3d}
+PROTOCOL_LABELS = {"hota2d": "2D boxes, TrackEval Kitti2DBox",
+                   "hota3d": "3D IoU variant, not the leaderboard's"}
 
 
 def format_summary(summary: dict, title: str) -> str:
@@ -519,3 +521,25 @@ def format_summary(summary: dict, title: str) -> str:
     cells = " ".join(f"{summary[k]:7d}" if isinstance(summary[k], int) else f"{summary[k]:7.2f}"
                      for k in keys)
     return f"{title}\n{header}\n{cells}"
+
+
+def evaluate_named(names: Sequence[str], results_dir: str | os.PathLike, root: str | os.PathLike | None,
+                   seqs: Sequence[str] | str | None, category: str,
+                   allow_missing: bool = True) -> tuple[dict[str, dict], str]:
+    """The leaderboard figures of the protocols in ``names`` ("hota2d", "hota3d") and a printable table.
+
+    Returns:
+      ({name: ``hota.summary`` dict (percent; IDSW a count)}, text).
+    """
+    unknown = [n for n in names if n not in PROTOCOLS]
+    if unknown:
+        raise InputError(f"metrics: unknown KITTI HOTA protocol(s) {unknown}; expected {sorted(PROTOCOLS)}")
+    out, lines = {}, []
+    for name in names:
+        res = PROTOCOLS[name](results_dir, root, seqs, category, allow_missing)
+        out[name] = res["summary"]
+        label = PROTOCOL_LABELS[name]
+        lines.append(format_summary(res["summary"], f"{name} ({label}), {category}"))
+        if res["missing_sequences"]:
+            lines.append(f"missing result files (evaluated as empty): {res['missing_sequences']}")
+    return out, "\n".join(lines)
