@@ -428,17 +428,21 @@ def test_protocol_steps_on_a_hand_case(tiny_root, tmp_path):
     assert (clear["CLR_TP"], clear["CLR_FP"], clear["CLR_FN"]) == (1, 1, 9)
 
 
-def test_tabs_and_blank_lines_are_read_line_by_line(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
-    a.mkdir()
-    b.mkdir()
+@pytest.mark.parametrize("class_ids", [None, (1,)])
+def test_any_whitespace_reads_as_single_spaces(tmp_path, class_ids):
     rows = ["0 7 Car 0 0 0 10 200 300 340 1 1 1 1 1 1 1 0.5",
-            "1 7 Car 0 0 0 12 201 302 341 1 1 1 1 1 1 1 0.5"]
-    (a / "0012.txt").write_text("\n".join(rows) + "\n")
-    (b / "0012.txt").write_text("\n\n" + rows[0].replace(" ", "\t", 3) + "\n  \n" + rows[1] + "  \n")
-    got = [kitti_hota.read_rows(p / "0012.txt") for p in (a, b)]
-    np.testing.assert_array_equal(got[0].box2d, got[1].box2d)
-    np.testing.assert_array_equal(got[1].line, [3, 5])
+            "0 8 Pedestrian 0 0 0 1 2 3 40 1 1 1 1 1 1 1 0.5",
+            "1 7 car 0 0 0 12 201 302 341 1 1 1 1 1 1 1 0.5"]
+    spaced = tmp_path / "spaced.txt"
+    spaced.write_text("\n".join(rows) + "\n")
+    odd = tmp_path / "odd.txt"  # tabs, blank lines, leading / trailing / double spaces, CRLF
+    odd.write_text("\n\n" + rows[0].replace(" ", "\t", 3) + "\n  \n " + rows[1].replace(" ", "  ", 2)
+                   + "\r\n" + rows[2] + "  \n")
+    got = [kitti_hota.read_rows(p, kitti_hota.RESULT_COLUMNS, class_ids) for p in (spaced, odd)]
+    for field in ("frame", "track_id", "class_id", "box2d"):
+        np.testing.assert_array_equal(getattr(got[0], field), getattr(got[1], field))
+    np.testing.assert_array_equal(got[1].line, [3, 5, 6] if class_ids is None else [3, 6])
+    np.testing.assert_array_equal(got[0].class_id, [1, 4, 1] if class_ids is None else [1, 1])
 
 
 def test_2d_protocol_refuses_cyclist(tiny_root, tmp_path):

@@ -83,28 +83,64 @@ class KittiRows:
         return KittiRows(*(getattr(self, f.name)[keep] for f in dataclasses.fields(self)))
 
 
-def _tokens(text: str, columns: Sequence[int], path: Path) -> tuple[list[str], int, np.ndarray]:
-    """All tokens of a file, its column count and the line number of each row.
+# Within a line of a single-spaced file the only separator is one space (see ``_rows_fast``).
+_NOT_SINGLE_SPACED = ("\t", "\x1f", "  ")
 
-    Fast path: tokens separated by single spaces (as KITTI's tools write them): a line with
-    ``ncols - 1`` spaces and no other separator holds at most ``ncols`` tokens, so if every line
-    does and the total is ``ncols`` per line, every line holds exactly ``ncols``.  Anything else is
-    split line by line.
+
+def _class_ids(types: Sequence[str], line: np.ndarray, path: Path, strict: bool = True) -> np.ndarray | None:
+    """``CLASS_IDS`` of type tokens (any case); if one is unknown: InputError naming its line, or None."""
+    lookup = {name: CLASS_IDS.get(name.lower(), -1) for name in set(types)}
+    class_id = np.fromiter(map(lookup.__getitem__, types), np.int64, len(types))
+    if np.any(class_id < 0):
+        if not strict:
+            return None
+        first = int(np.argmax(class_id < 0))
+        raise InputError(f"{path}: line {line[first]}: unknown type {types[first]!r}; expected one of "
+                         f"{sorted(CLASS_IDS)} (any case)")
+    return class_id
+
+
+def _line_numbers(lines: list[str], num_nonempty: int) -> np.ndarray:
+    line = np.arange(1, len(lines) + 1)
+    return line if num_nonempty == len(lines) else line[np.asarray(list(map(bool, lines)), bool)]
+
+
+def _rows_fast(text: str, columns: Sequence[int], class_ids: Sequence[int] | None, path: Path):
+    """(tokens of the kept rows, column count, line numbers, class ids) of a single-spaced file, else None.
+
+    Tokens separated by single spaces (as KITTI's tools write them): a kept line with ``ncols - 1``
+    spaces, no other whitespace and no empty token holds exactly ``ncols`` tokens.  Only the kept
+    rows are split and checked; anything unexpected (a type not found third on its line, other
+    whitespace) returns None, for ``_rows_slow`` to read or to report.
     """
     lines = text.splitlines()
-    tokens = text.split()
-    num = len(lines) - lines.count("")
-    # ASCII without tab or unit separator: a space is the only separator within a line.
-    single_spaced = text.isascii() and "\t" not in text and "\x1f" not in text
-    for ncols in columns:
-        if not single_spaced or len(tokens) != ncols * num:
-            continue
-        spaces = map(str.count, filter(None, lines), itertools.repeat(" "))
-        if all(map((ncols - 1).__eq__, spaces)):
-            line = np.arange(1, len(lines) + 1)
-            if num < len(lines):
-                line = line[np.asarray(list(map(bool, lines)), bool)]
-            return tokens, ncols, line
+    nonempty = list(filter(None, lines))
+    try:
+        types = [ln.split(" ", 3)[_COL_TYPE] for ln in nonempty]
+    except IndexError:
+        return None
+    line = _line_numbers(lines, len(nonempty))
+    class_id = _class_ids(types, line, path, strict=False)
+    if class_id is None:
+        return None
+    kept = nonempty
+    if class_ids is not None:
+        rows = np.flatnonzero(np.isin(class_id, class_ids))
+        kept, line, class_id = _gather(nonempty, rows), line[rows], class_id[rows]
+    if not kept:
+        return [], columns[0], line, class_id
+    joined = " ".join(kept)
+    if not joined.isascii() or any(s in joined for s in _NOT_SINGLE_SPACED) or " " in (joined[0], joined[-1]):
+        return None
+    ncols = kept[0].count(" ") + 1
+    if ncols not in columns or not all(map((ncols - 1).__eq__, map(str.count, kept, itertools.repeat(" ")))):
+        return None
+    return joined.split(" "), ncols, line, class_id
+
+
+def _rows_slow(text: str, columns: Sequence[int], class_ids: Sequence[int] | None, path: Path):
+    """``_rows_fast`` for any whitespace, every line checked; InputError naming a bad line."""
+    lines = text.splitlines()
     rows = [ln.split() for ln in lines]
     lengths = np.fromiter(map(len, rows), np.int64, len(rows))
     line = np.flatnonzero(lengths > 0) + 1
@@ -115,14 +151,19 @@ def _tokens(text: str, columns: Sequence[int], path: Path) -> tuple[list[str], i
         first = int(np.argmax(bad))
         raise InputError(f"{path}: line {line[first]}: expected {' or '.join(map(str, columns))} columns "
                          f"(the same in every line), got {lengths[first]}")
-    return list(itertools.chain.from_iterable(rows)), ncols, line
+    rows = [r for r in rows if r]
+    class_id = _class_ids([r[_COL_TYPE] for r in rows], line, path)
+    if class_ids is not None:
+        keep = np.flatnonzero(np.isin(class_id, class_ids))
+        rows, line, class_id = [rows[i] for i in keep.tolist()], line[keep], class_id[keep]
+    return list(itertools.chain.from_iterable(rows)), ncols, line, class_id
 
 
-def _gather(items: list[str], index: np.ndarray) -> list[str] | tuple[str, ...]:
+def _gather(items: list[str], index: np.ndarray) -> list[str]:
     """items[index] for a list (one C-level call)."""
     if index.size < 2:
         return [items[i] for i in index.tolist()]
-    return operator.itemgetter(*index.tolist())(items)
+    return list(operator.itemgetter(*index.tolist())(items))
 
 
 def _bad_float(tokens: list[str]) -> int:
@@ -134,6 +175,20 @@ def _bad_float(tokens: list[str]) -> int:
     return -1
 
 
+def _column(tokens: list[str], integer: bool, line: np.ndarray, path: Path) -> np.ndarray:
+    """Numbers of one column, float64; integer columns read as integers when every token is one."""
+    if integer:
+        try:
+            return np.array(tokens, dtype=np.int64).astype(np.float64)
+        except (ValueError, OverflowError):
+            pass  # TrackEval's int(float(token)) of a token like "1.0": read as a float below
+    try:
+        return np.fromiter(map(float, tokens), np.float64, len(tokens))
+    except ValueError:
+        first = _bad_float(tokens)
+        raise InputError(f"{path}: line {line[first]}: non-numeric token {tokens[first]!r}") from None
+
+
 def read_rows(path: str | os.PathLike, columns: Sequence[int] = RESULT_COLUMNS,
               class_ids: Sequence[int] | None = None) -> KittiRows:
     """Parse a KITTI tracking label or result file (space separated, one box per line).
@@ -141,8 +196,8 @@ def read_rows(path: str | os.PathLike, columns: Sequence[int] = RESULT_COLUMNS,
     Args:
       path: the file.
       columns: the allowed column counts.
-      class_ids: keep only rows of these ``CLASS_IDS`` values (None = all); the numbers of the
-        other rows are not read.
+      class_ids: keep only rows of these ``CLASS_IDS`` values (None = all); the other rows need a
+        known type only, their numbers are not read.
     Raises InputError (file and line named) on a wrong column count, an unknown type, a non-numeric
     or non-finite value in a column the protocol reads, or a negative frame.
     """
@@ -151,27 +206,11 @@ def read_rows(path: str | os.PathLike, columns: Sequence[int] = RESULT_COLUMNS,
         text = path.read_text()
     except UnicodeDecodeError as err:
         raise InputError(f"{path}: not a text file ({err})") from None
-    flat, ncols, line = _tokens(text, columns, path)
-    num = line.size
-    types = flat[_COL_TYPE::ncols]
-    lookup = {name: CLASS_IDS.get(name.lower(), -1) for name in set(types)}
-    class_id = np.fromiter(map(lookup.__getitem__, types), np.int64, num)
-    if np.any(class_id < 0):
-        first = int(np.argmax(class_id < 0))
-        raise InputError(f"{path}: line {line[first]}: unknown type {types[first]!r}; expected one of "
-                         f"{sorted(CLASS_IDS)} (any case)")
-    rows = None
-    if class_ids is not None:
-        rows = np.flatnonzero(np.isin(class_id, class_ids))
-        class_id, line, num = class_id[rows], line[rows], rows.size
-    table = np.empty((num, len(_COLUMNS)))
+    parsed = _rows_fast(text, columns, class_ids, path) or _rows_slow(text, columns, class_ids, path)
+    flat, ncols, line, class_id = parsed
+    table = np.empty((line.size, len(_COLUMNS)))
     for j, col in enumerate(_COLUMNS):
-        tokens = flat[col::ncols] if rows is None else _gather(flat, rows * ncols + col)
-        try:
-            table[:, j] = np.fromiter(map(float, tokens), np.float64, num)
-        except ValueError:
-            first = _bad_float(tokens)
-            raise InputError(f"{path}: line {line[first]}: non-numeric token {tokens[first]!r}") from None
+        table[:, j] = _column(flat[col::ncols], j < 4, line, path)
     finite = np.all(np.isfinite(table), axis=1)
     if not np.all(finite):
         raise InputError(f"{path}: line {line[np.argmin(finite)]}: non-finite value")
