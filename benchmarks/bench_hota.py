@@ -9,8 +9,10 @@ given).  Both evaluators go from files to metrics for one class: TrackEval's ``E
 (``tests/trackeval_scripts/kitti2d_reference.py`` in ``MMOT_TRACKEVAL_PYTHON``, default
 ``.venv-trackeval/bin/python``; its own timer, no import or file layout) and
 ``mmot_jax.metrics.kitti_hota.evaluate_2d``, cold (label files parsed) and warm (labels cached, the
-result files parsed).  Each figure is the best of ``--repeats`` runs, taken alternately.  Prints one
-JSON line with the seconds, the ratios and the largest difference of any figure.
+result files parsed).  Each figure is the best of ``--repeats`` runs, taken alternately, as wall
+time and as process CPU time (the steadier one on a shared machine: both evaluators are
+single-threaded).  Prints one JSON line with the seconds, the ratios and the largest difference of
+any figure.
 """
 
 from __future__ import annotations
@@ -56,6 +58,13 @@ def run_trackeval(cases: list[dict], work: Path) -> dict:
     return json.loads(out_path.read_text())
 
 
+def _timed(fn):
+    """(result, (wall seconds, process CPU seconds))."""
+    start, cpu = time.perf_counter(), time.process_time()
+    result = fn()
+    return result, (time.perf_counter() - start, time.process_time() - cpu)
+
+
 def max_difference(ours: dict, theirs: dict) -> float:
     worst = 0.0
     for family in ("HOTA", "CLEAR", "Identity"):
@@ -80,6 +89,7 @@ def main() -> None:
         results = {c: Path(given[c]) if given[c] else make_results(c, work / c) for c in CATEGORIES}
         cases = [{"name": c, "labels": str(root / "labels"), "results": str(results[c]), "seqmap": seqmap,
                   "classes": [c.lower()]} for c in CATEGORIES]
+        # [wall, cpu] seconds per run
         theirs = {c: [] for c in CATEGORIES}
         cold = {c: [] for c in CATEGORIES}
         warm = {c: [] for c in CATEGORIES}
@@ -87,23 +97,24 @@ def main() -> None:
         for _ in range(args.repeats):
             ref = run_trackeval(cases, work)
             for c in CATEGORIES:
-                theirs[c].append(ref[c]["seconds"])
+                theirs[c].append((ref[c]["seconds"], ref[c]["cpu_seconds"]))
                 kitti_hota._labels_cached.cache_clear()
-                start = time.perf_counter()
-                ours[c] = kitti_hota.evaluate_2d(results[c], root, "val", c)
-                cold[c].append(time.perf_counter() - start)
-                start = time.perf_counter()
-                kitti_hota.evaluate_2d(results[c], root, "val", c)
-                warm[c].append(time.perf_counter() - start)
+                ours[c], seconds = _timed(lambda c=c: kitti_hota.evaluate_2d(results[c], root, "val", c))
+                cold[c].append(seconds)
+                warm[c].append(_timed(lambda c=c: kitti_hota.evaluate_2d(results[c], root, "val", c))[1])
         record = {"name": "kitti_hota2d_val", "device": f"cpu ({platform.processor() or platform.machine()})",
                   "cpu_count": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2),
                   "repeats": args.repeats}
         for c in CATEGORIES:
-            t_ref, t_cold, t_warm = min(theirs[c]), min(cold[c]), min(warm[c])
+            t_ref, t_cold, t_warm = (np.min(np.asarray(t), axis=0) for t in (theirs[c], cold[c], warm[c]))
             record[c] = {
-                "trackeval_seconds": round(t_ref, 3), "mmot_cold_seconds": round(t_cold, 4),
-                "mmot_warm_seconds": round(t_warm, 4), "ratio_cold": round(t_ref / t_cold, 1),
-                "ratio_warm": round(t_ref / t_warm, 1),
+                "trackeval_seconds": round(t_ref[0], 3), "mmot_cold_seconds": round(t_cold[0], 4),
+                "mmot_warm_seconds": round(t_warm[0], 4), "ratio_cold": round(t_ref[0] / t_cold[0], 1),
+                "ratio_warm": round(t_ref[0] / t_warm[0], 1),
+                "trackeval_cpu_seconds": round(t_ref[1], 3), "mmot_cold_cpu_seconds": round(t_cold[1], 4),
+                "mmot_warm_cpu_seconds": round(t_warm[1], 4),
+                "cpu_ratio_cold": round(t_ref[1] / t_cold[1], 1),
+                "cpu_ratio_warm": round(t_ref[1] / t_warm[1], 1),
                 "max_abs_difference": max_difference(ours[c], ref[c]["classes"][c.lower()]),
                 "summary": {k: round(v, 3) for k, v in ours[c]["summary"].items()},
             }

@@ -105,6 +105,37 @@ def solve_dense(rows: np.ndarray, cols: np.ndarray, weight: np.ndarray, num_rows
     return matched
 
 
+def solve_small(rows: list[int], cols: list[int], weight: list[float], num_rows: int,
+                num_cols: int) -> list[int]:
+    """``solve_dense`` on Python lists, for a loop over many tiny problems: the matched edges' positions.
+
+    Scores every injection of the smaller side in pure Python where there are at most
+    ``MAX_CANDIDATES`` of them; otherwise the Hungarian.
+    """
+    small, large = min(num_rows, num_cols), max(num_rows, num_cols)
+    if _num_injections(small, large) > MAX_CANDIDATES:
+        matched = solve_dense(np.asarray(rows), np.asarray(cols), np.asarray(weight), num_rows, num_cols)
+        return np.flatnonzero(matched).tolist()
+    if num_rows > num_cols:
+        rows, cols = cols, rows
+    at = {(r, c): k for k, (r, c) in enumerate(zip(rows, cols, strict=True))}
+    best, best_score = (), -1.0
+    for cand in _injection_tuples(small, large):
+        score = 0.0
+        for r, c in enumerate(cand):
+            k = at.get((r, c))
+            if k is not None:
+                score += weight[k]
+        if score > best_score:
+            best, best_score = cand, score
+    return [at[(r, c)] for r, c in enumerate(best) if (r, c) in at]
+
+
+@functools.cache
+def _injection_tuples(num_small: int, num_large: int) -> tuple[tuple[int, ...], ...]:
+    return tuple(itertools.permutations(range(num_large), num_small))
+
+
 @functools.cache
 def _injections(num_small: int, num_large: int) -> np.ndarray:
     """All one-to-one maps of 0..num_small-1 into 0..num_large-1: [P, num_small]."""

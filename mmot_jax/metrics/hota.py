@@ -33,7 +33,7 @@ import dataclasses
 import numpy as np
 
 from mmot_jax.errors import InputError
-from mmot_jax.metrics.assignment import components, max_weight_matching, single_edges, solve_dense
+from mmot_jax.metrics.assignment import components, max_weight_matching, single_edges, solve_small
 
 ALPHAS = np.arange(0.05, 0.99, 0.05)  # TrackEval's array_labels: 19 values 0.05 ... 0.95
 EPS = np.finfo(float).eps  # TrackEval compares with this slack
@@ -186,13 +186,24 @@ def clear_matches(data: MatchInputs, threshold: float = CLEAR_THRESHOLD) -> np.n
         comps = components(pg[rest], pt[rest], data.num_gt, data.num_trk)
         first_edge = rest[comps.order[comps.start[:-1]]]
         by_frame = np.argsort(data.gt_frame[pg[first_edge]], kind="stable")
-        for idx, lr, lc, nr, nc in comps.problems(by_frame):
-            e = rest[idx]
-            prev = prev_gt[pg[e]]
-            kept = (prev != NO_ID) & (matched_trk_id[np.maximum(prev, 0)] == data.trk_id[pt[e]])
-            picked = e[solve_dense(lr, lc, CONTINUITY_BONUS * kept + sim[e], nr, nc)]
-            matched[picked] = True
-            matched_trk_id[pg[picked]] = data.trk_id[pt[picked]]
+        # Sequential (a frame's bonus depends on the previous frame's matches) and tiny problems:
+        # a loop over Python lists, per edge in component order.
+        e_sorted = rest[comps.order]
+        edge, gt = e_sorted.tolist(), pg[e_sorted].tolist()
+        prev, tid = prev_gt[pg[e_sorted]].tolist(), data.trk_id[pt[e_sorted]].tolist()
+        weight = sim[e_sorted].tolist()
+        local_row, local_col = comps.local_row.tolist(), comps.local_col.tolist()
+        start, num_rows, num_cols = comps.start.tolist(), comps.num_rows.tolist(), comps.num_cols.tolist()
+        trk_of = matched_trk_id.tolist()
+        picked = []
+        for c in by_frame.tolist():
+            lo, hi = start[c], start[c + 1]
+            w = [weight[k] + CONTINUITY_BONUS * (prev[k] != NO_ID and trk_of[prev[k]] == tid[k])
+                 for k in range(lo, hi)]
+            for k in solve_small(local_row[lo:hi], local_col[lo:hi], w, num_rows[c], num_cols[c]):
+                picked.append(edge[lo + k])
+                trk_of[gt[lo + k]] = tid[lo + k]
+        matched[picked] = True
     return edges[matched]
 
 

@@ -17,7 +17,7 @@ CASES.json: a list of cases of two kinds.
 OUT.json: {name: {"classes": {cls: {"HOTA": {...}, "CLEAR": {...}, "Identity": {...}}}, "seconds"}}
 (a "metrics" case has the one class "all") with the combined-sequence results at full precision
 (arrays over alpha as lists), or {name: {"error": "..."}}.  ``seconds`` is the wall time of the
-evaluation alone (no import, no file layout).
+evaluation alone (no import, no file layout), ``cpu_seconds`` its process CPU time (KITTI cases).
 
 Everything is TrackEval's, unmodified.
 """
@@ -85,9 +85,9 @@ def run_case(case):
         with contextlib.redirect_stdout(io.StringIO()):
             dataset = trackeval.datasets.Kitti2DBox(dataset_config)
             evaluator = trackeval.Evaluator(eval_config)
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             res, msg = evaluator.evaluate([dataset], metrics)
-            seconds = time.perf_counter() - start
+            seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
     status = msg["Kitti2DBox"][TRACKER]
     if status != "Success":
         return {"error": status}
@@ -97,7 +97,7 @@ def run_case(case):
               for metric in ("HOTA", "CLEAR", "Identity")}
         for cls in case["classes"]
     }
-    return {"classes": classes, "seconds": seconds}
+    return {"classes": classes, "seconds": seconds, "cpu_seconds": cpu_seconds}
 
 
 def _metrics(threshold=0.5):
