@@ -2,8 +2,8 @@
 
 Chiu, Li, Ambrus, Bohg, "Probabilistic 3D Multi-Modal, Multi-Object Tracking for Autonomous Driving",
 ICRA 2021. The public API of the tracker core is re-exported here; the data formats
-(``mmot_jax.data``), metrics (``mmot_jax.metrics.nuscenes`` / ``.kitti``) and learned modules
-(``mmot_jax.nn``) are imported from their subpackages.
+(``mmot_jax.data``), metrics (``mmot_jax.metrics.nuscenes`` / ``.kitti`` / ``.hota`` /
+``.kitti_hota``) and learned modules (``mmot_jax.nn``) are imported from their subpackages.
 """
 
 from mmot_jax.covariance import Covariances, estimate, make_params, preset
