@@ -148,10 +148,9 @@ def _check_threshold(threshold: float) -> float:
     return float(threshold)
 
 
-def _active_frame_rank(data: MatchInputs) -> tuple[np.ndarray, np.ndarray]:
-    """Rank of each frame among the frames with both GT and tracker detections: (sorted keys, ranks)."""
-    both = np.intersect1d(data.gt_frame, data.trk_frame)
-    return both, np.arange(both.size)
+def _active_frames(data: MatchInputs) -> np.ndarray:
+    """Sorted keys of the frames with both GT and tracker detections (CLEAR's "timesteps")."""
+    return np.intersect1d(data.gt_frame, data.trk_frame)
 
 
 def clear_matches(data: MatchInputs, threshold: float = CLEAR_THRESHOLD) -> np.ndarray:
@@ -166,9 +165,9 @@ def clear_matches(data: MatchInputs, threshold: float = CLEAR_THRESHOLD) -> np.n
     if edges.size == 0:
         return edges
     # Previous GT detection of the same id, at the previous frame with both kinds of detection.
-    active, _ = _active_frame_rank(data)
-    gt_rank = np.searchsorted(active, data.gt_frame)
-    in_active = (gt_rank < active.size) & (active[np.minimum(gt_rank, active.size - 1)] == data.gt_frame)
+    active = _active_frames(data)
+    gt_rank = np.searchsorted(active, data.gt_frame)  # rank among the active frames
+    in_active = np.isin(data.gt_frame, active)
     order = np.lexsort((gt_rank, data.gt_id))
     order = order[in_active[order]]
     prev_gt = np.full(data.num_gt, NO_ID)
@@ -221,8 +220,7 @@ def clear(data: MatchInputs, threshold: float = CLEAR_THRESHOLD) -> dict[str, fl
     pairs = clear_matches(data, threshold)
     gt_det, trk_det = data.pair_gt[pairs], data.pair_trk[pairs]
     gt_id, trk_id = data.gt_id[gt_det], data.trk_id[trk_det]
-    active, _ = _active_frame_rank(data)
-    rank = np.searchsorted(active, data.gt_frame[gt_det])
+    rank = np.searchsorted(_active_frames(data), data.gt_frame[gt_det])
     order = np.lexsort((rank, gt_id))
     gt_id, trk_id, rank = gt_id[order], trk_id[order], rank[order]
     same_gt = gt_id[1:] == gt_id[:-1]
