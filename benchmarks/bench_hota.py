@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from mmot_jax.data.kitti import default_root
-from mmot_jax.metrics import kitti_hota
+from mmot_jax.metrics import kitti_hota, kitti_rows
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_SCRIPT = REPO / "tests" / "trackeval_scripts" / "kitti2d_reference.py"
@@ -98,7 +98,7 @@ def main() -> None:
             ref = run_trackeval(cases, work)
             for c in CATEGORIES:
                 theirs[c].append((ref[c]["seconds"], ref[c]["cpu_seconds"]))
-                kitti_hota._labels_cached.cache_clear()
+                kitti_rows._labels_cached.cache_clear()
                 ours[c], seconds = _timed(lambda c=c: kitti_hota.evaluate_2d(results[c], root, "val", c))
                 cold[c].append(seconds)
                 warm[c].append(_timed(lambda c=c: kitti_hota.evaluate_2d(results[c], root, "val", c))[1])

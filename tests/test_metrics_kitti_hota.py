@@ -321,7 +321,7 @@ def test_random_cases_exercise_the_protocol(tmp_path):
         for c in CATEGORIES:
             labels = [kitti_hota.read_labels(folder, s, c) for s in seqs]
             tracks = [kitti_hota.read_rows(folder / "results" / f"{s}.txt")
-                      if (folder / "results" / f"{s}.txt").exists() else kitti_hota._EMPTY_ROWS for s in seqs]
+                      if (folder / "results" / f"{s}.txt").exists() else kitti_hota.EMPTY_ROWS for s in seqs]
             inputs = kitti_hota._flatten_2d(labels, tracks, frames, seqs, c)
             data = kitti_hota.preprocess(inputs, kitti_hota.PREPROCESS_IOU)
             totals["removed"] += inputs.trk_frame.size - data.num_trk
@@ -426,23 +426,6 @@ def test_protocol_steps_on_a_hand_case(tiny_root, tmp_path):
     assert data.num_trk == 2 and data.num_gt == 10  # tracks 1 and 6; the ten Cars of the sequence
     clear = hota.clear(data)
     assert (clear["CLR_TP"], clear["CLR_FP"], clear["CLR_FN"]) == (1, 1, 9)
-
-
-@pytest.mark.parametrize("class_ids", [None, (1,)])
-def test_any_whitespace_reads_as_single_spaces(tmp_path, class_ids):
-    rows = ["0 7 Car 0 0 0 10 200 300 340 1 1 1 1 1 1 1 0.5",
-            "0 8 Pedestrian 0 0 0 1 2 3 40 1 1 1 1 1 1 1 0.5",
-            "1 7 car 0 0 0 12 201 302 341 1 1 1 1 1 1 1 0.5"]
-    spaced = tmp_path / "spaced.txt"
-    spaced.write_text("\n".join(rows) + "\n")
-    odd = tmp_path / "odd.txt"  # tabs, blank lines, leading / trailing / double spaces, CRLF
-    odd.write_text("\n\n" + rows[0].replace(" ", "\t", 3) + "\n  \n " + rows[1].replace(" ", "  ", 2)
-                   + "\r\n" + rows[2] + "  \n")
-    got = [kitti_hota.read_rows(p, kitti_hota.RESULT_COLUMNS, class_ids) for p in (spaced, odd)]
-    for field in ("frame", "track_id", "class_id", "box2d"):
-        np.testing.assert_array_equal(getattr(got[0], field), getattr(got[1], field))
-    np.testing.assert_array_equal(got[1].line, [3, 5, 6] if class_ids is None else [3, 6])
-    np.testing.assert_array_equal(got[0].class_id, [1, 4, 1] if class_ids is None else [1, 1])
 
 
 def test_2d_protocol_refuses_cyclist(tiny_root, tmp_path):

@@ -1,0 +1,238 @@
+"""Reading KITTI tracking label and result files as TrackEval's ``Kitti2DBox`` reads them.
+
+Rows are one box per line, space separated: ``frame track_id type truncated occluded alpha x1 y1 x2
+y2 h w l x y z rot_y [score]``.  Types are matched exactly, lower case, against TrackEval's class-id
+table (``CLASS_IDS``); TrackEval fails on any other type, and so does ``read_rows`` (an
+``InputError`` naming the file and line).  The frames of a sequence come from its seqmap line
+``<seq> empty 000000 <N>`` (``num_frames``).  Label files are cached per file, modification time
+and category.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import operator
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mmot_jax.errors import InputError
+
+# TrackEval's Kitti2DBox class ids; 'person' is the sitting person, 'car_2' a second car spelling.
+CLASS_IDS = {"car": 1, "van": 2, "truck": 3, "pedestrian": 4, "person": 5, "cyclist": 6, "tram": 7,
+             "misc": 8, "dontcare": 9, "car_2": 1}
+DONTCARE_ID = CLASS_IDS["dontcare"]
+CLASSES_2D = {"Car": ("car", "van"), "Pedestrian": ("pedestrian", "person")}  # (class, distractor)
+LABEL_COLUMNS = (17,)
+RESULT_COLUMNS = (17, 18)  # TrackEval reads the score (column 17) when present; no metric here uses it
+SEQMAP_GLOB = "evaluate_tracking.seqmap.*"
+# Columns read: frame, id, truncated, occluded, x1, y1, x2, y2 (the type, column 2, separately).
+_COLUMNS = (0, 1, 3, 4, 6, 7, 8, 9)
+_COL_TYPE = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class KittiRows:
+    """The rows of one KITTI tracking file (label or result) as TrackEval's Kitti2DBox reads them.
+
+    frame [R] int, track_id [R] int, class_id [R] int (``CLASS_IDS``), truncation [R] int,
+    occlusion [R] int, box2d [R, 4] x1 y1 x2 y2 pixels, line [R] line number in the file.
+    """
+
+    frame: np.ndarray
+    track_id: np.ndarray
+    class_id: np.ndarray
+    truncation: np.ndarray
+    occlusion: np.ndarray
+    box2d: np.ndarray
+    line: np.ndarray
+
+    def take(self, keep: np.ndarray) -> KittiRows:
+        return KittiRows(*(getattr(self, f.name)[keep] for f in dataclasses.fields(self)))
+
+
+# Within a line of a single-spaced file the only separator is one space (see ``_rows_fast``).
+_NOT_SINGLE_SPACED = ("\t", "\x1f", "  ")
+
+
+def _class_ids(types: Sequence[str], line: np.ndarray, path: Path, strict: bool = True) -> np.ndarray | None:
+    """``CLASS_IDS`` of type tokens (any case); if one is unknown: InputError naming its line, or None."""
+    lookup = {name: CLASS_IDS.get(name.lower(), -1) for name in set(types)}
+    class_id = np.fromiter(map(lookup.__getitem__, types), np.int64, len(types))
+    if np.any(class_id < 0):
+        if not strict:
+            return None
+        first = int(np.argmax(class_id < 0))
+        raise InputError(f"{path}: line {line[first]}: unknown type {types[first]!r}; expected one of "
+                         f"{sorted(CLASS_IDS)} (any case)")
+    return class_id
+
+
+def _line_numbers(lines: list[str], num_nonempty: int) -> np.ndarray:
+    line = np.arange(1, len(lines) + 1)
+    return line if num_nonempty == len(lines) else line[np.asarray(list(map(bool, lines)), bool)]
+
+
+def _rows_fast(text: str, columns: Sequence[int], class_ids: Sequence[int] | None, path: Path):
+    """(tokens of the kept rows, column count, line numbers, class ids) of a single-spaced file, else None.
+
+    Tokens separated by single spaces (as KITTI's tools write them): a kept line with ``ncols - 1``
+    spaces, no other whitespace and no empty token holds exactly ``ncols`` tokens.  Only the kept
+    rows are split and checked; anything unexpected (a type not found third on its line, other
+    whitespace) returns None, for ``_rows_slow`` to read or to report.
+    """
+    lines = text.splitlines()
+    nonempty = list(filter(None, lines))
+    try:
+        types = [ln.split(" ", 3)[_COL_TYPE] for ln in nonempty]
+    except IndexError:
+        return None
+    line = _line_numbers(lines, len(nonempty))
+    class_id = _class_ids(types, line, path, strict=False)
+    if class_id is None:
+        return None
+    kept = nonempty
+    if class_ids is not None:
+        rows = np.flatnonzero(np.isin(class_id, class_ids))
+        kept, line, class_id = _gather(nonempty, rows), line[rows], class_id[rows]
+    if not kept:
+        return [], columns[0], line, class_id
+    joined = " ".join(kept)
+    if not joined.isascii() or any(s in joined for s in _NOT_SINGLE_SPACED) or " " in (joined[0], joined[-1]):
+        return None
+    ncols = kept[0].count(" ") + 1
+    if ncols not in columns or not all(map((ncols - 1).__eq__, map(str.count, kept, itertools.repeat(" ")))):
+        return None
+    return joined.split(" "), ncols, line, class_id
+
+
+def _rows_slow(text: str, columns: Sequence[int], class_ids: Sequence[int] | None, path: Path):
+    """``_rows_fast`` for any whitespace, every line checked; InputError naming a bad line."""
+    lines = text.splitlines()
+    rows = [ln.split() for ln in lines]
+    lengths = np.fromiter(map(len, rows), np.int64, len(rows))
+    line = np.flatnonzero(lengths > 0) + 1
+    lengths = lengths[line - 1]
+    ncols = int(lengths[0]) if line.size else columns[0]
+    bad = ~np.isin(lengths, columns) | (lengths != ncols)
+    if np.any(bad):
+        first = int(np.argmax(bad))
+        raise InputError(f"{path}: line {line[first]}: expected {' or '.join(map(str, columns))} columns "
+                         f"(the same in every line), got {lengths[first]}")
+    rows = [r for r in rows if r]
+    class_id = _class_ids([r[_COL_TYPE] for r in rows], line, path)
+    if class_ids is not None:
+        keep = np.flatnonzero(np.isin(class_id, class_ids))
+        rows, line, class_id = [rows[i] for i in keep.tolist()], line[keep], class_id[keep]
+    return list(itertools.chain.from_iterable(rows)), ncols, line, class_id
+
+
+def _gather(items: list[str], index: np.ndarray) -> list[str]:
+    """items[index] for a list (one C-level call)."""
+    if index.size < 2:
+        return [items[i] for i in index.tolist()]
+    return list(operator.itemgetter(*index.tolist())(items))
+
+
+def _bad_float(tokens: list[str]) -> int:
+    for i, tok in enumerate(tokens):
+        try:
+            float(tok)
+        except ValueError:
+            return i
+    return -1
+
+
+def _column(tokens: list[str], integer: bool, line: np.ndarray, path: Path) -> np.ndarray:
+    """Numbers of one column, float64; integer columns read as integers when every token is one."""
+    if integer:
+        try:
+            return np.array(tokens, dtype=np.int64).astype(np.float64)
+        except (ValueError, OverflowError):
+            pass  # TrackEval's int(float(token)) of a token like "1.0": read as a float below
+    try:
+        return np.fromiter(map(float, tokens), np.float64, len(tokens))
+    except ValueError:
+        first = _bad_float(tokens)
+        raise InputError(f"{path}: line {line[first]}: non-numeric token {tokens[first]!r}") from None
+
+
+def read_rows(path: str | os.PathLike, columns: Sequence[int] = RESULT_COLUMNS,
+              class_ids: Sequence[int] | None = None) -> KittiRows:
+    """Parse a KITTI tracking label or result file (space separated, one box per line).
+
+    Args:
+      path: the file.
+      columns: the allowed column counts.
+      class_ids: keep only rows of these ``CLASS_IDS`` values (None = all); the other rows need a
+        known type only, their numbers are not read.
+    Raises InputError (file and line named) on a wrong column count, an unknown type, a non-numeric
+    or non-finite value in a column the protocol reads, or a negative frame.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as err:
+        raise InputError(f"{path}: not a text file ({err})") from None
+    parsed = _rows_fast(text, columns, class_ids, path) or _rows_slow(text, columns, class_ids, path)
+    flat, ncols, line, class_id = parsed
+    table = np.empty((line.size, len(_COLUMNS)))
+    for j, col in enumerate(_COLUMNS):
+        table[:, j] = _column(flat[col::ncols], j < 4, line, path)
+    finite = np.all(np.isfinite(table), axis=1)
+    if not np.all(finite):
+        raise InputError(f"{path}: line {line[np.argmin(finite)]}: non-finite value")
+    if np.any(table[:, 0] < 0):
+        raise InputError(f"{path}: line {line[np.argmax(table[:, 0] < 0)]}: negative frame")
+    ints = table[:, :4].astype(np.int64)  # TrackEval's int(float(token)): truncation towards zero
+    return KittiRows(ints[:, 0], ints[:, 1], class_id, ints[:, 2], ints[:, 3], table[:, 4:], line)
+
+
+@functools.lru_cache(maxsize=64)
+def _labels_cached(path: str, mtime_ns: int, class_ids: tuple[int, ...] | None) -> KittiRows:
+    del mtime_ns  # part of the cache key only: an edited label file is read again
+    return read_rows(path, LABEL_COLUMNS, class_ids)
+
+
+def read_labels(root: Path, seq: str, category: str | None = None) -> KittiRows:
+    """``<root>/labels/<seq>.txt`` (cached per file, modification time and category).
+
+    category: "Car" / "Pedestrian" keeps the rows the 2D protocol reads for it (the class, its
+    distractor and DontCare); None keeps every row.
+    """
+    path = root / "labels" / f"{seq}.txt"
+    if not path.is_file():
+        raise InputError(f"{path}: label file not found (sequence {seq})")
+    class_ids = None if category is None else (*(CLASS_IDS[n] for n in CLASSES_2D[category]), DONTCARE_ID)
+    return _labels_cached(str(path.resolve()), path.stat().st_mtime_ns, class_ids)
+
+
+@functools.lru_cache(maxsize=8)
+def _seqmap_frames(root: str) -> dict[str, int]:
+    frames: dict[str, int] = {}
+    for path in sorted((Path(root) / "splits").glob(SEQMAP_GLOB)):
+        for number, text in enumerate(path.read_text().splitlines(), start=1):
+            tokens = text.split()
+            if not tokens:
+                continue
+            try:
+                frames[tokens[0]] = int(tokens[3])
+            except (IndexError, ValueError):
+                raise InputError(f"{path}: line {number}: expected '<seq> empty <first> <frames>'") from None
+    return frames
+
+
+def num_frames(root: Path, seq: str) -> int:
+    """Frames of a sequence: its seqmap line's last field; without one, the last labelled frame + 1."""
+    frames = _seqmap_frames(str(root.resolve()))
+    if seq in frames:
+        return frames[seq]
+    labelled = read_labels(root, seq).frame
+    return int(labelled.max()) + 1 if labelled.size else 0
+
+
+EMPTY_ROWS = KittiRows(*(np.zeros(0, np.int64) for _ in range(5)), np.zeros((0, 4)), np.zeros(0, np.int64))
