@@ -58,7 +58,7 @@ PREPROCESS_IOU = 0.5  # Kitti2DBox's step-2 matching threshold
 MAX_IGNORE_FRACTION = 0.5  # share of a tracker box inside a DontCare region beyond which it is removed
 THRESHOLD_3D = 0.25  # the 3D variant's matching / CLEAR / Identity threshold (AB3DMOT's primary IoU)
 EPS = hota_lib.EPS
-
+_SEQ_ID_SPAN = 1 << 32  # global track id = sequence index * span + track id
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -85,11 +85,11 @@ class ProtocolInputs:
     """One class over all sequences before preprocessing (frame keys global: sequence offset + frame).
 
     GT [G]: gt_frame, gt_seq_id (track id unique over sequences), gt_distractor (bool: distractor
-    class, occluded or truncated).  Tracker [K]: trk_frame, trk_seq_id, trk_height (2D, pixels),
-    trk_removable (bool: removed when unmatched whatever its size, e.g. typed as the distractor).
-    DontCare [D]: dc_frame, dc_box2d.  Pairs [P] of the same frame with similarity > 0: pair_gt,
-    pair_trk, pair_sim.  trk_box2d [K, 4] for the DontCare test; seq_bounds [S + 1]; where: [S]
-    file or sequence names for messages.
+    class, occluded or truncated).  Tracker [K]: trk_frame, trk_seq_id, trk_box2d [K, 4] (the
+    height and DontCare tests), trk_removable (bool: removed when unmatched whatever its box, e.g.
+    typed as the distractor).  DontCare [D]: dc_frame, dc_box2d [D, 4].  Pairs [P] of the same frame
+    with similarity > 0: pair_gt, pair_trk, pair_sim.  seq_bounds [S + 1] frame-key bounds of the
+    sequences; where [S]: file names for messages.
     """
 
     gt_frame: np.ndarray
@@ -121,9 +121,6 @@ def _dense_ids(frame: np.ndarray, seq_id: np.ndarray, inputs: ProtocolInputs,
         raise InputError(f"{inputs.where[seq]}: {what} id {int(ids[dup % max(ids.size, 1)]) % _SEQ_ID_SPAN} "
                          f"occurs more than once in frame {f - int(inputs.seq_bounds[seq])}")
     return dense, int(ids.size)
-
-
-_SEQ_ID_SPAN = 1 << 32  # global id = sequence index * span + track id
 
 
 def preprocess(inputs: ProtocolInputs, match_threshold: float) -> hota_lib.MatchInputs:
