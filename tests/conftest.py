@@ -1,4 +1,4 @@
-"""Shared test settings: CPU JAX, paths to the optional data and the devkit venv.
+"""Shared test settings: CPU JAX, paths to the optional data, the devkit and TrackEval venvs.
 
 Where each library module is tested (``TEST_INDEX``; tests/test_index.py checks that it names every
 module of ``mmot_jax`` and only files that exist). A module with a file of its own name is listed too.
@@ -46,6 +46,12 @@ TEST_INDEX: dict[str, tuple[str, ...]] = {
     "mmot_jax.kalman": ("test_kalman.py",),
     "mmot_jax.lifecycle": ("test_tracker.py", "test_properties.py"),
     "mmot_jax.matching": ("test_matching.py", "test_properties.py"),
+    "mmot_jax.experiments_lib.ablation_tune": ("test_ablation_tune.py",),
+    "mmot_jax.experiments_lib.sensitivity": ("test_ablation_tune.py",),
+    "mmot_jax.metrics.assignment": ("test_metrics_hota.py",),
+    "mmot_jax.metrics.hota": ("test_metrics_hota.py", "test_metrics_kitti_hota.py"),
+    "mmot_jax.metrics.kitti_hota": ("test_metrics_kitti_hota.py",),
+    "mmot_jax.metrics.kitti_rows": ("test_metrics_kitti_rows.py",),
     "mmot_jax.metrics.kitti": ("test_metrics_kitti.py",),
     "mmot_jax.metrics.kitti_clear": ("test_metrics_kitti.py",),
     "mmot_jax.metrics.nuscenes": ("test_metrics_nuscenes.py",),
@@ -93,4 +99,18 @@ def devkit_python() -> Path:
         if os.environ.get("CI"):
             pytest.fail(f"nuscenes-devkit venv not found at {py} (set MMOT_NUSC_PYTHON)")
         pytest.skip(f"nuscenes-devkit venv not found at {py}")
+    return py
+
+
+def trackeval_python_path() -> Path:
+    return Path(os.environ.get("MMOT_TRACKEVAL_PYTHON", REPO / ".venv-trackeval" / "bin" / "python"))
+
+
+@pytest.fixture(scope="session")
+def trackeval_python() -> Path:
+    py = trackeval_python_path()
+    if not py.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"TrackEval venv not found at {py} (set MMOT_TRACKEVAL_PYTHON)")
+        pytest.skip(f"TrackEval venv not found at {py}")
     return py
