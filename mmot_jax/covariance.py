@@ -538,3 +538,39 @@ def make_params(cov: Covariances, tracker_cfg: Any) -> TrackerParams:
         min_hits=jnp.asarray(int(_get(tracker_cfg, "min_hits")), jnp.int32),
         min_score=jnp.asarray(float(_get(tracker_cfg, "min_score", -math.inf)), f32),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# GT association as detection indices (the learned covariances' training sequences)
+
+
+def associated_detections(
+    dets: Detections, s: int, gt: SceneGT, num_frames: int, cls: int, match_distance_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The per-frame GT association of :func:`estimate` for one scene and class, as detection indices.
+
+    Same matching as the estimation samples (:func:`_match_frame` on the BEV centres of the class's
+    valid detections and present GT objects, pairs closer than ``match_distance_m``).
+
+    Args:
+      dets: padded detections (NumPy leaves [S, T, N, ...]).
+      s: scene index.
+      gt: the scene's SceneGT.
+      num_frames: frames used.
+      cls: class index.
+      match_distance_m: acceptance distance of a Hungarian pair.
+    Returns:
+      (det_index [T, K] int64, the detection of frame t matched to GT object k or -1; ids [K] GT ids).
+    """
+    table, ids = _gt_tables(gt, num_frames, cls)
+    det_index = np.full((num_frames, len(ids)), -1, np.int64)
+    box = np.asarray(dets.box[s])
+    det_ok = np.asarray(dets.valid[s]) & (np.asarray(dets.label[s]) == cls)
+    for t in range(num_frames):
+        k_present = np.nonzero(~np.isnan(table[t, :, 0]))[0]
+        d_idx = np.nonzero(det_ok[t])[0]
+        if len(k_present) == 0 or len(d_idx) == 0:
+            continue
+        rows, cols = _match_frame(box[t, d_idx, :2], table[t, k_present, :2], match_distance_m)
+        det_index[t, k_present[cols]] = d_idx[rows]
+    return det_index, ids
