@@ -20,7 +20,8 @@ own package by ``@_here_``. ``optional`` keeps a composition that never imported
 Schemas (``schema/<group>`` option -> the group files it describes: :data:`FILE_SCHEMAS`):
 
 - tracker: ``tracker`` -> conf/tracker/*.yaml
-- covariance: ``estimate`` (estimate.yaml), ``file`` (file.yaml), ``preset`` (pt2020.yaml, other presets)
+- covariance: ``estimate`` (estimate.yaml), ``file`` (file.yaml), ``preset`` (pt2020.yaml, other presets),
+  ``learned`` (learned.yaml)
 - data: ``world`` (tiny, small, medium, nuscenes), ``kitti`` (kitti), ``nuscenes_json`` (nuscenes_json)
 - model: ``learned`` (learned, learned_small), ``none`` (none)
 - train: ``train`` (paper, quick)
@@ -202,6 +203,25 @@ class SweepSchema:
     metric: str = "amota"
 
 
+@dataclasses.dataclass
+class CovarianceLearnedSchema:
+    """conf/covariance/learned.yaml: mmot_jax.covariance_learn.LearnSettings (maximum-likelihood fit)."""
+
+    source: str = "learned"
+    steps: int = 300
+    learning_rate: float = 0.05
+    max_gap: Optional[int] = 1
+    lanes: int = 64
+    min_variance: float = 1.0e-6
+    min_sequences: int = 5
+    cache: bool = True
+    init_p0_velocity: str = "gt_motion"  # gt_motion | pt
+    yaw_residual: str = "wrap"  # raw | wrap | mod_pi
+    match_distance_m: float = 2.0
+    min_samples: int = 10
+    default_variance: float = 1.0
+
+
 SCHEMA_ROOT = "schema"  # schemas are stored in the groups schema/<group>
 
 # (config group, schema option, schema) of every registered schema.
@@ -210,6 +230,7 @@ SCHEMAS: tuple[tuple[str, str, type], ...] = (
     ("covariance", "estimate", CovarianceEstimateSchema),
     ("covariance", "file", CovarianceFileSchema),
     ("covariance", "preset", CovariancePresetSchema),
+    ("covariance", "learned", CovarianceLearnedSchema),
     ("data", "world", DataWorldSchema),
     ("data", "kitti", DataKittiSchema),
     ("data", "nuscenes_json", DataNuscenesJsonSchema),
@@ -222,7 +243,7 @@ SCHEMAS: tuple[tuple[str, str, type], ...] = (
 # group -> {group file (conf/<group>/<file>.yaml) -> schema option}: which schema each file opts into.
 FILE_SCHEMAS: dict[str, dict[str, str]] = {
     "tracker": {name: "tracker" for name in ("mahalanobis", "centerpoint", "iou", "giou")},
-    "covariance": {"estimate": "estimate", "file": "file", "pt2020": "preset"},
+    "covariance": {"estimate": "estimate", "file": "file", "pt2020": "preset", "learned": "learned"},
     "data": {**{name: "world" for name in ("tiny", "small", "medium", "nuscenes")},
              "kitti": "kitti", "nuscenes_json": "nuscenes_json"},
     "model": {"learned": "learned", "learned_small": "learned", "none": "none"},

@@ -178,6 +178,24 @@ def estimate_on(train: Dataset, cov_cfg: Any, velocity: bool) -> cov_lib.Covaria
         )
 
 
+def _learned_covariances(
+    cov_cfg: Any, data_cfg: Any, classes: tuple[str, ...] | None
+) -> tuple[cov_lib.Covariances, dict]:
+    """``source: learned``: maximum-likelihood fit on the training split (mmot_jax.covariance_learn).
+
+    ``classes``: the tracked split's classes, which the training split must have (None: not checked).
+    """
+    from mmot_jax import covariance_learn
+
+    train = load_data(data_cfg, train=True)
+    if train is None:
+        raise InputError("covariance=learned needs a training split (data.train_detections / data.train_gt)")
+    if classes is not None and tuple(train.classes) != tuple(classes):
+        raise InputError(f"training split classes {train.classes} differ from the tracked classes {classes}")
+    settings = covariance_learn.LearnSettings.from_config(cov_cfg)
+    return covariance_learn.fit_on(train, settings, has_velocity(data_cfg))
+
+
 def resolve_covariances(
     cov_cfg: Any, data_cfg: Any, classes: tuple[str, ...]
 ) -> tuple[cov_lib.Covariances, dict]:
@@ -197,8 +215,11 @@ def resolve_covariances(
     if source == "file":
         cov = cov_lib.load_file(_require(cov_cfg, "path", "covariance"), classes)
         return cov, {"source": cov.source}
+    if source == "learned":
+        return _learned_covariances(cov_cfg, data_cfg, classes)
     if source != "estimate":
-        raise InputError(f"covariance.source: unknown {source!r}; expected preset | file | estimate")
+        expected = "preset | file | estimate | learned"
+        raise InputError(f"covariance.source: unknown {source!r}; expected {expected}")
     train = load_data(data_cfg, train=True)
     if train is None:
         cov = _fallback_preset(cov_cfg, classes)
@@ -407,6 +428,11 @@ def run_estimate(cfg: Any, out_path: str | Path) -> dict:
     Returns:
       {"path", "source", "counts", "fallbacks", "absent_classes"}.
     """
+    if str(_get(cfg.covariance, "source", "estimate")) == "learned":
+        cov, info = _learned_covariances(cfg.covariance, cfg.data, None)
+        name = f"learned_{cfg.data.name}_{_get(cfg.data, 'category', '')}".rstrip("_")
+        cov_lib.write_file(out_path, cov, name=name, description=cov.source, extra={"learned": info})
+        return {"path": str(out_path), "source": cov.source, "fallbacks": info["fallbacks"]}
     train = load_data(cfg.data, train=True)
     if train is None:
         raise InputError("estimate_covariance needs a training split (data.train_detections / data.train_gt)")
