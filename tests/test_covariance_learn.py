@@ -160,7 +160,8 @@ def test_gradient_equals_finite_differences():
         data = {k: jnp.asarray(getattr(packed, k)) for k in ("obs", "observed", "reset", "active")}
         theta = {k: jnp.asarray(v) for k, v in cl.from_variances(
             {"P0": P0_TRUE * 1.5, "Q": Q_TRUE * 0.7, "R": R_TRUE * 1.2}, 1e-6).items()}
-        loss = jax.jit(lambda th: cl.negative_loglik(th, jnp.asarray(MASK7), data, 1e-6, packed.num_observations))
+        num = packed.num_observations
+        loss = jax.jit(lambda th: cl.negative_loglik(th, jnp.asarray(MASK7), data, 1e-6, num))
         grad = jax.grad(loss)(theta)
         eps = 1e-5
         for key, size in (("P0", 11), ("Q", 11), ("R", 7)):  # R rows 7, 8 are switched off: gradient 0
