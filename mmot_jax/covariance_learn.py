@@ -243,7 +243,8 @@ def _filter_step(blk, carry, x):
       carry: (mean_pos, mean_vel, p_pp, p_pv, p_vv), each [7, L]: the 2x2 block of every axis.
       x: (obs_pos [7, L], obs_vel [7, L], observed, reset, active [L]).
     Returns:
-      (new carry, [L] log-likelihood terms: 0 where the step is a birth, a miss or padding).
+      (new carry, ([L] log-likelihood terms, [L] squared Mahalanobis distances of the innovations):
+      0 where the step is a birth, a miss or padding).
     """
     col = lambda v: v[:, None]
     mp, mv, ppp, ppv, pvv = carry
@@ -289,7 +290,38 @@ def _filter_step(blk, carry, x):
         jnp.where(active, jnp.where(reset, b, jnp.where(observed, u, p)), old)
         for b, u, p, old in zip(born, upd, pred, carry, strict=True)
     )
-    return new, jnp.where(observed & active & ~reset, loglik, 0.0)
+    counted = observed & active & ~reset
+    return new, (jnp.where(counted, loglik, 0.0), jnp.where(counted, jnp.sum(quad, axis=0), 0.0))
+
+
+def _scan_lanes(P0, Q, R, obs_mask, lanes) -> tuple[jax.Array, jax.Array]:
+    """The filter over every lane: ([T, L] log-likelihood terms, [T, L] squared Mahalanobis distances)."""
+    fields = lanes if isinstance(lanes, Mapping) else dataclasses.asdict(lanes)
+    obs = jnp.asarray(fields["obs"])
+    dtype = obs.dtype
+    num_lanes, _, _ = obs.shape
+    blk = _blocks(jnp.asarray(P0, dtype), jnp.asarray(Q, dtype), jnp.asarray(R, dtype), jnp.asarray(obs_mask))
+    obs_t = jnp.moveaxis(obs, 0, -1)  # [T, 9, L]
+    pad = jnp.zeros((obs_t.shape[0], BOX_DIM - (OBS_DIM - BOX_DIM), num_lanes), dtype)
+    xs = (obs_t[:, :BOX_DIM], jnp.concatenate([obs_t[:, BOX_DIM:], pad], axis=1)) + tuple(
+        jnp.asarray(fields[k]).T for k in ("observed", "reset", "active")
+    )
+    zeros = jnp.zeros((BOX_DIM, num_lanes), dtype)
+    init = (zeros, zeros, zeros + 1.0, zeros, zeros + 1.0)
+    _, (terms, dist_sq) = jax.lax.scan(lambda c, x: _filter_step(blk, c, x), init, xs)
+    return terms, dist_sq
+
+
+def innovation_distances(
+    P0: jax.Array, Q: jax.Array, R: jax.Array, obs_mask: jax.Array, lanes: Lanes | Mapping[str, jax.Array]
+) -> jax.Array:
+    """Mahalanobis distance of every GT-associated detection to its track's prediction (the tracker's
+    gate statistic), shapes as :func:`total_loglik`.
+
+    Returns:
+      [L, T] distances; 0 where a step is a birth, a miss or padding.
+    """
+    return jnp.sqrt(_scan_lanes(P0, Q, R, obs_mask, lanes)[1]).T
 
 
 def total_loglik(
@@ -312,20 +344,7 @@ def total_loglik(
     Returns:
       [] sum over every step of log N(o_t; H s_t|t-1, S_t) over the observed rows.
     """
-    fields = lanes if isinstance(lanes, Mapping) else dataclasses.asdict(lanes)
-    obs = jnp.asarray(fields["obs"])
-    dtype = obs.dtype
-    num_lanes, _, _ = obs.shape
-    blk = _blocks(jnp.asarray(P0, dtype), jnp.asarray(Q, dtype), jnp.asarray(R, dtype), jnp.asarray(obs_mask))
-    obs_t = jnp.moveaxis(obs, 0, -1)  # [T, 9, L]
-    pad = jnp.zeros((obs_t.shape[0], BOX_DIM - (OBS_DIM - BOX_DIM), num_lanes), dtype)
-    xs = (obs_t[:, :BOX_DIM], jnp.concatenate([obs_t[:, BOX_DIM:], pad], axis=1)) + tuple(
-        jnp.asarray(fields[k]).T for k in ("observed", "reset", "active")
-    )
-    zeros = jnp.zeros((BOX_DIM, num_lanes), dtype)
-    init = (zeros, zeros, zeros + 1.0, zeros, zeros + 1.0)
-    _, terms = jax.lax.scan(lambda c, x: _filter_step(blk, c, x), init, xs)
-    return jnp.sum(terms)
+    return jnp.sum(_scan_lanes(P0, Q, R, obs_mask, lanes)[0])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -106,6 +106,21 @@ def test_loglik_equals_numpy_reference(mask, num_seq, lanes):
     np.testing.assert_allclose(jitted, want, rtol=1e-9, atol=1e-8)
 
 
+def test_innovation_distances_equal_numpy_reference():
+    rng = np.random.default_rng(4)
+    seqs = simulate(rng, 5, 9, MASK7, p_missing=0.3, p_flip=0.3)
+    packed = cl.pack_lanes(seqs, 1)  # one lane: the sequences in packing order, longest first
+    with jax.enable_x64(True):
+        got = np.asarray(cl.innovation_distances(P0_TRUE, Q_TRUE, R_TRUE, MASK7, {
+            k: jnp.asarray(getattr(packed, k)) for k in ("obs", "observed", "reset", "active")}))[0]
+    counted = packed.observed[0] & ~packed.reset[0]
+    order = sorted(range(len(seqs)), key=lambda i: -len(seqs[i]))
+    want = [d for i in order for d in ref.sequence_terms(seqs[i][:, 1:], seqs[i][:, 0] > 0, np.diag(P0_TRUE),
+                                                        np.diag(Q_TRUE), np.diag(R_TRUE), list(range(7)))[1]]
+    np.testing.assert_allclose(got[counted], want, rtol=1e-9)
+    np.testing.assert_array_equal(got[~counted], 0.0)
+
+
 def test_loglik_float32_close_to_reference():
     rng = np.random.default_rng(3)
     seqs = simulate(rng, 20, 30, MASK9, p_missing=0.2, p_flip=0.1)

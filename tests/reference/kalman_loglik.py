@@ -19,14 +19,21 @@ from tests.reference.numpy_tracker import observation, transition, wrap
 def sequence_loglik(
     obs: np.ndarray, present: np.ndarray, P0: np.ndarray, Q: np.ndarray, R: np.ndarray, rows: list[int]
 ) -> float:
-    """log p(o_2..o_n | o_1) of one sequence.
+    """log p(o_2..o_n | o_1) of one sequence (:func:`sequence_terms`)."""
+    return sequence_terms(obs, present, P0, Q, R, rows)[0]
+
+
+def sequence_terms(
+    obs: np.ndarray, present: np.ndarray, P0: np.ndarray, Q: np.ndarray, R: np.ndarray, rows: list[int]
+) -> tuple[float, list[float]]:
+    """log p(o_2..o_n | o_1) of one sequence and the Mahalanobis distance of each later detection.
 
     Args:
       obs: [n, 9] detections (box, velocity per frame); present: [n] bool, present[0] True.
       P0, Q: [11, 11]; R: [9, 9] (rows/columns ``rows`` used).
       rows: observed observation rows (0..8).
     Returns:
-      the log-likelihood (float).
+      (the log-likelihood, [one distance per present frame after the first]).
     """
     A, H = transition(), observation(rows)
     Rr = R[np.ix_(rows, rows)]
@@ -37,7 +44,7 @@ def sequence_loglik(
         if r in rows:
             x[r] = obs[0, r]
     P = np.array(P0, float)
-    total = 0.0
+    total, dists = 0.0, []
     for t in range(1, len(obs)):
         x = A @ x
         x[3] = wrap(x[3])
@@ -55,10 +62,12 @@ def sequence_loglik(
         y = z - H @ x
         sign, logdet = np.linalg.slogdet(S)
         assert sign > 0
-        total += -0.5 * (y @ np.linalg.solve(S, y) + logdet + len(rows) * math.log(2 * math.pi))
+        quad = y @ np.linalg.solve(S, y)
+        dists.append(math.sqrt(quad))
+        total += -0.5 * (quad + logdet + len(rows) * math.log(2 * math.pi))
         K = P @ H.T @ np.linalg.inv(S)
         x = x + K @ y
         x[3] = wrap(x[3])
         ikh = np.eye(11) - K @ H
         P = ikh @ P @ ikh.T + K @ Rr @ K.T
-    return total
+    return total, dists
