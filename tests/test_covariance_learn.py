@@ -302,6 +302,7 @@ def test_settings_from_config_and_schema_match():
     assert schema_fields - {"source"} == {f.name for f in dataclasses.fields(cl.LearnSettings)}
 
 
+@pytest.mark.slow
 def test_estimate_command_writes_a_loadable_file_and_track_reuses_the_cache(tmp_path):
     cache = tmp_path / "cache"
     out = tmp_path / "cov.yaml"
