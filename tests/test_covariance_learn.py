@@ -197,11 +197,50 @@ def test_fit_recovers_the_simulated_noise(mask):
     start = {"P0": true_p0(mask) * 3.0, "Q": Q_TRUE * 0.3, "R": R_TRUE * 3.0}
     fitted, info = cl.fit_class(start, mask, packed, cl.LearnSettings(steps=400, learning_rate=0.05))
     observed = mask > 0
+    # the fit reaches at least the likelihood of the true parameters (it is a maximum-likelihood fit)
+    true_theta = {k: jnp.asarray(v, jnp.float32) for k, v in cl.from_variances(
+        {"P0": true_p0(mask), "Q": Q_TRUE, "R": R_TRUE}, 1e-6).items()}
+    data = {k: jnp.asarray(getattr(packed, k)) for k in ("obs", "observed", "reset", "active")}
+    data["obs"] = data["obs"].astype(jnp.float32)
+    at_truth = float(cl.negative_loglik(true_theta, jnp.asarray(mask, jnp.float32), data, 1e-6,
+                                        packed.num_observations))
     assert info["loss_final"] < info["loss_init"]
+    assert info["loss_final"] <= at_truth + 1e-3
     np.testing.assert_allclose(fitted["R"][observed], R_TRUE[observed], rtol=0.1)
-    moving = [0, 1, 2, 3, 7, 8, 9, 10]
-    np.testing.assert_allclose(fitted["Q"][moving], Q_TRUE[moving], rtol=0.35)
-    np.testing.assert_allclose(fitted["P0"][:7], true_p0(mask)[:7], rtol=0.35)
+    # Position noise of x, y (0.002, 0.003) hides under R (0.04, 0.05) and the velocity noise: the
+    # likelihood is nearly flat along it, so only the well-identified process noises are checked.
+    identified = [2, 3, 7, 8, 9, 10]
+    np.testing.assert_allclose(fitted["Q"][identified], Q_TRUE[identified], rtol=0.35)
+    # P0 enters only the first innovations of each sequence (beside Q and R): less data, wider band
+    np.testing.assert_allclose(fitted["P0"][2:7], true_p0(mask)[2:7], rtol=0.35)
+    np.testing.assert_allclose(fitted["P0"][:2], true_p0(mask)[:2], rtol=0.6)
+
+
+@pytest.mark.slow
+def test_fit_recovers_the_synthetic_detector_noise(tmp_path):
+    """White, range-independent detector noise on the tiny world: R = (r_scale x PT-2020 std)^2."""
+    from omegaconf import OmegaConf
+
+    from mmot_jax import pipeline
+    from mmot_jax.data.synthetic_config import PT2020_R_STD, WorldConfig
+
+    clean = {"detector": {"error_correlation": 0.0, "noise_range_gain": [1.0, 0.0],
+                          "noise_occlusion_gain": 0.0}}
+    data = OmegaConf.create({"name": "world", "preset": "tiny", "seed": 0, "split": "val",
+                             "train_split": "train", "cache_dir": str(tmp_path), "has_velocity": True,
+                             "scenes": {}, "world": clean})
+    train = pipeline.load_data(data, train=True)
+    _, info = cl.fit(train.dets, train.gts, train.metas, train.classes, True, cl.LearnSettings(cache=False))
+    det = WorldConfig().detector
+    car = info["per_class"]["car"]
+    true = (det.r_scale * np.asarray(PT2020_R_STD["car"])) ** 2
+    true[3] = det.yaw_std["car"] ** 2  # the pi flips are removed by the heading alignment
+    learned = np.asarray(car["learned"]["R"][:7])
+    # z, heading and size; x, y trade part of their variance against Q and P0 on this short world
+    np.testing.assert_allclose(learned[2:], true[2:], rtol=0.15)
+    np.testing.assert_allclose(learned[:2], true[:2], rtol=0.5)
+    # the PT estimate counts the flips: its heading variance is an order of magnitude larger
+    assert car["initial"]["R"][3] > 10 * true[3]
 
 
 # ---------------------------------------------------------------------------------------------
