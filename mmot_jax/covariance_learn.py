@@ -17,16 +17,17 @@ misses (``max_age = 2`` bridges one missed frame).
 Parameters are per-class log-diagonals, var = ``min_variance`` + exp(theta), initialised at the
 PT-2020 estimate and fitted with Adam on the mean negative log-likelihood per observation; the whole
 optimisation is one compiled ``lax.scan``. Sequences of a class are packed end to end into ``lanes``
-rows (longest first into the shortest lane) with a reset flag at each sequence start, so the filter is
-vmapped over lanes and scanned over ``max(longest sequence, observations / lanes)`` steps with no
-padding to the longest sequence. Positions are taken relative to each sequence's first detection
-(the likelihood is translation invariant; float32 keeps its precision far from the origin).
+rows (longest first into the shortest lane) with a reset flag at each sequence start, so the filter
+runs on all lanes at once (arrays [7 blocks, L lanes]) and is scanned over
+``max(longest sequence, observations / lanes)`` steps with no padding to the longest sequence.
+Positions are taken relative to each sequence's first detection (the likelihood is translation
+invariant; float32 keeps its precision far from the origin).
 
 Only diagonals are learned: they are what the covariance files (``covariance=file``) hold and what
-the PT presets and estimates are, so every source stays comparable and loadable.
-
-All linear algebra is the plain-jnp Cholesky of :mod:`mmot_jax.kalman` (the LAPACK kernels deadlock
-inside vmapped/scanned jit on this jaxlib, docs/DESIGN.md).
+the PT presets and estimates are, so every source stays comparable and loadable. With diagonal
+covariances the 11-D filter factors exactly into one 2-D filter per axis (:func:`total_loglik`), whose
+2 x 2 innovation covariances are inverted in closed form: no ``jnp.linalg`` call (the LAPACK kernels
+deadlock inside vmapped/scanned jit on this jaxlib, docs/DESIGN.md).
 """
 
 from __future__ import annotations
