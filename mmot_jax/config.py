@@ -40,6 +40,7 @@ SCHEMAS: tuple[tuple[str, str, type], ...] = (
     ("covariance", "estimate", st.EstimateCovariance),
     ("covariance", "file", st.FileCovariance),
     ("covariance", "preset", st.PresetCovariance),
+    ("covariance", "learned", st.LearnedCovariance),
     ("data", "world", st.WorldData),
     ("data", "kitti", st.KittiData),
     ("data", "nuscenes_json", st.NuscenesJsonData),
@@ -52,7 +53,7 @@ SCHEMAS: tuple[tuple[str, str, type], ...] = (
 # group -> {group file (conf/<group>/<file>.yaml) -> schema option}: which schema each file opts into.
 FILE_SCHEMAS: dict[str, dict[str, str]] = {
     "tracker": {name: "tracker" for name in ("mahalanobis", "centerpoint", "iou", "giou")},
-    "covariance": {"estimate": "estimate", "file": "file", "pt2020": "preset"},
+    "covariance": {"estimate": "estimate", "file": "file", "pt2020": "preset", "learned": "learned"},
     "data": {**{name: "world" for name in ("tiny", "small", "medium", "nuscenes")},
              "kitti": "kitti", "nuscenes_json": "nuscenes_json"},
     "model": {"learned": "learned", "learned_small": "learned", "none": "none"},
@@ -70,6 +71,7 @@ BLOCKS: dict[str, type] = {
 DATA_KINDS = {st.WORLD: st.WorldData, st.KITTI: st.KittiData, st.NUSCENES_JSON: st.NuscenesJsonData}
 COVARIANCE_KINDS = {
     "preset": st.PresetCovariance, "estimate": st.EstimateCovariance, "file": st.FileCovariance,
+    "learned": st.LearnedCovariance,
 }
 
 
@@ -122,7 +124,8 @@ def data_settings(node: Any) -> st.DataSettings:
 
 
 def covariance_settings(node: Any) -> st.CovarianceSettings:
-    """The ``covariance`` group as PresetCovariance | EstimateCovariance | FileCovariance (by ``source``)."""
+    """The ``covariance`` group as PresetCovariance | EstimateCovariance | FileCovariance |
+    LearnedCovariance (by ``source``)."""
     return _by_key(COVARIANCE_KINDS, node, "source", "covariance")
 
 

@@ -45,8 +45,6 @@ import numpy as np
 import yaml
 from scipy.optimize import linear_sum_assignment
 
-from mmot_jax import datasets
-from mmot_jax import settings as st
 from mmot_jax.errors import InputError
 from mmot_jax.geometry import wrap_angle_np
 from mmot_jax.io import atomic_write_text
@@ -446,59 +444,36 @@ def estimate(
 
 
 # ---------------------------------------------------------------------------------------------
-# The covariances of a run (the ``covariance`` group)
+# GT association as detection indices (the learned covariances' training sequences)
 
 
-def estimate_on(train: datasets.Dataset, settings: EstimateCovariance, has_velocity: bool) -> Covariances:
-    """PT-2020 estimation on a loaded training split."""
-    with warnings.catch_warnings():
-        # fallbacks are reported in summary.json / the written file; one warning line is enough
-        warnings.simplefilter("ignore", UserWarning)
-        return estimate(train.dets, train.gts, train.metas, train.classes, has_velocity, settings,
-                        source=f"estimated on {train.name} {train.split}")
+def associated_detections(
+    dets: Detections, s: int, gt: SceneGT, num_frames: int, cls: int, match_distance_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The per-frame GT association of :func:`estimate` for one scene and class, as detection indices.
 
+    Same matching as the estimation samples (:func:`_match_frame` on the BEV centres of the class's
+    valid detections and present GT objects, pairs closer than ``match_distance_m``).
 
-def resolve(
-    settings: st.CovarianceSettings, data: st.DataSettings, classes: tuple[str, ...]
-) -> tuple[Covariances, dict]:
-    """Covariances for the tracked dataset from the ``covariance`` group.
-
-    A preset builds them from the group itself, a file loads ``path``, an estimate estimates on the
-    dataset's training split (never the tracked split); when the dataset has no training split it
-    falls back to the estimate's ``fallback`` preset and says so.
-
+    Args:
+      dets: padded detections (NumPy leaves [S, T, N, ...]).
+      s: scene index.
+      gt: the scene's SceneGT.
+      num_frames: frames used.
+      cls: class index.
+      match_distance_m: acceptance distance of a Hungarian pair.
     Returns:
-      (Covariances in ``classes`` order, info dict for summary.json).
+      (det_index [T, K] int64, the detection of frame t matched to GT object k or -1; ids [K] GT ids).
     """
-    if isinstance(settings, st.PresetCovariance):
-        cov = preset(as_mapping(settings), classes, where=f"covariance preset {settings.name}")
-        return cov, {"source": f"preset {settings.name}"}
-    if isinstance(settings, st.FileCovariance):
-        cov = load_file(settings.path, classes)
-        return cov, {"source": cov.source}
-    train = datasets.load_data(data, train=True)
-    if train is None:
-        if settings.fallback is None:
-            raise InputError("covariance=estimate: the dataset has no training split and no fallback preset")
-        fallback = settings.fallback
-        cov = preset(as_mapping(fallback), classes, where=f"covariance preset {fallback.name}")
-        reason = "no training split given (data.train_detections / data.train_gt)"
-        return cov, {"source": f"preset {fallback.name}", "fallback": reason}
-    if tuple(train.classes) != tuple(classes):
-        raise InputError(f"training split classes {train.classes} differ from the tracked classes {classes}")
-    cov = estimate_on(train, settings, data.has_velocity)
-    info = {
-        "source": cov.source,
-        "train_scenes": [m.name for m in train.metas],
-        "p0_velocity": settings.p0_velocity,
-        "yaw_residual": settings.yaw_residual,
-        "counts": cov.counts,
-        "fallbacks": list(cov.fallbacks),
-        "absent_classes": list(cov.absent),
-    }
-    return cov, info
-
-
-def as_mapping(settings: st.PresetCovariance) -> dict:
-    """A preset's settings in the plain layout :func:`preset` reads."""
-    return dataclasses.asdict(settings)
+    table, ids = _gt_tables(gt, num_frames, cls)
+    det_index = np.full((num_frames, len(ids)), -1, np.int64)
+    box = np.asarray(dets.box[s])
+    det_ok = np.asarray(dets.valid[s]) & (np.asarray(dets.label[s]) == cls)
+    for t in range(num_frames):
+        k_present = np.nonzero(~np.isnan(table[t, :, 0]))[0]
+        d_idx = np.nonzero(det_ok[t])[0]
+        if len(k_present) == 0 or len(d_idx) == 0:
+            continue
+        rows, cols = _match_frame(box[t, d_idx, :2], table[t, k_present, :2], match_distance_m)
+        det_index[t, k_present[cols]] = d_idx[rows]
+    return det_index, ids

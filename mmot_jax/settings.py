@@ -137,7 +137,44 @@ class FileCovariance:
     path: str = MISSING
 
 
-CovarianceSettings = Union[PresetCovariance, EstimateCovariance, FileCovariance]
+@dataclasses.dataclass
+class LearnedCovariance:
+    """conf/covariance/learned.yaml: P0 / Q / R fitted by maximum likelihood (mmot_jax.covariance_learn).
+
+    ``init_p0_velocity``, ``yaw_residual``, ``match_distance_m``, ``min_samples``, ``default_variance``:
+    the PT-2020 estimate the fit starts from; ``match_distance_m`` is also the GT association's
+    acceptance distance.
+    """
+
+    source: str = "learned"
+    steps: int = 300  # Adam steps per class
+    learning_rate: float = 0.05  # on the log-variances
+    max_gap: Optional[int] = 1  # missed frames a sequence bridges; a longer gap starts a new one
+    lanes: int = 64  # rows the sequences of a class are packed into (the vmapped axis)
+    min_variance: float = 1.0e-6  # floor of every learned variance
+    min_sequences: int = 5  # fewer sequences: the class keeps its initial estimate
+    cache: bool = True  # reuse a fit cached under $MMOT_CACHE/covariances/<hash of data and settings>
+    init_p0_velocity: str = "gt_motion"  # gt_motion | pt
+    yaw_residual: str = "wrap"  # raw | wrap | mod_pi
+    match_distance_m: float = 2.0
+    min_samples: int = 10
+    default_variance: float = 1.0
+
+    def __post_init__(self) -> None:
+        _require(self.steps >= 0, "covariance.steps", f"must be >= 0, got {self.steps}")
+        _require(self.lanes >= 1, "covariance.lanes", f"must be >= 1, got {self.lanes}")
+        _require(self.min_variance > 0, "covariance.min_variance", f"must be > 0, got {self.min_variance}")
+        _require(self.max_gap is None or self.max_gap >= 0, "covariance.max_gap",
+                 f"must be >= 0 or null, got {self.max_gap}")
+
+    def initial_estimate(self) -> EstimateCovariance:
+        """The settings of the PT-2020 estimate the fit starts from."""
+        return EstimateCovariance(p0_velocity=self.init_p0_velocity, yaw_residual=self.yaw_residual,
+                                  match_distance_m=self.match_distance_m, min_samples=self.min_samples,
+                                  default_variance=self.default_variance)
+
+
+CovarianceSettings = Union[PresetCovariance, EstimateCovariance, FileCovariance, LearnedCovariance]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,6 +18,8 @@ TEST_INDEX: dict[str, tuple[str, ...]] = {
     "mmot_jax.config": ("test_config.py",),
     "mmot_jax.console": ("test_track_cli.py",),
     "mmot_jax.covariance": ("test_covariance.py", "test_track_cli.py"),
+    "mmot_jax.covariance_learn": ("test_covariance_learn.py",),
+    "mmot_jax.covariance_source": ("test_covariance.py", "test_track_cli.py", "test_covariance_learn.py"),
     "mmot_jax.data.batch": ("test_data_batch.py",),
     "mmot_jax.data.features": ("test_features.py",),
     "mmot_jax.data.kitti": ("test_data_kitti.py",),

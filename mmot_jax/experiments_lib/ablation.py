@@ -38,8 +38,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from mmot_jax import covariance as cov_lib
-from mmot_jax import datasets, runner
+from mmot_jax import covariance_source, datasets, runner
 from mmot_jax.config import Settings, as_dict
 from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import ablation_cache as cache
@@ -127,7 +126,7 @@ class Session:
     def covariances(self, s: Settings, classes: tuple[str, ...]) -> tuple[Any, dict]:
         key = _key(s.data, s.covariance)
         if key not in self._covariances:
-            self._covariances[key] = cov_lib.resolve(s.covariance, s.data, classes)
+            self._covariances[key] = covariance_source.resolve(s.covariance, s.data, classes)
         return self._covariances[key]
 
     def prepared_gt(self, gt_path: Path) -> Any:
@@ -207,7 +206,7 @@ def tune(s: Settings, spec: RowSpec | None, session: Session, progress: bool, ro
     if ds.name == datasets.KITTI:
         def setup(fold_data: Any) -> tuple:
             fold_ds = datasets.load_data(fold_data)
-            fold_cov, _ = cov_lib.resolve(s.covariance, fold_data, fold_ds.classes)
+            fold_cov, _ = covariance_source.resolve(s.covariance, fold_data, fold_ds.classes)
             # the modules too are fitted on the other folds only
             fold_inputs = learned.tracker_inputs(fitted_model(fold_data), fold_data, fold_ds, config)
             return tracker_params(fold_cov, s.tracker), config, fold_inputs, fold_ds

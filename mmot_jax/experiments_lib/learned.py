@@ -21,8 +21,7 @@ import logging
 import time
 from pathlib import Path
 
-from mmot_jax import covariance as cov_lib
-from mmot_jax import datasets, runner
+from mmot_jax import covariance_source, datasets, runner
 from mmot_jax import settings as st
 from mmot_jax.config import Settings, as_dict
 from mmot_jax.errors import InputError
@@ -81,7 +80,7 @@ def training_examples(s: Settings) -> tuple[tuple, tuple[float, float, float]]:
     config = tracker_config(s.tracker, len(ds.classes))
     if config.distance != "mahalanobis":
         raise InputError(f"tracker.distance={config.distance!r}: training records Mahalanobis distances")
-    cov, cov_info = cov_lib.resolve(s.covariance, s.data, ds.classes)
+    cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
     params = tracker_params(cov, s.tracker)
     feats = inputs.feature_inputs(s.data, ds, ds.split, train=True)
     t1 = time.perf_counter()

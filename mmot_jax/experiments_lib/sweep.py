@@ -18,8 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from mmot_jax import covariance as cov_lib
-from mmot_jax import datasets, figures, runner
+from mmot_jax import covariance_source, datasets, figures, runner
 from mmot_jax.config import Settings, as_dict
 from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import learned
@@ -81,7 +80,7 @@ def run_grid_command(
     ds = datasets.load_data(s.data)
     if not ds.metas:
         raise InputError(f"{ds.split}: no scenes to sweep over")
-    cov, cov_info = cov_lib.resolve(s.covariance, s.data, ds.classes)
+    cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
     config = tracker_config(s.tracker, len(ds.classes))
     base = tracker_params(cov, s.tracker)
     learned_info: dict = {}

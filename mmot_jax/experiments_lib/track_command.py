@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mmot_jax import covariance as cov_lib
-from mmot_jax import datasets, runner
+from mmot_jax import covariance_learn, covariance_source, datasets, runner
 from mmot_jax import settings as st
 from mmot_jax.config import Settings
 from mmot_jax.errors import InputError
@@ -50,7 +50,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
     ds = datasets.load_data(s.data)
     if not ds.metas:
         raise InputError(f"{ds.split}: no scenes to track")
-    cov, cov_info = cov_lib.resolve(s.covariance, s.data, ds.classes)
+    cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
     load_s = time.perf_counter() - t_load
     config = tracker_config(s.tracker, len(ds.classes))
     params = tracker_params(cov, s.tracker)
@@ -118,12 +118,17 @@ def run_estimate(s: Settings, out_path: str | Path) -> dict:
     Returns:
       {"path", "source", "counts", "fallbacks"}.
     """
-    if not isinstance(s.covariance, st.EstimateCovariance):
-        raise InputError("estimate_covariance: covariance must be an estimate (covariance=estimate)")
-    train = datasets.load_data(s.data, train=True)
+    if not isinstance(s.covariance, st.EstimateCovariance | st.LearnedCovariance):
+        raise InputError("estimate_covariance: covariance must be estimate or learned")
+    train = covariance_source.training_split(s.data, None, "estimate_covariance")
     if train is None:
         raise InputError("estimate_covariance needs a training split (data.train_detections / data.train_gt)")
-    cov = cov_lib.estimate_on(train, s.covariance, s.data.has_velocity)
+    if isinstance(s.covariance, st.LearnedCovariance):
+        cov, info = covariance_learn.fit_on(train, s.covariance, s.data.has_velocity)
+        name = f"learned_{train.name}_{train.extra.get('category', '')}".rstrip("_")
+        cov_lib.write_file(out_path, cov, name=name, description=cov.source, extra={"learned": info})
+        return {"path": str(out_path), "source": cov.source, "fallbacks": info["fallbacks"]}
+    cov = covariance_source.estimate_on(train, s.covariance, s.data.has_velocity)
     settings = {k: getattr(s.covariance, k) for k in ("p0_velocity", "yaw_residual", "match_distance_m",
                                                        "min_samples")}
     extra = {
