@@ -51,8 +51,9 @@ format:
   kitti_decimals: 2  # sAMOTA / MOTA in percent
 
 cache_dir: ${oc.env:MMOT_CACHE,.cache}/checkpoints  # <cache_dir>/<hash>/{checkpoints,train_metrics.json}
-# JAX's persistent compilation cache: a rerun skips the trackers' compiles (null: off).
-jax_cache_dir: ${oc.env:MMOT_CACHE,.cache}/jax
+# JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax
+jax_cache_dir: ${jax_cache}  # a rerun loads the rows' trackers instead of compiling them
 progress: true  # tqdm over the rows (and the training bars)
 
 figures:

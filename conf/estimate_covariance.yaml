@@ -6,3 +6,6 @@ defaults:
   - _self_
 
 out: covariance.yaml  # relative paths are taken from the directory the command was started in
+
+# JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax

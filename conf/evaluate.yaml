@@ -9,3 +9,6 @@ results: null  # nuScenes: tracking submission JSON
 iou_thresholds: [0.25, 0.5, 0.7]  # KITTI: 3D IoU a true positive needs (AB3DMOT protocol)
 allow_missing: true  # KITTI: a missing <seq>.txt is an empty sequence (listed); false: an error
 output: metrics.json  # written in the Hydra run dir
+
+# JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax

@@ -11,3 +11,6 @@ hydra:
     dir: outputs/make_world/${preset}-s${seed}
   job:
     chdir: false
+
+# JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax

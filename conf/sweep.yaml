@@ -42,3 +42,6 @@ output:
   style: {width_in: 8.0, height_in: 5.0, dpi: 100}
   checkpoints: checkpoints  # sweep.learned: OUT/<sweep.train_dir>/checkpoints (mmot_jax.nn.run.run_train)
   metrics: train_metrics.json
+
+# JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax

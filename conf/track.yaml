@@ -17,3 +17,6 @@ run:
   # vmap: the whole batch vectorised at once; map: one scene at a time (lax.map). Same outputs.
   batch_mode: chunk
   scene_chunk: 16
+
+# JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax

@@ -19,3 +19,6 @@ output:
   dir: null  # null: the Hydra run dir (hydra.run.dir=OUT)
   checkpoints: checkpoints
   metrics: train_metrics.json
+
+# JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax

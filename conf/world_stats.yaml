@@ -10,3 +10,6 @@ hydra:
     dir: outputs/world_stats/${data.preset}
   job:
     chdir: false
+
+# JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax

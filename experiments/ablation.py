@@ -22,6 +22,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax import compile_cache
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib.ablation import run_ablation
 
@@ -31,6 +32,7 @@ CONFIG_NAME = "ablation"
 @hydra.main(version_base="1.3", config_path="../conf", config_name=CONFIG_NAME)
 @clean_exit
 def main(cfg: DictConfig) -> None:
+    compile_cache.enable(cfg.jax_cache)
     hydra_cfg = HydraConfig.get()
     task_overrides = list(hydra_cfg.overrides.task)
 

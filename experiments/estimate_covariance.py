@@ -11,6 +11,7 @@ from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax import compile_cache
 from mmot_jax.errors import clean_exit
 from mmot_jax.pipeline import run_estimate
 
@@ -18,6 +19,7 @@ from mmot_jax.pipeline import run_estimate
 @hydra.main(version_base="1.3", config_path="../conf", config_name="estimate_covariance")
 @clean_exit
 def main(cfg: DictConfig) -> None:
+    compile_cache.enable(cfg.jax_cache)
     run_estimate(cfg, to_absolute_path(str(cfg.out)))
 
 

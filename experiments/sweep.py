@@ -17,6 +17,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 import mmot_jax.config  # noqa: F401  (registers the schemas before Hydra composes)
+from mmot_jax import compile_cache
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib import sweep as sweep_lib
 
@@ -33,6 +34,7 @@ def _job_overrides() -> dict:
 @hydra.main(version_base="1.3", config_path="../conf", config_name="sweep")
 @clean_exit
 def main(cfg: DictConfig) -> float | None:
+    compile_cache.enable(cfg.jax_cache)
     out_dir = cfg.output.dir or HydraConfig.get().runtime.output_dir
     if cfg.sweep.mode == "summarize":
         sweep_lib.run_summarize_command(cfg, out_dir)

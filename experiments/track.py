@@ -16,6 +16,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax import compile_cache
 from mmot_jax.errors import clean_exit
 from mmot_jax.pipeline import run_track
 
@@ -23,6 +24,7 @@ from mmot_jax.pipeline import run_track
 @hydra.main(version_base="1.3", config_path="../conf", config_name="track")
 @clean_exit
 def main(cfg: DictConfig) -> None:
+    compile_cache.enable(cfg.jax_cache)
     out_dir = cfg.output.dir or HydraConfig.get().runtime.output_dir
     run_track(cfg, out_dir)
 

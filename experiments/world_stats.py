@@ -15,6 +15,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
+from mmot_jax import compile_cache
 from mmot_jax.data import world
 from mmot_jax.data.synthetic_stats import markdown_report, world_statistics
 from mmot_jax.errors import InputError, clean_exit
@@ -24,6 +25,7 @@ from mmot_jax.io import atomic_write_json, atomic_write_text
 @hydra.main(config_path="../conf", config_name="world_stats", version_base="1.3")
 @clean_exit
 def main(cfg: DictConfig) -> None:
+    compile_cache.enable(cfg.jax_cache)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     out = Path(HydraConfig.get().runtime.output_dir)
     if cfg.data.name != "world":

@@ -27,6 +27,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from mmot_jax import compile_cache
 from mmot_jax import covariance as cov_lib
 from mmot_jax.errors import InputError
 from mmot_jax.io import atomic_write_json
@@ -330,6 +331,7 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
     Returns:
       The summary dict (also written to ``out_dir/summary.json``).
     """
+    cache_window = compile_cache.window()
     out_dir = Path(out_dir)
     t_load = time.perf_counter()
     ds = load_data(cfg.data)
@@ -372,6 +374,7 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
         if timing["run_s"] > 0
         else math.inf,
         "load_and_covariance_s": load_s,
+        **compile_cache.report(cache_window),
         "device": f"{jax.devices()[0].platform} x{jax.device_count()}",
         "overflow": _overflow_summary(outputs, ds.metas),
         "reported_boxes": int(np.asarray(outputs.reported).sum()),

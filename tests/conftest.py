@@ -1,4 +1,5 @@
-"""Shared test settings: CPU JAX, paths to the optional data and the devkit venv."""
+"""Shared test settings: CPU JAX, the persistent compilation cache, paths to the optional data and the
+devkit venv."""
 
 import os
 from pathlib import Path
@@ -8,6 +9,12 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 REPO = Path(__file__).resolve().parents[1]
+
+# every test process (and the commands the tests spawn, through MMOT_CACHE) loads the programs an
+# earlier run compiled; MMOT_JAX_CACHE=off times a cold run
+from mmot_jax import compile_cache  # noqa: E402  (after JAX_PLATFORMS is set)
+
+compile_cache.enable(Path(os.environ.get("MMOT_CACHE", REPO / ".cache")) / "jax")
 
 
 def kitti_root() -> Path:
