@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from optax.assignment import hungarian_algorithm
 
 UNMATCHED = -1  # index of the partner of an unmatched detection or track
 MATCHERS = ("greedy", "hungarian")
@@ -161,6 +160,9 @@ def hungarian_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, 
     Returns:
       (det_to_trk [N] int32, trk_to_det [M] int32), UNMATCHED where unmatched.
     """
+    # optax (with its contrib optimisers) costs ~0.4 s of import: only the Hungarian matcher needs it
+    from optax.assignment import hungarian_algorithm
+
     n, m = cost.shape
     if n == 0 or m == 0:
         return _empty(n, m)
