@@ -68,57 +68,71 @@ def symmetrise(a: jax.Array) -> jax.Array:
     return 0.5 * (a + jnp.swapaxes(a, -1, -2))
 
 
-def _entries(a: jax.Array) -> list[list[jax.Array]]:
-    """[..., d, d] -> d x d nested list of [...] arrays (structure-of-arrays view of small matrices)."""
-    d = a.shape[-1]
-    return [[a[..., i, j] for j in range(d)] for i in range(d)]
+def _cholesky_columns(sym: jax.Array) -> list[jax.Array]:
+    """Lower Cholesky factor of table-layout matrices, column by column: [d, d, ...] -> d columns.
 
-
-def _lower_from_entries(e: list[list[jax.Array | None]], like: jax.Array) -> jax.Array:
-    """Inverse of :func:`_entries` for a lower-triangular list (None above the diagonal)."""
-    zero = jnp.zeros(like.shape[:-2], like.dtype)
-    rows = [jnp.stack([zero if v is None else v for v in row], axis=-1) for row in e]
-    return jnp.stack(rows, axis=-2)
-
-
-def _cholesky_entries(a: jax.Array) -> list[list[jax.Array | None]]:
-    """Lower Cholesky factor of a [..., d, d] array as a nested list of [...] arrays."""
-    return _cholesky_of_entries(_entries(a))
-
-
-def _cholesky_of_entries(e: list[list[jax.Array]]) -> list[list[jax.Array | None]]:
-    """Lower Cholesky factor of a nested d x d list of [...] arrays (only the lower triangle is read).
-
-    Every entry is a scalar formula over the batch, so XLA fuses the whole factorisation into one
-    elementwise loop vectorised over the batch (the 9 / 11 matrix dims never sit in the SIMD lanes).
+    Column j is ``L[j:, j]`` [d - j, ...], computed as one vector over its rows from the earlier
+    columns (Cholesky-Crout), so every entry is a contiguous batch row and XLA vectorises over the
+    batch (the 9 / 11 matrix dims never sit in the SIMD lanes). An optimisation barrier closes each
+    column: left to fuse, XLA inlined every entry into each entry that reads it, one huge expression
+    per output that took seconds to compile; closed, a column is one small loop over the batch, and
+    each entry is the same scalar formula (same operand order) as the textbook recurrence.
     """
-    d = len(e)
-    low: list[list[jax.Array | None]] = [[None] * d for _ in range(d)]
+    d = sym.shape[0]
+    cols: list[jax.Array] = []
     for j in range(d):
-        s = e[j][j]
+        t = sym[j:, j]
         if j:
-            s = s - sum((low[j][k] * low[j][k] for k in range(1, j)), low[j][0] * low[j][0])
-        diag = jnp.sqrt(s)
-        low[j][j] = diag
-        for i in range(j + 1, d):
-            t = e[i][j]
-            if j:
-                t = t - sum((low[i][k] * low[j][k] for k in range(1, j)), low[i][0] * low[j][0])
-            low[i][j] = t / diag
-    return low
+            acc = cols[0][j:] * cols[0][j]
+            for k in range(1, j):
+                acc = acc + cols[k][j - k :] * cols[k][j - k]
+            t = t - acc
+        diag = jnp.sqrt(t[0])
+        # one division per row: XLA rewrites a division by a broadcast into a product with the
+        # reciprocal, which rounds differently
+        col = jnp.stack([diag] + [t[r] / diag for r in range(1, d - j)])
+        cols.append(jax.lax.optimization_barrier(col))
+    return cols
 
 
-def _inverse_lower_entries(low: list[list[jax.Array | None]]) -> list[list[jax.Array | None]]:
-    """L^-1 of a lower-triangular nested list by forward substitution on the identity (scalar form)."""
-    d = len(low)
-    inv: list[list[jax.Array | None]] = [[None] * d for _ in range(d)]
+def _inverse_lower_rows(cols: list[jax.Array]) -> list[jax.Array]:
+    """L^-1 row by row from the columns of L (:func:`_cholesky_columns`): row i is ``L^-1[i, :i + 1]``.
+
+    Forward substitution on the identity, one vector over the row per step:
+    L^-1[i, j] = -(sum_{k=j}^{i-1} L[i, k] L^-1[k, j]) / L[i, i]. Earlier rows are zero-padded to
+    length i, so the terms k < j add exact zeros ahead of the textbook sum and every entry is the
+    same scalar formula as the unvectorised recurrence.
+    """
+    d = len(cols)
+    rows: list[jax.Array] = []
     for i in range(d):
-        rdiag = 1.0 / low[i][i]
-        inv[i][i] = rdiag
-        for j in range(i):
-            t = sum((low[i][k] * inv[k][j] for k in range(j + 1, i)), low[i][j] * inv[j][j])
-            inv[i][j] = -t * rdiag
-    return inv
+        rdiag = 1.0 / cols[i][0]
+        if i == 0:
+            rows.append(jax.lax.optimization_barrier(rdiag[None]))
+            continue
+        acc = None
+        for k in range(i):
+            prev = rows[k]
+            if k + 1 < i:
+                prev = jnp.concatenate([prev, jnp.zeros((i - k - 1,) + prev.shape[1:], prev.dtype)])
+            term = cols[k][i - k] * prev
+            acc = term if acc is None else acc + term
+        rows.append(jax.lax.optimization_barrier(jnp.concatenate([-acc * rdiag, rdiag[None]])))
+    return rows
+
+
+def _lower_from_columns(cols: list[jax.Array]) -> jax.Array:
+    """Columns ``L[j:, j]`` -> the lower-triangular table [d, d, ...] (zeros above the diagonal)."""
+    d = len(cols)
+    pad = lambda c: jnp.concatenate([jnp.zeros((d - c.shape[0],) + c.shape[1:], c.dtype), c])
+    return jnp.stack([pad(c) for c in cols], axis=1)
+
+
+def _lower_from_rows(rows: list[jax.Array]) -> jax.Array:
+    """Rows ``A[i, :i + 1]`` -> the lower-triangular table [d, d, ...] (zeros above the diagonal)."""
+    d = len(rows)
+    pad = lambda r: jnp.concatenate([r, jnp.zeros((d - r.shape[0],) + r.shape[1:], r.dtype)])
+    return jnp.stack([pad(r) for r in rows])
 
 
 def cholesky(a: jax.Array) -> jax.Array:
@@ -126,26 +140,28 @@ def cholesky(a: jax.Array) -> jax.Array:
 
     Why not ``jnp.linalg.cholesky`` / ``solve_triangular``: on CPU they are LAPACK custom calls that
     split their batch over XLA's own thread pool and wait for it; two of them running at once on a
-    2-thread pool deadlock (jaxlib 0.10.2, seen in the batched tracker). The scalar (structure-of-arrays)
-    form used here fuses into one loop over the batch and is much faster than per-matrix calls.
+    2-thread pool deadlock (jaxlib 0.10.2, seen in the batched tracker). The column form used here
+    (:func:`_cholesky_columns`) runs as d small loops over the batch, much faster than per-matrix calls.
 
     Args:
       a: [..., d, d] symmetric positive-definite (only the lower triangle is read).
     Returns:
       [..., d, d] lower-triangular L with L L^T = a.
     """
-    return _lower_from_entries(_cholesky_entries(a), a)
+    table = jnp.moveaxis(a, (-2, -1), (0, 1))
+    return jnp.moveaxis(_lower_from_columns(_cholesky_columns(table)), (0, 1), (-2, -1))
 
 
 def inverse_cholesky_factor(a: jax.Array) -> jax.Array:
-    """L^-1 for A = L L^T, A symmetric positive-definite (symmetrised first), in scalar form.
+    """L^-1 for A = L L^T, A symmetric positive-definite (symmetrised first).
 
     Args:
       a: [..., d, d] symmetric positive-definite matrices.
     Returns:
       [..., d, d] lower-triangular L^-1 (so A^-1 = L^-T L^-1).
     """
-    return _lower_from_entries(_inverse_lower_entries(_cholesky_entries(symmetrise(a))), a)
+    table = jnp.moveaxis(a, (-2, -1), (0, 1))
+    return jnp.moveaxis(inverse_cholesky_table(table), (0, 1), (-2, -1))
 
 
 def mask_observation_cov(s: jax.Array, obs_mask: jax.Array) -> jax.Array:
@@ -351,15 +367,12 @@ def innovation_table(
 
 
 def inverse_cholesky_table(s: jax.Array) -> jax.Array:
-    """L^-1 with S = L L^T for table-layout matrices (symmetrised first): [d, d, M] -> [d, d, M] lower.
+    """L^-1 with S = L L^T for table-layout matrices (symmetrised first): [d, d, ...] -> [d, d, ...] lower.
 
-    Same scalar formulas as :func:`inverse_cholesky_factor`, each entry a contiguous [M] row.
+    Column-wise Cholesky then row-wise forward substitution (:func:`_cholesky_columns`,
+    :func:`_inverse_lower_rows`), each entry a contiguous batch row.
     """
-    d = s.shape[0]
-    sym = symmetrise_table(s)
-    inv = _inverse_lower_entries(_cholesky_of_entries([[sym[i, j] for j in range(d)] for i in range(d)]))
-    zero = jnp.zeros(s.shape[2:], s.dtype)
-    return jnp.stack([jnp.stack([zero if v is None else v for v in row]) for row in inv])
+    return _lower_from_rows(_inverse_lower_rows(_cholesky_columns(symmetrise_table(s))))
 
 
 def update_table(
@@ -400,8 +413,9 @@ def update_table(
     mean = mean + sum(u[a] * z[a] for a in range(OBS_DIM))
     mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
     # P - U^T U on the lower triangle only, mirrored: symmetric by construction, half the products.
+    # Row i holds columns j <= i, one vector op per term (few ops to trace and compile).
     d = cov.shape[0]
-    outer = lambda i, j: sum(u[a, i] * u[a, j] for a in range(OBS_DIM))
-    low = [[cov[i, j] - outer(i, j) for j in range(i + 1)] for i in range(d)]
-    cov = jnp.stack([jnp.stack([low[i][j] if j <= i else low[j][i] for j in range(d)]) for i in range(d)])
+    low = [cov[i, : i + 1] - sum(u[a, i] * u[a, : i + 1] for a in range(OBS_DIM)) for i in range(d)]
+    cov = jnp.stack([jnp.concatenate([low[i], jnp.stack([low[j][i] for j in range(i + 1, d)])])
+                     if i + 1 < d else low[i] for i in range(d)])
     return mean, cov
