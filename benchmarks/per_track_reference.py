@@ -1,20 +1,33 @@
-"""The per-track reference for side-by-side timing: a thin adapter over ``tests/reference/numpy_tracker.py``.
+"""The per-track reference for side-by-side timing, over ``tests/reference/numpy_tracker.py``.
 
 The oracle (one Python Kalman object per track, filterpy-style loops, greedy by walking a sorted
-Python list, float64) is written the way the original research code works; this module only runs it over
-a padded batch and lays its per-frame dictionaries out as ``TrackOutputs`` with NumPy leaves, so its
-outputs can be compared slot by slot with ``mmot_jax.tracker.track_batch`` before anything is timed.
+Python list, float64) is the equality reference of the tests; it solves S once per detection-track
+pair, which no production per-track tracker does. The timed form here (:func:`per_track_class`,
+``form="per_track"``) is that oracle with the association written as the PT-2020 / AB3DMOT code
+writes it: per track and frame, S = H P H^T + R is formed and inverted ONCE, then every same-class
+detection's distance is sqrt(y^T S^-1 y) with that inverse. Everything else (Kalman update, greedy,
+life cycle) is the oracle's own code. This module runs either form over a padded batch and lays the
+per-frame dictionaries out as ``TrackOutputs`` with NumPy leaves, so the outputs can be compared slot
+by slot with ``mmot_jax.tracker.track_batch`` before anything is timed.
+
+``python benchmarks/per_track_reference.py --kitti-car-val`` is the per-track end-to-end command that
+``benchmarks/run.py`` times beside ``experiments/track.py`` (load KITTI Car val, track, no JAX call).
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
+import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
 from mmot_jax.types import NO_DET, NO_ID, Detections, TrackerConfig, TrackOutputs
+
+FORMS = ("per_track", "oracle")  # S inverted once per track and frame | solved per pair (the test oracle)
 
 ORACLE_PATH = Path(__file__).resolve().parents[1] / "tests" / "reference" / "numpy_tracker.py"
 
@@ -40,6 +53,38 @@ def oracle():
     return _ORACLE
 
 
+_PER_TRACK_CLASS = None
+
+
+def per_track_class():
+    """The oracle's tracker with S inverted once per track and frame (see the module docstring)."""
+    global _PER_TRACK_CLASS
+    if _PER_TRACK_CLASS is not None:
+        return _PER_TRACK_CLASS
+    mod = oracle()
+
+    class PerTrackTracker(mod.NumpyTracker):
+        def step(self, *args, **kwargs):
+            self._innovation = {}  # track id -> (S^-1, H x) of this frame's prediction
+            return super().step(*args, **kwargs)
+
+        def _cost(self, trk, prev_xy, obs):
+            if self.distance != "mahalanobis":
+                return super()._cost(trk, prev_xy, obs)
+            cached = self._innovation.get(trk.id)
+            if cached is None:
+                R = self.p.R[trk.label][np.ix_(self.rows, self.rows)]
+                cached = (np.linalg.inv(trk.innovation_cov(self.H, R)), self.H @ trk.x)
+                self._innovation[trk.id] = cached
+            s_inv, o_hat = cached
+            diff = obs[self.rows] - o_hat
+            diff[self.rows.index(3)] = mod.yaw_diff_mod_pi(obs[3], trk.x[3])
+            return math.sqrt(diff @ s_inv @ diff)
+
+    _PER_TRACK_CLASS = PerTrackTracker
+    return PerTrackTracker
+
+
 def oracle_params(params):
     """TrackerParams (NumPy or jnp leaves) -> the oracle's float64 ``Params``."""
     mod = oracle()
@@ -51,18 +96,22 @@ def oracle_params(params):
     )
 
 
-def track_batch(params, dets: Detections, config: TrackerConfig) -> TrackOutputs:
-    """Run the per-track oracle over every scene of a padded batch.
+def track_batch(params, dets: Detections, config: TrackerConfig, form: str = "per_track") -> TrackOutputs:
+    """Run the per-track tracker over every scene of a padded batch.
 
     Args:
       params: TrackerParams.
       dets: Detections with NumPy leaves [S, T, N, ...].
       config: TrackerConfig (capacity, distance, matcher).
+      form: "per_track" (S inverted once per track and frame: the timed reference) or "oracle" (the
+        test oracle, S solved per pair).
     Returns:
       TrackOutputs with NumPy leaves [S, T, M, ...]; slots as the oracle assigned them (lowest free slot
       first, the same rule as the JAX tracker). Padded frames report nothing.
     """
-    mod = oracle()
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+    tracker_cls = per_track_class() if form == "per_track" else oracle().NumpyTracker
     p = oracle_params(params)
     keys = ("box", "vel", "score", "label", "valid", "frame_valid")
     arrays = {k: np.asarray(getattr(dets, k)) for k in keys}
@@ -76,7 +125,10 @@ def track_batch(params, dets: Detections, config: TrackerConfig) -> TrackOutputs
     }
     for s in range(s_n):
         scene = {k: v[s] for k, v in arrays.items()}
-        frames = mod.track_scene(p, scene, m, config.distance, config.matcher)
+        trk = tracker_cls(p, m, config.distance, config.matcher)
+        frames = [trk.step(scene["box"][t], scene["vel"][t], scene["score"][t], scene["label"][t],
+                           scene["valid"][t], bool(scene["frame_valid"][t]))
+                  for t in range(len(scene["frame_valid"]))]
         for t, res in enumerate(frames):
             out["overflow"][s, t] = res.overflow
             for tid, tr in res.tracks.items():
@@ -114,3 +166,25 @@ def agreement(a: TrackOutputs, b: TrackOutputs, frame_valid: np.ndarray, box_ato
     res["box_max_abs"] = float(diff.max()) if diff.size else 0.0
     res["exact"] = res["ids"] == 1.0 and res["reported"] == 1.0 and res["det_index"] == 1.0
     return res
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``--kitti-car-val``: load KITTI Car val and track it per track (the end-to-end reference command)."""
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--kitti-car-val", action="store_true", required=True)
+    parser.add_argument("--form", choices=FORMS, default="per_track")
+    args = parser.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import workloads as w
+
+    loaded = w.kitti_car_val()
+    if loaded is None:
+        raise SystemExit("KITTI data not found (set MMOT_KITTI_ROOT)")
+    dets, info = loaded
+    t0 = time.perf_counter()
+    track_batch(w.kitti_params(np.float64), dets, w.config_for(64, num_classes=3), args.form)
+    print(f"tracked {info['real_frames']} frames in {time.perf_counter() - t0:.2f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -46,11 +46,35 @@ def test_numpy_vectorised_equals_per_track_oracle(distance):
     params = workloads.nuscenes_params()
     cfg = workloads.config_for(16, distance=distance)
     ours = numpy_vectorised.track_batch(params, dets, cfg)
-    ref = per_track.track_batch(params, dets, cfg)
+    ref = per_track.track_batch(params, dets, cfg, form="oracle")
     agree = per_track.agreement(ours, ref, dets.frame_valid, box_atol=1e-6)
     assert agree["exact"], agree
     assert agree["box"] == 1.0, agree
     np.testing.assert_array_equal(ours.overflow, ref.overflow)
+
+
+def test_per_track_form_inverts_s_once_per_track_and_frame(monkeypatch):
+    # The timed per-track reference must equal the oracle, with one inverse of S per track per frame
+    # in the association (the oracle solves S for every detection-track pair).
+    dets, _ = workloads.synthetic_nuscenes(2, 8, capacity=24, density=0.25, seed=3)
+    params = workloads.nuscenes_params()
+    cfg = workloads.config_for(16)
+    oracle = per_track.track_batch(params, dets, cfg, form="oracle")
+    calls = {"inv": 0, "solve": 0}
+    inv, solve = np.linalg.inv, np.linalg.solve
+    monkeypatch.setattr(np.linalg, "inv", lambda a: (calls.__setitem__("inv", calls["inv"] + 1), inv(a))[1])
+    monkeypatch.setattr(np.linalg, "solve",
+                        lambda a, b: (calls.__setitem__("solve", calls["solve"] + 1), solve(a, b))[1])
+    timed = per_track.track_batch(params, dets, cfg)
+    monkeypatch.undo()
+    agree = per_track.agreement(timed, oracle, dets.frame_valid, box_atol=1e-9)
+    assert agree["exact"] and agree["box"] == 1.0, agree
+    assert calls["solve"] == 0
+    # inverses: at most one per (predicted track, frame) for the distances, plus one per Kalman update
+    fv = dets.frame_valid
+    prev_live = (oracle.track_id[:, :-1] != -1) & fv[:, 1:, None]
+    updates = int(((oracle.det_index != -1) & (oracle.track_id != -1)).sum())  # births included: bound
+    assert 0 < calls["inv"] <= int(prev_live.sum()) + updates
 
 
 def test_records_and_results_md(tmp_path, capsys):
