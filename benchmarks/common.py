@@ -37,6 +37,11 @@ if os.environ.get("MMOT_BENCH_EIGEN_THREADS") == "0" and "multi_thread_eigen" no
 ):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + EIGEN_OFF_FLAG).strip()
 
+# Every benchmark process compiles through JAX's persistent cache (MMOT_JAX_CACHE=off: always cold).
+from mmot_jax import compile_cache  # noqa: E402  (after the environment above is set)
+
+compile_cache.enable()
+
 BENCH_DIR = Path(__file__).resolve().parent
 REPO = BENCH_DIR.parent
 RESULTS_MD = BENCH_DIR / "RESULTS.md"
@@ -111,6 +116,7 @@ def machine_description() -> dict[str, Any]:
         "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", ""),
         "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", ""),
+        "jax_compilation_cache": str(compile_cache.cache_dir()),
     }
 
 

@@ -259,3 +259,29 @@ def track_batch(params, dets: Detections, config: TrackerConfig, dtype=np.float6
         out["det_index"][:, t] = np.where(keep[:, None], np.where(matched, t2d, born), NO_DET)
         tb.frame_index += keep
     return TrackOutputs(overflow=overflow_out, **out)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``--kitti-car-val``: load KITTI Car val and track it with this tracker (an end-to-end reference)."""
+    import argparse
+    import sys
+    import time
+    from pathlib import Path
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--kitti-car-val", action="store_true", required=True)
+    parser.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import workloads as w
+
+    loaded = w.kitti_car_val()
+    if loaded is None:
+        raise SystemExit("KITTI data not found (set MMOT_KITTI_ROOT)")
+    dets, info = loaded
+    t0 = time.perf_counter()
+    track_batch(w.kitti_params(np.float64), dets, w.config_for(64, num_classes=3))
+    print(f"tracked {info['real_frames']} frames in {time.perf_counter() - t0:.2f} s")
+
+
+if __name__ == "__main__":
+    main()

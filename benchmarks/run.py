@@ -1,10 +1,11 @@
-"""Benchmark harness of mmot_jax (issue 7): runs every benchmark, prints JSON lines, appends RESULTS.md.
+"""Benchmark harness of mmot_jax: runs every benchmark, prints JSON lines, ``--record`` appends RESULTS.md.
 
 Usage (from the repository root)::
 
     OPENBLAS_NUM_THREADS=1 JAX_PLATFORMS=cpu .venv/bin/python benchmarks/run.py --quick   # <= ~2 min
     OPENBLAS_NUM_THREADS=1 JAX_PLATFORMS=cpu .venv/bin/python benchmarks/run.py           # full
-    .venv/bin/python benchmarks/run.py --only tracker_3d,stages --no-write                # a subset
+    .venv/bin/python benchmarks/run.py --only tracker_3d,stages                          # a subset
+    .venv/bin/python benchmarks/run.py --quick --record   # ... and append the section to RESULTS.md
     .venv/bin/python benchmarks/run.py --list
 
 Each suite runs in its own subprocess with a timeout (a hung XLA call — FACTS.md reports deadlocked
@@ -12,10 +13,14 @@ sharded scans, and jaxlib 0.10.2's LAPACK kernels deadlocked the unsharded track
 mmot_jax.kalman switched to an unrolled Cholesky — costs that suite, not the run) and prints one JSON
 object per line: ``name``, ``frames_per_s`` (or the relevant rate),
 ``compile_s``, ``reference``, ``ratio`` and sizes. The other owners' ``benchmarks/bench_*.py`` scripts
-are run the same way and their JSON lines collected. The records are then appended as a dated section
-(machine description + one table per group) to ``benchmarks/RESULTS.md``.
+are run the same way and their JSON lines collected. With ``--record`` the records are appended as a
+dated section (machine description + one table per group) to ``benchmarks/RESULTS.md``.
 
 Units: a "frame" is one real scene-frame (frame_valid); frames/s = real scene-frames / steady seconds.
+The ``e2e`` suite times whole commands in fresh processes instead (``e2e_cold_s``: empty compilation
+cache, ``e2e_warm_s``: the same command again). The other workers use the persistent compilation cache
+(``mmot_jax.compile_cache``), so their ``compile_s`` is a cache load on a rerun unless
+``MMOT_JAX_CACHE=off``.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402  (sets OPENBLAS_NUM_THREADS / JAX_PLATFORMS before jax is imported)
 
 RUN_PY = Path(__file__).resolve()
-PER_TRACK_NAME = "per_track_reference (tests/reference/numpy_tracker.py, float64)"
+PER_TRACK_NAME = "per_track_reference (S inverted once per track and frame, float64)"
 NUMPY_NAME = "numpy_vectorised (benchmarks/numpy_vectorised.py, float64)"
 
 
@@ -556,6 +561,69 @@ def worker_jax_point(ctx: Ctx, s_n: int, n: int, label: str) -> Iterator[dict]:
     yield rec
 
 
+# ---------------------------------------------------------------------------------------------
+# End to end: whole commands as a user runs them, with an empty and a warm compilation cache
+
+E2E_KITTI = ["data=kitti", "data.split=val", "data.category=Car"]
+
+
+def _timed_command(cmd: list[str], env: dict, timeout: float) -> tuple[float, str]:
+    """Wall seconds of one command in a fresh process (raises with its stderr tail on failure)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=common.REPO,
+                          env={**os.environ, **env})
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[1:3])}: exit {proc.returncode}: {proc.stderr.strip()[-300:]}")
+    return wall, proc.stdout
+
+
+def suite_e2e(ctx: Ctx) -> Iterator[dict]:
+    """KITTI Car val end to end: experiments/track.py (cold, warm cache) vs the NumPy trackers' commands."""
+    import json
+    import tempfile
+
+    import workloads as w
+
+    if not ctx.sizes.kitti:
+        return
+    if w.kitti_car_val() is None:
+        yield common.record("e2e/skipped", None, None, note="KITTI data missing")
+        return
+    timeout = SUITE_TIMEOUT_S[ctx.mode] / 4
+    with tempfile.TemporaryDirectory(prefix="mmot_e2e_") as tmp:
+        env = {"MMOT_JAX_CACHE": str(Path(tmp) / "jax")}  # empty: the first run compiles everything
+        runs = {}
+        for label in ("cold", "warm"):
+            out = Path(tmp) / label
+            cmd = [sys.executable, "experiments/track.py", *E2E_KITTI, f"hydra.run.dir={out}"]
+            wall, _ = _timed_command(cmd, env, timeout)
+            runs[label] = (wall, json.loads((out / "summary.json").read_text()))
+        refs = {}
+        # quick: the per-track command only (the vectorised one is slower on KITTI's small frames)
+        for form in ("per_track",) if ctx.mode == "quick" else ("per_track", "numpy_vectorised"):
+            script = "per_track_reference.py" if form == "per_track" else "numpy_vectorised.py"
+            cmd = [sys.executable, str(common.BENCH_DIR / script), "--kitti-car-val"]
+            refs[form], _ = _timed_command(cmd, {}, timeout)
+    (cold, cold_sum), (warm, warm_sum) = runs["cold"], runs["warm"]
+    frames = cold_sum["frames"]
+    yield common.record(
+        "e2e/kitti_car_val/track.py", frames / warm, cold_sum["compile_s"],
+        reference="per_track_reference --kitti-car-val (same run)", ratio=refs["per_track"] / warm,
+        e2e_cold_s=cold, e2e_warm_s=warm, compile_warm_s=warm_sum["compile_s"],
+        startup_s=warm_sum["startup_s"], cache_hit_warm=warm_sum["cache_hit"],
+        cache_hit_cold=cold_sum["cache_hit"], run_s=warm_sum["run_s"],
+        load_and_covariance_s=warm_sum["load_and_covariance_s"], frames=frames,
+        ratio_cold=refs["per_track"] / cold,
+        ratio_vs_numpy_vectorised=refs["numpy_vectorised"] / warm if "numpy_vectorised" in refs else None,
+        note="frames_per_s = frames / warm end-to-end seconds; ratio = reference seconds / ours (warm)")
+    for form, wall in refs.items():
+        yield common.record(
+            f"e2e/kitti_car_val/{form}", frames / wall, 0.0, reference="track.py warm (same run)",
+            ratio=warm / wall, e2e_cold_s=wall, e2e_warm_s=wall, frames=frames,
+            note="no compilation: cold = warm; loads KITTI through mmot_jax.data.kitti, stand-in covariances")
+
+
 def suite_external(ctx: Ctx) -> Iterator[dict]:
     """The other owners' benchmarks/bench_*.py scripts, each a subprocess; their JSON lines collected."""
     yield from external_benchmarks(ctx.mode)
@@ -574,15 +642,16 @@ SUITES: dict[str, Callable[[Ctx], Iterator[dict]]] = {
     "memory": suite_memory,
     "sharding": suite_sharding,
     "xla_flags": suite_xla_flags,
+    "e2e": suite_e2e,
     "external": suite_external,
 }
 SUITE_ENV = {"dtype": {"JAX_ENABLE_X64": "1"}}
 # Suites that only orchestrate subprocesses themselves (no jax in the parent).
-ORCHESTRATING = {"memory", "sharding", "xla_flags", "external"}
+ORCHESTRATING = {"memory", "sharding", "xla_flags", "external", "e2e"}
 # --quick runs these by default (the hang studies and the slow external scripts are left to the full run).
 # --quick (<= 2 min): the side-by-side comparisons, the stage profile and the learned path; the full run
 # adds the scaling, T-sweep, dtype, memory, sharding and XLA-flag suites and the owners' scripts.
-QUICK_SUITES = ("tracker_3d", "kitti_car", "stages", "learned")
+QUICK_SUITES = ("e2e", "tracker_3d", "kitti_car", "stages", "learned")
 SUITE_TIMEOUT_S = {"smoke": 300, "quick": 600, "full": 3600}  # hang guards, not budgets
 
 
@@ -693,7 +762,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--only", default="", help="comma-separated suites (see --list)")
     parser.add_argument("--skip", default="", help="comma-separated suites to leave out")
     parser.add_argument("--list", action="store_true")
-    parser.add_argument("--no-write", action="store_true", help="do not append to RESULTS.md")
+    parser.add_argument("--record", action="store_true",
+                        help="append the records (with the machine description) to RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="(default) do not append to RESULTS.md")
     parser.add_argument("--results", default=str(common.RESULTS_MD))
     parser.add_argument("--notes", default="", help="text (or @file) added to the RESULTS.md section")
     parser.add_argument("--from-jsonl", default="",
@@ -726,7 +797,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         for path in args.from_jsonl.split(","):
             for rec in common.parse_json_lines(Path(path).read_text()):
                 common.emit(rec, ctx.sink)
-        if not args.no_write:
+        if args.record and not args.no_write:
             notes = f"Records collected from saved runs ({args.from_jsonl}), mode `{mode}`."
             if args.notes:
                 notes += "\n\n" + _read_notes(args.notes)
@@ -747,7 +818,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         for rec in _run_worker(name, mode, SUITE_TIMEOUT_S[mode], env=SUITE_ENV.get(name)):
             common.emit(rec, ctx.sink)
     wall = time.perf_counter() - t0
-    if not args.no_write:
+    if args.record and not args.no_write:
         machine = common.machine_description()
         notes = (f"Mode `{mode}`, suites {', '.join(names)}; wall {wall:.0f} s. Command: "
                  f"`OPENBLAS_NUM_THREADS=1 JAX_PLATFORMS=cpu .venv/bin/python benchmarks/run.py"
