@@ -10,11 +10,13 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 REPO = Path(__file__).resolve().parents[1]
 
-# every test process (and the commands the tests spawn, through MMOT_CACHE) loads the programs an
-# earlier run compiled; MMOT_JAX_CACHE=off times a cold run
+# The test process and every command a test spawns (through MMOT_JAX_CACHE, which wins over a test's
+# own MMOT_CACHE) load the programs an earlier run compiled; MMOT_JAX_CACHE=off times a cold run.
+os.environ.setdefault("MMOT_JAX_CACHE", str(Path(os.environ.get("MMOT_CACHE", REPO / ".cache")) / "jax"))
+
 from mmot_jax import compile_cache  # noqa: E402  (after JAX_PLATFORMS is set)
 
-compile_cache.enable(Path(os.environ.get("MMOT_CACHE", REPO / ".cache")) / "jax")
+compile_cache.enable()
 
 
 def kitti_root() -> Path:
