@@ -68,6 +68,8 @@ def test_track_kitti_one_sequence(kitti_dir, tmp_path):
     n_lines = _check_kitti_file(out / "results" / "0012.txt", 78)
     assert n_lines == summary["reported_boxes"] - summary["written"]["behind_camera"] > 0
     assert summary["compile_s"] > 0 and summary["frames_per_s"] > 0
+    assert summary["startup_s"] > 0 and isinstance(summary["cache_hit"], bool)
+    assert summary["jax_cache"]["hits"] + summary["jax_cache"]["misses"] > 0
     assert summary["overflow"]["total"] == 0
     # estimated on the 10 train sequences only, never on the tracked one
     assert summary["covariance"]["source"] == "estimated on kitti train"
