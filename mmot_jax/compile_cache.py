@@ -12,6 +12,11 @@ may apply a file-system minimum entry size. Both are set to "cache everything".
 Off switches: ``MMOT_JAX_CACHE=off`` in the environment (wins over everything, for timing cold runs),
 or ``jax_cache=null`` on a command line. ``MMOT_JAX_CACHE=<dir>`` moves the cache.
 
+``MMOT_XLA_FAST_COMPILE=1`` also switches XLA CPU's new fusion emitters off
+(``--xla_cpu_use_fusion_emitters=false``, set before the backend starts): on the 2-core machine the KITTI
+Car val tracker then compiled 2.3-2.6x faster with bit-identical outputs, but the nuScenes-sized batch
+(16 x 40, N = 128, M = 256) ran 3.4x slower in steady state, so it suits one-off small runs only.
+
 Hits are counted through ``jax.monitoring`` events (``/jax/compilation_cache/cache_hits`` and
 ``cache_misses``); :func:`counts` and :func:`report` turn a window of them into summary fields.
 """
@@ -25,6 +30,8 @@ from pathlib import Path
 import jax
 
 ENV_SWITCH = "MMOT_JAX_CACHE"
+FAST_COMPILE_ENV = "MMOT_XLA_FAST_COMPILE"
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 OFF_VALUES = ("off", "0", "false", "none", "null", "")
 HIT_EVENT = "/jax/compilation_cache/cache_hits"
 MISS_EVENT = "/jax/compilation_cache/cache_misses"
@@ -64,9 +71,14 @@ def enable(path: str | os.PathLike | None = "default") -> Path | None:
     Args:
       path: cache folder; ``"default"``: :func:`default_dir`; None (a conf's ``jax_cache: null``): off.
         The environment variable ``MMOT_JAX_CACHE`` overrides it: ``off`` disables, a path moves it.
+        ``MMOT_XLA_FAST_COMPILE=1`` adds the fast-compile XLA flag (module docstring).
     Returns:
       The cache folder in use, or None when the cache stays off.
     """
+    if os.environ.get(FAST_COMPILE_ENV, "").strip().lower() in ("1", "true", "on"):
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_cpu_use_fusion_emitters" not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
     env = os.environ.get(ENV_SWITCH)
     if env is not None:
         path = None if env.strip().lower() in OFF_VALUES else env
