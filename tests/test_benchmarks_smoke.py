@@ -101,7 +101,8 @@ def test_machine_description_has_the_fields():
 
 def test_smoke_run_tracker_side_by_side(tmp_path):
     # In-process (no subprocess start-up): the JAX tracker vs NumPy vs the per-track oracle, asserted equal.
-    out = run.main(["--smoke", "--inprocess", "--only", "tracker_3d", "--results", str(tmp_path / "R.md")])
+    out = run.main(["--smoke", "--inprocess", "--only", "tracker_3d", "--record",
+                    "--results", str(tmp_path / "R.md")])
     names = [r["name"] for r in out]
     assert "tracker_3d/jax_f32" in names, out
     for rec in out:
