@@ -16,6 +16,7 @@ covariance: [estimate, pt2020]  # the covariance group of every row
 baseline: pt_baseline
 learned_rows: [ours_3d_dc, ours_3d, ours_2d3d_dc, ours_2d3d]  # "best learned row" candidates
 progress: true
+jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax  # JAX's persistent compilation cache (null: off)
 output:
   dir: null  # null: the Hydra run dir
   json: sensitivity.json

@@ -21,6 +21,7 @@ from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from mmot_jax import compile_cache
 from mmot_jax.config import Settings, to_settings  # (importing it registers the schemas)
 from mmot_jax.console import quiet_library_logs
 from mmot_jax.errors import clean_exit
@@ -34,6 +35,7 @@ CONFIG_NAME = "ablation"
 @clean_exit
 def main(cfg: DictConfig) -> None:
     quiet_library_logs()
+    compile_cache.enable(cfg.jax_cache)
     hydra_cfg = HydraConfig.get()
     task_overrides = list(hydra_cfg.overrides.task)
 

@@ -10,6 +10,7 @@ import hydra
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
+from mmot_jax import compile_cache
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.console import quiet_library_logs
 from mmot_jax.errors import clean_exit
@@ -20,6 +21,7 @@ from mmot_jax.experiments_lib.track_command import run_estimate
 @clean_exit
 def main(cfg: DictConfig) -> None:
     quiet_library_logs()
+    compile_cache.enable(cfg.jax_cache)
     run_estimate(to_settings(cfg), to_absolute_path(str(cfg.out)))
 
 

@@ -16,6 +16,7 @@ import yaml
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from mmot_jax import compile_cache
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.console import quiet_library_logs
 from mmot_jax.errors import clean_exit
@@ -36,6 +37,7 @@ def _job_overrides() -> dict:
 @clean_exit
 def main(cfg: DictConfig) -> float | None:
     quiet_library_logs()
+    compile_cache.enable(cfg.jax_cache)
     s = to_settings(cfg, output=SweepOutput, job=SweepJob)
     out_dir = s.output.dir or HydraConfig.get().runtime.output_dir
     if s.sweep.mode == "summarize":

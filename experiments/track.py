@@ -15,6 +15,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from mmot_jax import compile_cache
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.console import quiet_library_logs
 from mmot_jax.errors import clean_exit
@@ -26,6 +27,7 @@ from mmot_jax.settings import TrackOutput
 @clean_exit
 def main(cfg: DictConfig) -> None:
     quiet_library_logs()
+    compile_cache.enable(cfg.jax_cache)
     s = to_settings(cfg, output=TrackOutput)
     run_track(s, s.output.dir or HydraConfig.get().runtime.output_dir)
 

@@ -14,6 +14,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from mmot_jax import compile_cache
 from mmot_jax.config import data_settings  # (importing it registers the schemas before composing)
 from mmot_jax.console import quiet_library_logs
 from mmot_jax.data import world
@@ -26,6 +27,7 @@ from mmot_jax.io import atomic_write_json, atomic_write_text
 @clean_exit
 def main(cfg: DictConfig) -> None:
     quiet_library_logs()
+    compile_cache.enable(cfg.jax_cache)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     out = Path(HydraConfig.get().runtime.output_dir)
     data = data_settings(cfg.data)

@@ -237,6 +237,8 @@ def _match_frame(det_xy: np.ndarray, gt_xy: np.ndarray, max_dist: float) -> tupl
     Returns:
       (det_idx [k], gt_idx [k]) accepted pairs.
     """
+    # scipy.optimize costs ~0.9 s of import: only the estimation from a train split needs it
+
     dist = np.linalg.norm(det_xy[:, None, :] - gt_xy[None, :, :], axis=-1)
     rows, cols = linear_sum_assignment(dist)
     keep = dist[rows, cols] < max_dist

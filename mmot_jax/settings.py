@@ -492,7 +492,6 @@ class AblationJob:
     row: RowSettings = dataclasses.field(default_factory=RowSettings)
     format: TableFormat = dataclasses.field(default_factory=TableFormat)
     cache_dir: str = ".cache/checkpoints"
-    jax_cache_dir: Optional[str] = None
     progress: bool = True
     figures: AblationFigures = dataclasses.field(default_factory=AblationFigures)
     ablation: AblationSwitches = dataclasses.field(default_factory=AblationSwitches)

@@ -1,4 +1,5 @@
-"""Shared test settings: CPU JAX, paths to the optional data, the devkit and TrackEval venvs.
+"""Shared test settings: CPU JAX, the persistent compilation cache, paths to the optional data, the
+devkit and TrackEval venvs.
 
 Where each library module is tested (``TEST_INDEX``; tests/test_index.py checks that it names every
 module of ``mmot_jax`` and only files that exist). A module with a file of its own name is listed too.
@@ -15,6 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 TEST_INDEX: dict[str, tuple[str, ...]] = {
     "mmot_jax.classes": ("test_metrics_nuscenes.py", "test_world.py"),
+    "mmot_jax.compile_cache": ("test_compile_cache.py",),
     "mmot_jax.config": ("test_config.py",),
     "mmot_jax.console": ("test_track_cli.py",),
     "mmot_jax.covariance": ("test_covariance.py", "test_track_cli.py"),
@@ -74,6 +76,14 @@ TEST_INDEX: dict[str, tuple[str, ...]] = {
     "mmot_jax.tracker": ("test_tracker.py", "test_properties.py"),
     "mmot_jax.types": ("test_tracker.py", "test_covariance.py"),
 }
+
+# The test process and every command a test spawns (through MMOT_JAX_CACHE, which wins over a test's
+# own MMOT_CACHE) load the programs an earlier run compiled; MMOT_JAX_CACHE=off times a cold run.
+os.environ.setdefault("MMOT_JAX_CACHE", str(Path(os.environ.get("MMOT_CACHE", REPO / ".cache")) / "jax"))
+
+from mmot_jax import compile_cache  # noqa: E402  (after JAX_PLATFORMS is set)
+
+compile_cache.enable()
 
 
 def kitti_root() -> Path:

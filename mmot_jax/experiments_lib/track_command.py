@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mmot_jax import compile_cache, covariance_learn, covariance_source, datasets, runner
 from mmot_jax import covariance as cov_lib
-from mmot_jax import covariance_learn, covariance_source, datasets, runner
 from mmot_jax import settings as st
 from mmot_jax.config import Settings
 from mmot_jax.errors import InputError
@@ -46,6 +46,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
       The summary dict (also written to ``out_dir/<output.summary>``).
     """
     out_dir = Path(out_dir)
+    cache_window = compile_cache.window()
     t_load = time.perf_counter()
     ds = datasets.load_data(s.data)
     if not ds.metas:
@@ -104,6 +105,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
             "use_ti": bool(model.cfg.use_ti),
         },
         "written": written,
+        **compile_cache.report(cache_window),
     }
     atomic_write_json(out_dir / s.output.summary, summary)
     return summary
