@@ -22,7 +22,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
-from mmot_jax.errors import clean_exit
+from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib.ablation import run_ablation
 
 CONFIG_NAME = "ablation"
@@ -45,4 +45,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

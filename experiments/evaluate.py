@@ -19,7 +19,7 @@ from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
-from mmot_jax.errors import InputError, clean_exit
+from mmot_jax.errors import InputError, clean_exit, run
 from mmot_jax.io import atomic_write_json
 
 
@@ -95,4 +95,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

@@ -15,7 +15,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from mmot_jax.data.world import SPLITS, preset_config, write_split
-from mmot_jax.errors import InputError, clean_exit
+from mmot_jax.errors import InputError, clean_exit, run
 from mmot_jax.io import atomic_write_json
 
 
@@ -37,4 +37,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

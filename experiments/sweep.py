@@ -17,7 +17,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 import mmot_jax.config  # noqa: F401  (registers the schemas before Hydra composes)
-from mmot_jax.errors import clean_exit
+from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib import sweep as sweep_lib
 
 
@@ -43,4 +43,4 @@ def main(cfg: DictConfig) -> float | None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

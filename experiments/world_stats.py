@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
 from mmot_jax.data import world
 from mmot_jax.data.synthetic_stats import markdown_report, world_statistics
-from mmot_jax.errors import InputError, clean_exit
+from mmot_jax.errors import InputError, clean_exit, run
 from mmot_jax.io import atomic_write_json, atomic_write_text
 
 
@@ -39,4 +39,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

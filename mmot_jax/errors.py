@@ -1,11 +1,41 @@
-"""Input errors and the one-clean-message behaviour of the command-line entry points."""
+"""Input errors and the one-clean-message behaviour of the command-line entry points.
+
+Exit codes: 2 for bad input (an :class:`InputError`, a missing file, or a Hydra config-composition
+error such as an unknown key, a wrong type or an unknown group option, with Hydra's own message),
+130 for Ctrl-C, and whatever the interpreter gives a genuine bug (1, with its traceback).
+
+Every entry point in ``experiments/`` reads::
+
+    @hydra.main(...)
+    @clean_exit
+    def main(cfg): ...
+
+    if __name__ == "__main__":
+        run(main)
+"""
 
 from __future__ import annotations
 
 import functools
+import logging
+import os
+import signal
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
+
+from mmot_jax import io as mio
+
+INPUT_ERROR_EXIT = 2
+INTERRUPT_EXIT = 128 + signal.SIGINT  # 130, the shell's code for a process stopped by Ctrl-C
+HYDRA_ERROR_EXIT = 1  # what Hydra exits with after printing a config-composition error
+# While a Ctrl-C waits for a native library call to return, the handler looks again this often.
+INTERRUPT_POLL_S = 0.05
+# Ctrl-C is held back while the main thread runs code of these packages: a KeyboardInterrupt raised
+# inside a JAX trace or an XLA compilation unwinds through C++ frames (it crashed the process with a
+# segfault in 2 of 5 tries), and one raised inside orbax leaves its asyncio loops half-closed.
+DEFERRING_PACKAGES = ("jax", "jaxlib", "orbax", "tensorstore")
 
 
 class InputError(ValueError):
@@ -15,15 +45,148 @@ class InputError(ValueError):
     """
 
 
+INPUT_ERRORS = (InputError, FileNotFoundError, PermissionError, IsADirectoryError)
+
+_task_started = False  # set once the Hydra task function runs: a later exit 1 is not a config error
+
+
+def interrupt_message(written: list[Path]) -> str:
+    """The one line printed on Ctrl-C: which results are complete, or that nothing was written.
+
+    Args:
+      written: files completed (atomically) since the command started, in order.
+    """
+    if not written:
+        return "interrupted; nothing written"
+    folder = Path(os.path.commonpath([str(p.parent) for p in written]))
+    last = written[-1].relative_to(folder)
+    return f"interrupted; partial results in {folder} are complete up to {last} ({len(written)} written)"
+
+
 def clean_exit(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Wrap a Hydra task function: InputError/FileNotFoundError -> one message, exit 2."""
+    """Wrap a Hydra task function: input errors -> one message, exit 2; Ctrl-C -> one line, exit 130."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        global _task_started
+        _task_started = True
+        start = mio.written_count()
         try:
             return fn(*args, **kwargs)
-        except (InputError, FileNotFoundError, PermissionError, IsADirectoryError) as err:
+        except INPUT_ERRORS as err:
             print(f"error: {err}", file=sys.stderr)
-            sys.exit(2)
+            sys.exit(INPUT_ERROR_EXIT)
+        except KeyboardInterrupt:
+            print(interrupt_message(mio.written_since(start)), file=sys.stderr)
+            sys.exit(INTERRUPT_EXIT)
 
     return wrapper
+
+
+# ---------------------------------------------------------------------------------------------
+# Ctrl-C deferred out of native code
+
+
+class _DeferredInterrupt:
+    """A SIGINT handler that raises KeyboardInterrupt only where the main thread runs no JAX/orbax code.
+
+    Python runs a signal handler between two bytecodes of the main thread; if that thread is inside one
+    of ``DEFERRING_PACKAGES`` (tracing, lowering, waiting on a compile or a checkpoint), the interrupt
+    is held and re-checked every ``INTERRUPT_POLL_S`` by a SIGALRM timer until the stack has left them.
+    A second Ctrl-C while one is held ends the process at once (exit 130, the same one line).
+    """
+
+    def __init__(self) -> None:
+        self.pending = False
+        self.written_start = mio.written_count()
+        self.previous: dict[int, Any] = {}
+
+    def install(self) -> None:
+        self.previous = {
+            signal.SIGINT: signal.signal(signal.SIGINT, self.on_sigint),
+            signal.SIGALRM: signal.signal(signal.SIGALRM, self.on_alarm),
+        }
+
+    def uninstall(self) -> None:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+    @staticmethod
+    def _deferring_dirs() -> tuple[str, ...]:
+        dirs = []
+        for name in DEFERRING_PACKAGES:
+            module = sys.modules.get(name)  # a package not imported yet has no frame on the stack
+            path = getattr(module, "__file__", None)
+            if path:
+                dirs.append(os.path.dirname(path) + os.sep)
+        return tuple(dirs)
+
+    def _must_wait(self, frame: Any) -> bool:
+        dirs = self._deferring_dirs()
+        while frame is not None and dirs:
+            if frame.f_code.co_filename.startswith(dirs):
+                return True
+            frame = frame.f_back
+        return False
+
+    def on_sigint(self, signum: int, frame: Any) -> None:
+        if self.pending:
+            print(interrupt_message(mio.written_since(self.written_start)), file=sys.stderr, flush=True)
+            _hard_exit(INTERRUPT_EXIT)
+        if self._must_wait(frame):
+            self.pending = True
+            signal.setitimer(signal.ITIMER_REAL, INTERRUPT_POLL_S)
+            return
+        raise KeyboardInterrupt
+
+    def on_alarm(self, signum: int, frame: Any) -> None:
+        if not self.pending:
+            return
+        if self._must_wait(frame):
+            signal.setitimer(signal.ITIMER_REAL, INTERRUPT_POLL_S)
+            return
+        self.pending = False
+        raise KeyboardInterrupt
+
+
+def _hard_exit(code: int) -> None:
+    """Flush what Python buffers (streams, log files) and leave without interpreter finalisation.
+
+    Used after Ctrl-C: tearing down XLA's thread pools and orbax's event loops during finalisation,
+    with a computation abandoned, is what crashes; every result file is already complete (atomic).
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    logging.shutdown()
+    os._exit(code)
+
+
+def run(main: Callable[[], Any]) -> None:
+    """Run a ``@hydra.main`` entry point with the exit codes of this module.
+
+    Hydra prints a config-composition error (unknown key, wrong type, unknown group option) and exits
+    1 before the task function starts; that exit becomes 2 with Hydra's message kept. An exit 1 after
+    the task started is a genuine failure and keeps its code. Ctrl-C is deferred out of JAX/orbax code
+    (see ``_DeferredInterrupt``) and ends with one line and exit 130.
+    """
+    handler = _DeferredInterrupt()
+    handler.install()
+    code: Any = 0
+    try:
+        main()
+    except SystemExit as exc:
+        code = exc.code
+    except KeyboardInterrupt:  # before the task started (config composition) or after it returned
+        print(interrupt_message(mio.written_since(handler.written_start)), file=sys.stderr)
+        code = INTERRUPT_EXIT
+    finally:
+        handler.uninstall()
+    if code == HYDRA_ERROR_EXIT and not _task_started:
+        code = INPUT_ERROR_EXIT
+    if code == INTERRUPT_EXIT:
+        _hard_exit(code)
+    sys.exit(code)

@@ -9,6 +9,25 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+# Files completed by this process, in order (the Ctrl-C message names the last one): every writer of
+# results appends here once its file is complete, ``atomic_write_text`` and the checkpoint saver.
+_WRITTEN: list[Path] = []
+
+
+def record_written(path: str | os.PathLike) -> None:
+    """Note that ``path`` (a file or a checkpoint folder) is now complete."""
+    _WRITTEN.append(Path(path).absolute())
+
+
+def written_count() -> int:
+    """How many completed files were recorded so far (a mark for :func:`written_since`)."""
+    return len(_WRITTEN)
+
+
+def written_since(mark: int) -> list[Path]:
+    """The files completed since ``mark`` (from :func:`written_count`), in order."""
+    return list(_WRITTEN[mark:])
+
 
 def _json_safe(obj: Any) -> Any:
     """NaN/inf -> None (JSON null); NumPy scalars/arrays -> Python."""
@@ -42,6 +61,7 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    record_written(path)
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int | None = 1) -> None:

@@ -12,8 +12,12 @@ config or shape mismatch) surfaces as one :class:`mmot_jax.errors.InputError` na
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
-from collections.abc import Callable
+import re
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +25,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from mmot_jax import io as mio
 from mmot_jax.errors import InputError
 
 # orbax logs every save/finalize step at INFO through absl; Hydra's INFO root level would flood the
@@ -28,6 +33,14 @@ from mmot_jax.errors import InputError
 logging.getLogger("absl").setLevel(logging.WARNING)
 
 FORMAT = "mmot_jax.nn.checkpoint/1"
+# orbax's own text after a failed read (TensorStore specs, the tracebacks of cancelled sibling reads)
+# is cut from the one-line message at these markers.
+_DETAIL_MARKERS = ("See full TensorStore details", "\n")
+MAX_REASON_CHARS = 300
+_ARRAY_PATH = re.compile(r"'path': '([^'/]+)/'")
+# Loggers whose records a failed restore silences: orbax (through absl) and asyncio, which reports the
+# cancelled sibling reads ("Task exception was never retrieved", "Event loop is closed").
+_NOISY_LOGGERS = ("absl", "asyncio", "orbax")
 
 
 def manager(
@@ -44,6 +57,7 @@ def save(mgr: ocp.CheckpointManager, step: int, state: Any, meta: dict) -> None:
     meta = {"format": FORMAT, **meta}
     mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
     mgr.wait_until_finished()
+    mio.record_written(Path(mgr.directory) / str(step))
 
 
 def latest_step(directory: str | Path) -> int | None:
@@ -56,6 +70,52 @@ def latest_step(directory: str | Path) -> int | None:
         return mgr.latest_step()
     finally:
         mgr.close()
+
+
+def _reason(err: BaseException) -> str:
+    """One short line for an orbax/TensorStore exception (its spec dumps and tracebacks cut off)."""
+    full = str(err)
+    text = full
+    array = _ARRAY_PATH.findall(full)  # TensorStore's spec names the array as the kvstore path
+    for marker in _DETAIL_MARKERS:
+        text = text.split(marker, 1)[0]
+    text = text.strip().rstrip(".")
+    if len(text) > MAX_REASON_CHARS:
+        text = text[:MAX_REASON_CHARS] + " ..."
+    if array:
+        text = f"array {array[-1]}: {text}"
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def _drop_unraisable(unraisable: Any) -> None:
+    """After a failed restore, orbax's abandoned coroutines complain when collected: not for the user."""
+
+
+def _silence_after_failure() -> None:
+    """Keep orbax's late output (collected coroutines, a closed event loop) off the console for good."""
+    for name in _NOISY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+    sys.unraisablehook = _drop_unraisable
+
+
+@contextlib.contextmanager
+def _quiet_orbax() -> Iterator[None]:
+    """Run an orbax read with its console output captured; on failure, silence its aftermath too.
+
+    The failure itself is raised as one InputError line by the caller.
+    """
+    levels = {name: logging.getLogger(name).level for name in _NOISY_LOGGERS}
+    for name in _NOISY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            yield
+    except BaseException:
+        _silence_after_failure()
+        raise
+    else:
+        for name, level in levels.items():
+            logging.getLogger(name).setLevel(level)
 
 
 def _check_tree(restored: Any, abstract: Any, where: str) -> None:
@@ -96,23 +156,25 @@ def restore(
             raise InputError(f"{directory}: no complete checkpoint step found")
         where = f"{directory}/{step}"
         try:
-            meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            with _quiet_orbax():
+                meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         except InputError:
             raise
         except Exception as err:  # orbax raises many types for a damaged folder: name the folder once
-            raise InputError(f"{where}: cannot read checkpoint meta ({type(err).__name__}: {err})") from None
+            raise InputError(f"{where}: cannot read checkpoint meta ({_reason(err)})") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise InputError(
                 f"{where}: not a mmot_jax learned-module checkpoint (format {FORMAT!r} expected)"
             )
         abstract = abstract_from_meta(meta)
         try:
-            restored = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))[
-                "state"
-            ]
+            with _quiet_orbax():
+                restored = mgr.restore(
+                    step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+                )["state"]
         except Exception as err:
             raise InputError(
-                f"{where}: cannot restore checkpoint arrays ({type(err).__name__}: {err})"
+                f"{where}: cannot restore checkpoint arrays ({_reason(err)})"
             ) from None
         _check_tree(restored, abstract, where)
         return restored, meta, step
