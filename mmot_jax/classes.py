@@ -27,6 +27,13 @@ NUSCENES_CLASS_RANGE: dict[str, float] = {
 KITTI_CLASSES: tuple[str, ...] = ("Car", "Pedestrian", "Cyclist")
 # PointRCNN type_id column -> class name.
 KITTI_TYPE_ID: dict[int, str] = {1: "Pedestrian", 2: "Car", 3: "Cyclist"}
+# Every object type of the KITTI tracking labels (the sitting person is spelled "Person" in the
+# label_02 files, "Person_sitting" in the object benchmark) and of result files; anything else is an
+# input error, never a silently skipped row.
+KITTI_LABEL_TYPES: tuple[str, ...] = (
+    "Car", "Van", "Truck", "Pedestrian", "Person", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare",
+)
+KITTI_DONTCARE = "DontCare"
 
 
 def class_index(names: tuple[str, ...], name: str, where: str) -> int:

@@ -28,6 +28,7 @@ import jax
 import numpy as np
 
 from mmot_jax import covariance as cov_lib
+from mmot_jax.data.report import report_inputs
 from mmot_jax.errors import InputError
 from mmot_jax.io import atomic_write_json
 from mmot_jax.tracker import DEFAULT_SCENE_CHUNK
@@ -335,6 +336,7 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
     ds = load_data(cfg.data)
     if not ds.metas:
         raise InputError(f"{ds.split}: no scenes to track")
+    inputs = report_inputs(ds.dets, ds.gts, ds.metas)  # per-scene counts; drops and empty files said
     cov, cov_info = resolve_covariances(cfg.covariance, cfg.data, ds.classes)
     load_s = time.perf_counter() - t_load
     config = tracker_config(cfg.tracker, len(ds.classes))
@@ -375,6 +377,7 @@ def run_track(cfg: Any, out_dir: str | Path) -> dict:
         "device": f"{jax.devices()[0].platform} x{jax.device_count()}",
         "overflow": _overflow_summary(outputs, ds.metas),
         "reported_boxes": int(np.asarray(outputs.reported).sum()),
+        "inputs": inputs,
         "covariance": cov_info,
         "tracker": {
             "distance": config.distance,

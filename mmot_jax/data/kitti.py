@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmot_jax.classes import KITTI_CLASSES, KITTI_TYPE_ID
+from mmot_jax.classes import KITTI_CLASSES, KITTI_DONTCARE, KITTI_LABEL_TYPES, KITTI_TYPE_ID
 from mmot_jax.data.batch import FrameDets, FrameGT, pad_gt, pad_scenes, resolve_capacity, top_rows
 from mmot_jax.errors import InputError
 from mmot_jax.io import atomic_write_text
@@ -39,9 +39,19 @@ IMAGE_WIDTH = 1242  # image_02 size used by the evaluator to clip 2D boxes
 IMAGE_HEIGHT = 375
 NEAR_PLANE_M = 0.1  # box corners closer than this to the camera plane are clipped before projecting
 
-LABEL_COLUMNS = 17
-POINTRCNN_COLUMNS = 15
-RRC_COLUMNS = 6
+LABEL_FIELDS = (
+    "frame", "track_id", "type", "truncated", "occluded", "alpha", "x1", "y1", "x2", "y2", "h", "w", "l",
+    "x", "y", "z", "rot_y",
+)
+POINTRCNN_FIELDS = (
+    "frame", "type_id", "x1", "y1", "x2", "y2", "score", "h", "w", "l", "x", "y", "z", "rot_y", "alpha",
+)
+RRC_FIELDS = ("frame", "x1", "y1", "x2", "y2", "score")
+LABEL_COLUMNS = len(LABEL_FIELDS)
+POINTRCNN_COLUMNS = len(POINTRCNN_FIELDS)
+RRC_COLUMNS = len(RRC_FIELDS)
+# Values are tracked in float32: a finite number beyond its range would become inf there.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 CALIB_SHAPES = {
     "P0": (3, 4),
     "P1": (3, 4),
@@ -235,12 +245,16 @@ def load_calib(
 # Row readers
 
 
-def _parse_table(path: Path, ncols: int, sep: str | None, text_cols: Sequence[int] = ()) -> tuple:
+def _parse_table(path: Path, fields: Sequence[str], sep: str | None, text_cols: Sequence[int] = ()) -> tuple:
     """Split and convert a whitespace/comma table, naming the file and line on any bad row.
+
+    A value beyond the float32 range (finite in float64, inf once tracked) is an error naming the
+    file, line and field.
 
     Returns:
       (numeric [n, ncols] float64 with NaN in text columns, texts {col: [n] str}, lines [n] int64).
     """
+    ncols = len(fields)
     numeric, texts, lines = [], {c: [] for c in text_cols}, []
     for i, ln in enumerate(_open_lines(path), start=1):
         if not ln.strip():
@@ -262,6 +276,13 @@ def _parse_table(path: Path, ncols: int, sep: str | None, text_cols: Sequence[in
         numeric.append(row)
         lines.append(i)
     table = np.array(numeric, dtype=np.float64).reshape(-1, ncols)
+    with np.errstate(invalid="ignore"):
+        huge = np.isfinite(table) & (np.abs(table) > FLOAT32_MAX)
+    if huge.any():
+        r, c = (int(v[0]) for v in np.nonzero(huge))
+        raise InputError(
+            f"{path}: line {lines[r]}, column {c + 1} ({fields[c]}): value {table[r, c]:g} overflows float32"
+        )
     text_arrays = {c: np.array(v, dtype=str) for c, v in texts.items()}
     return table, text_arrays, np.array(lines, dtype=np.int64)
 
@@ -292,7 +313,8 @@ def load_labels(root: str | os.PathLike | None, seq: str) -> LabelRows:
       ``LabelRows`` (every type, DontCare included, file order).
     """
     path = _root(root) / "labels" / f"{seq}.txt"
-    table, texts, lines = _parse_table(path, LABEL_COLUMNS, None, text_cols=(2,))
+    table, texts, lines = _parse_table(path, LABEL_FIELDS, None, text_cols=(2,))
+    _check_label_rows(path, table, texts[2], lines)
     return LabelRows(
         frame=_int_column(path, table[:, 0], lines, "frame"),
         track_id=_int_column(path, table[:, 1], lines, "track_id"),
@@ -306,6 +328,26 @@ def load_labels(root: str | os.PathLike | None, seq: str) -> LabelRows:
         rot_y=table[:, 16],
         line=lines,
     )
+
+
+def _check_label_rows(path: Path, table: np.ndarray, types: np.ndarray, lines: np.ndarray) -> None:
+    """Every label row has a KITTI type; object rows (not DontCare) a finite box of positive size."""
+    known = np.isin(types, KITTI_LABEL_TYPES)
+    if not known.all():
+        i = int(np.argmin(known))
+        raise InputError(
+            f"{path}: line {lines[i]}, field type: unknown object type {types[i]!r}"
+            f" (expected one of {list(KITTI_LABEL_TYPES)})"
+        )
+    obj = types != KITTI_DONTCARE
+    box = table[:, 10:17]  # h w l x y z rot_y
+    bad = obj & ~np.isfinite(box).all(axis=1)
+    if bad.any():
+        raise InputError(f"{path}: line {lines[int(np.argmax(bad))]}: non-finite 3D box value")
+    bad = obj & (box[:, :3] <= 0).any(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"{path}: line {lines[i]}: non-positive size h, w, l = {box[i, :3].tolist()}")
 
 
 def _det_folder(base: Path, detector: str, category: str, subset: str) -> Path:
@@ -330,7 +372,7 @@ def load_pointrcnn(
       positive and finite (``InputError`` naming the line otherwise).
     """
     path = _det_folder(_root(root), "pointrcnn", category, subset) / f"{seq}.txt"
-    table, _, lines = _parse_table(path, POINTRCNN_COLUMNS, ",")
+    table, _, lines = _parse_table(path, POINTRCNN_FIELDS, ",")
     rows = DetRows(
         frame=_int_column(path, table[:, 0], lines, "frame"),
         type_id=_int_column(path, table[:, 1], lines, "type_id"),
@@ -371,7 +413,7 @@ def load_rrc(
       ``Det2DRows`` in file order.
     """
     path = _det_folder(_root(root), "rrc_2d", category, subset) / f"{seq}.txt"
-    table, _, lines = _parse_table(path, RRC_COLUMNS, ",")
+    table, _, lines = _parse_table(path, RRC_FIELDS, ",")
     return Det2DRows(
         frame=_int_column(path, table[:, 0], lines, "frame"),
         bbox=table[:, 1:5],
@@ -508,7 +550,9 @@ def load_sequences(
       (dets [S, T, N] NumPy ``Detections``, metas, gts). ``meta.extra`` holds: "subset", "category",
       "calib" (arrays), "det_rows" (``DetRows``), "det_row_index" [T_s, N] (file row of each slot, -1
       empty), "dropped" [T_s], "wrapped_yaw" (detections whose |rot_y| exceeded pi),
-      "frame_interval_s" [T_s] (0.1 s), and (training) "labels" (``LabelRows``).
+      "frame_interval_s" [T_s] (0.1 s), "input_drops" {file: {reason: rows}} (detections over the
+      capacity; label rows of DontCare and of the other types, which are not ``category`` GT),
+      "empty_files" (the detection file when it has no row), and (training) "labels" (``LabelRows``).
     """
     base = _root(root)
     if subset not in SUBSETS:
@@ -549,6 +593,7 @@ def load_sequences(
                 )
             )
         frames_all.append(frames)
+        det_path = _det_folder(base, "pointrcnn", category, subset) / f"{seq}.txt"
         extra = {
             "subset": subset,
             "category": category,
@@ -558,6 +603,9 @@ def load_sequences(
             "dropped": dropped,
             "wrapped_yaw": int((np.abs(rows.rot_y) > np.pi).sum()),
             "frame_interval_s": np.full(n_frames, FRAME_INTERVAL_US / US_PER_S),
+            # mmot_jax.data.report: rows left out per file, and input files without a row
+            "input_drops": {str(det_path): {"over capacity": int(dropped.sum())} if dropped.sum() else {}},
+            "empty_files": [] if rows.frame.size else [str(det_path)],
         }
         if subset == "training":
             gt_frames.append(_gt_frames(base, seq, category, label, n_frames, extra))
@@ -593,6 +641,11 @@ def _gt_frames(base: Path, seq: str, category: str, label: int, n_frames: int, e
     _check_frames(path, labels.frame, labels.line, n_frames)
     extra["labels"] = labels
     mine = np.flatnonzero(labels.type == category)
+    other, n_other = np.unique(labels.type[labels.type != category], return_counts=True)
+    extra["input_drops"][str(path)] = {
+        (KITTI_DONTCARE if ty == KITTI_DONTCARE else f"type {ty}"): int(n)
+        for ty, n in zip(other.tolist(), n_other.tolist(), strict=True)
+    }
     bad = mine[~(labels.hwl[mine] > 0).all(axis=1) | ~np.isfinite(labels.xyz[mine]).all(axis=1)]
     if bad.size:
         raise InputError(f"{path}: line {labels.line[bad[0]]}: {category} row with a bad size/position")

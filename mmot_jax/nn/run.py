@@ -242,6 +242,7 @@ def run_train(cfg: Any, out_dir: str | Path) -> dict:
         "epochs": result.history,
         "stages": _stage_summary(result.history),
         "checkpoints": str(ckpt),
+        "resumed_from_step": result.resumed_from,  # None: trained from scratch
         "covariance": {k: v for k, v in cov_info.items() if k in ("source", "fallback")},
         "timing_s": {"load": t1 - t0, "record_pairs": t2 - t1, "train": t3 - t2},
         "device": f"{jax.devices()[0].platform} x{jax.device_count()}",

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -33,6 +34,8 @@ from mmot_jax.errors import InputError
 from mmot_jax.nn import checkpoint, losses
 from mmot_jax.nn import modules as mod
 from mmot_jax.nn.pairs import PairDataset, pair_list_size, take
+
+logger = logging.getLogger(__name__)
 
 STAGE1, STAGE2 = 1, 2
 STAGE1_MODULES = ("g1", "g2", "g4")
@@ -82,6 +85,7 @@ class TrainResult:
     params: dict
     history: list[dict]  # one entry per epoch: stage, epoch, losses, examples/s
     data_stats: dict
+    resumed_from: int | None = None  # the checkpoint step training resumed from; None = from scratch
 
 
 def schedule(model_cfg: mod.ModelConfig, train_cfg: TrainConfig) -> list[int]:
@@ -344,7 +348,7 @@ def train(
     latents = (feature_params, jax.tree.map(jnp.asarray, latents))
 
     params = mod.init_params(jax.random.key(train_cfg.seed), model_cfg)
-    opt_state, history, done = None, [], 0
+    opt_state, history, done, resumed_from = None, [], 0, None
     mgr = None
     if checkpoint_dir is not None:
         if checkpoint.latest_step(checkpoint_dir) is not None:
@@ -360,6 +364,9 @@ def train(
 
             state, meta, done = checkpoint.restore(checkpoint_dir, abstract)
             params, opt_state, history = state["params"], state["opt_state"], list(meta.get("history", []))
+            resumed_from = done
+            rest = "nothing left to train" if done >= len(stages) else f"continuing with epoch {done + 1}"
+            logger.info("resumed from %s at step %d of %d (%s)", checkpoint_dir, done, len(stages), rest)
         mgr = checkpoint.manager(checkpoint_dir, max_to_keep=train_cfg.max_to_keep)
     meta_base = {
         "model": dataclasses.asdict(model_cfg),
@@ -414,4 +421,4 @@ def train(
     finally:
         if mgr is not None:
             mgr.close()
-    return TrainResult(params=params, history=history, data_stats=stats)
+    return TrainResult(params=params, history=history, data_stats=stats, resumed_from=resumed_from)
