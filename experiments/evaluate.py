@@ -49,11 +49,16 @@ def _evaluate_kitti(cfg: DictConfig) -> tuple[dict, str]:
     missing = next(iter(metrics.values()))["missing_sequences"] if metrics else []
     if missing:
         text += f"\nmissing result files (evaluated as empty): {missing}"
-    # metrics.json holds numbers only; the missing sequences are reported on stdout.
+    dropped = next(iter(metrics.values()))["dropped"] if metrics else {}
+    if kitti.drop_message(dropped):
+        text += "\n" + kitti.drop_message(dropped)
+    # metrics.json holds numbers per threshold (the missing sequences are reported on stdout) and
+    # the rows the protocol left out, per file.
     numeric = {
-        thr: {k: v for k, v in row.items() if k != "missing_sequences"} for thr, row in metrics.items()
+        thr: {k: v for k, v in row.items() if k not in ("missing_sequences", "dropped")}
+        for thr, row in metrics.items()
     }
-    return numeric, text
+    return {**numeric, "dropped": dropped}, text
 
 
 def _read_json(path: Path, what: str) -> dict:

@@ -44,7 +44,9 @@ def test_kitti_reference_vector(kitti_dir, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     metrics = json.loads((out / "metrics.json").read_text())
-    assert sorted(metrics) == sorted(OFFICIAL)
+    assert sorted(metrics) == sorted([*OFFICIAL, "dropped"])
+    # the reference files hold Car rows only: nothing of theirs is left out, only other label types
+    assert all("/labels/" in f for f in metrics["dropped"]), metrics["dropped"]
     for thr, expected in OFFICIAL.items():
         for name, value in expected.items():
             if isinstance(value, int):

@@ -20,6 +20,12 @@ z_t = h/2 - y, yaw_t = -rot_y), where the rotated 3D IoU is the same number.
 Missing result files: a sequence without ``<seq>.txt`` is evaluated as an empty sequence (all its
 GT missed); its name is listed under ``missing_sequences`` in every threshold's dict and a warning
 is issued.  Pass ``allow_missing=False`` to raise ``InputError`` instead.
+
+Rows the protocol leaves out are counted, never silently skipped: rows of the other KITTI types (a
+results file may hold every class), DontCare rows of a results file and rows with track id -1 are
+listed per file and reason under ``dropped`` in every threshold's dict.  A type that is not a KITTI
+type (a misspelt ``Cra``), a frame beyond the sequence, a non-positive size or a value beyond the
+float32 range is an ``InputError`` naming the file, line and field.
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mmot_jax import geometry
-from mmot_jax.classes import KITTI_CLASSES
+from mmot_jax.classes import KITTI_CLASSES, KITTI_LABEL_TYPES
 from mmot_jax.errors import InputError
 from mmot_jax.metrics.kitti_clear import KittiEvalInputs, evaluate_class
 
@@ -48,7 +54,10 @@ MAX_OCCLUSION = 2  # GT with occluded > this is ignored
 MIN_HEIGHT_PX = 25.0  # unmatched tracker boxes with 2D height <= this are ignored
 MAX_DONTCARE_FRACTION = 0.5  # unmatched tracker boxes more than this inside a DontCare region are ignored
 DONTCARE = "dontcare"
+DONTCARE_REASON = "DontCare"  # a results file's DontCare rows: not tracker boxes
 INVALID_TRACK_ID = -1  # rows with this id (other than DontCare) are not loaded, as in the devkit
+KNOWN_TYPES = frozenset(t.lower() for t in KITTI_LABEL_TYPES)
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # tracked boxes are float32: a larger value is no box
 # Loaded types per category (lower case substrings, the devkit's rule) and the ignored neighbour.
 CLASS_TYPES = {"Car": ("car", "van"), "Pedestrian": ("pedestrian", "person_sitting"), "Cyclist": ("cyclist",)}
 NEIGHBOUR_TYPE = {"Car": "van", "Pedestrian": "person_sitting", "Cyclist": None}
@@ -60,6 +69,10 @@ _COL_HWL = slice(10, 13)
 _COL_XYZ = slice(13, 16)
 _COL_ROTY = 16
 _COL_SCORE = 17
+_FIELD_NAMES = (
+    "frame", "track_id", "type", "truncated", "occluded", "alpha", "x1", "y1", "x2", "y2", "h", "w", "l",
+    "x", "y", "z", "rot_y", "score",
+)
 # Pairs are evaluated in padded chunks of one fixed size: one compilation, bounded memory.
 _PAIR_CHUNK = 8192
 
@@ -108,6 +121,7 @@ class SeqLabels:
     rot_y: np.ndarray
     dc_frame: np.ndarray
     dc_box2d: np.ndarray
+    dropped: dict = dataclasses.field(default_factory=dict)  # {reason: rows} left out by the protocol
 
 
 def _check_category(category: str) -> str:
@@ -128,12 +142,16 @@ def _type_of(token: str, category: str) -> str | None:
     return "neighbour" if neighbour is not None and low == neighbour else "class"
 
 
-def _parse_rows(path: Path, ncols: int, category: str) -> tuple[np.ndarray, list[str]]:
+def _parse_rows(
+    path: Path, ncols: int, category: str, num_frames: int | None = None
+) -> tuple[np.ndarray, list[str], dict[str, int]]:
     """Parse the rows of a KITTI tracking file that the category loads.
 
     Returns (numeric table [R, ncols] with the type column set to 0, kinds 'class' / 'neighbour' /
-    'dontcare' per row).  Raises InputError naming the file and line for a wrong column count, a
-    non-numeric token, a non-finite value or a negative frame.
+    'dontcare' per row, {reason: rows} of the rows the protocol leaves out: other KITTI types and
+    track id -1).  Raises InputError naming the file and line for a wrong column count, an unknown
+    type, a non-numeric token, a non-finite or float32-overflowing value, a frame outside
+    0..num_frames-1 or a non-positive size of an object row.
     """
     try:
         with open(path) as f:
@@ -145,7 +163,17 @@ def _parse_rows(path: Path, ncols: int, category: str) -> tuple[np.ndarray, list
     for number, tokens in numbered:
         if len(tokens) != ncols:
             raise InputError(f"{path}: line {number}: expected {ncols} columns, got {len(tokens)}")
+        if tokens[_COL_TYPE].lower() not in KNOWN_TYPES:
+            raise InputError(
+                f"{path}: line {number}, field type: unknown object type {tokens[_COL_TYPE]!r}"
+                f" (expected one of {list(KITTI_LABEL_TYPES)})"
+            )
     kind_of = {ty: _type_of(ty, category) for ty in {tok[_COL_TYPE] for _, tok in numbered}}
+    dropped: dict[str, int] = {}
+    for _, tok in numbered:
+        if kind_of[tok[_COL_TYPE]] is None:
+            reason = f"type {tok[_COL_TYPE]}"
+            dropped[reason] = dropped.get(reason, 0) + 1
     loaded = [(n, tok) for n, tok in numbered if kind_of[tok[_COL_TYPE]] is not None]
     numbers = np.asarray([n for n, _ in loaded], np.int64)
     text = [tok[:_COL_TYPE] + ["0"] + tok[_COL_TYPE + 1 :] for _, tok in loaded]
@@ -160,14 +188,33 @@ def _parse_rows(path: Path, ncols: int, category: str) -> tuple[np.ndarray, list
     finite = np.all(np.isfinite(table), axis=1)
     if not np.all(finite):
         raise InputError(f"{path}: line {numbers[np.argmin(finite)]}: non-finite value")
+    huge = np.abs(table) > FLOAT32_MAX
+    if huge.any():
+        r, c = (int(v[0]) for v in np.nonzero(huge))
+        raise InputError(
+            f"{path}: line {numbers[r]}, field {_FIELD_NAMES[c]}: value {table[r, c]:g} overflows float32"
+        )
     if np.any(table[:, _COL_FRAME] < 0):
         raise InputError(f"{path}: line {numbers[np.argmax(table[:, _COL_FRAME] < 0)]}: negative frame")
+    if num_frames is not None and np.any(table[:, _COL_FRAME] >= num_frames):
+        i = int(np.argmax(table[:, _COL_FRAME] >= num_frames))
+        raise InputError(
+            f"{path}: line {numbers[i]}, field frame: frame {int(table[i, _COL_FRAME])} is beyond the"
+            f" sequence (frames 0..{num_frames - 1})"
+        )
     kinds = [kind_of[tok[_COL_TYPE]] for _, tok in loaded]
+    is_dc = np.asarray([k == DONTCARE for k in kinds], bool).reshape(-1)
+    small = ~is_dc & np.any(table[:, _COL_HWL] <= 0, axis=1)
+    if small.any():
+        i = int(np.argmax(small))
+        raise InputError(
+            f"{path}: line {numbers[i]}, fields h w l: non-positive size {table[i, _COL_HWL].tolist()}"
+        )
     # The devkit skips rows with track id -1 unless they are DontCare regions.
-    keep = (table[:, _COL_ID].astype(np.int64) != INVALID_TRACK_ID) | np.asarray(
-        [k == DONTCARE for k in kinds], bool
-    ).reshape(-1)
-    return table[keep], [k for k, ok in zip(kinds, keep.tolist(), strict=True) if ok]
+    keep = (table[:, _COL_ID].astype(np.int64) != INVALID_TRACK_ID) | is_dc
+    if not keep.all():
+        dropped[f"track_id {INVALID_TRACK_ID}"] = int((~keep).sum())
+    return table[keep], [k for k, ok in zip(kinds, keep.tolist(), strict=True) if ok], dropped
 
 
 def _is_number(token: str) -> bool:
@@ -178,16 +225,26 @@ def _is_number(token: str) -> bool:
     return True
 
 
-def load_result_file(path: str | os.PathLike, category: str) -> SeqTracks:
+def load_result_file(path: str | os.PathLike, category: str, num_frames: int | None = None) -> SeqTracks:
     """Read one ``<seq>.txt`` of tracking results (18 columns: KITTI tracking + score).
 
-    DontCare rows of a result file are not tracker boxes and are skipped.
-    Raises InputError (file and line named) on a bad line or a duplicate (frame, track id).
+    DontCare rows of a result file are not tracker boxes and are skipped (counted by
+    :func:`read_result_file`).  Raises InputError (file and line named) on a bad line, a frame
+    beyond ``num_frames`` or a duplicate (frame, track id).
     """
+    return read_result_file(path, category, num_frames)[0]
+
+
+def read_result_file(
+    path: str | os.PathLike, category: str, num_frames: int | None = None
+) -> tuple[SeqTracks, dict[str, int]]:
+    """:func:`load_result_file` and the {reason: rows} the protocol left out of it."""
     path = Path(path)
     category = _check_category(category)
-    table, kinds = _parse_rows(path, RESULT_COLUMNS, category)
+    table, kinds, dropped = _parse_rows(path, RESULT_COLUMNS, category, num_frames)
     keep = np.asarray([k != DONTCARE for k in kinds], bool).reshape(-1)
+    if not keep.all():
+        dropped[DONTCARE_REASON] = int((~keep).sum())
     table = table[keep]
     kinds = [k for k in kinds if k != DONTCARE]
     tracks = SeqTracks(
@@ -201,7 +258,7 @@ def load_result_file(path: str | os.PathLike, category: str) -> SeqTracks:
         neighbour=np.asarray([k == "neighbour" for k in kinds], bool),
     )
     _check_unique_ids(tracks, str(path))
-    return tracks
+    return tracks, dropped
 
 
 def _check_unique_ids(tracks: SeqTracks, where: str) -> None:
@@ -216,9 +273,9 @@ def _check_unique_ids(tracks: SeqTracks, where: str) -> None:
 
 
 @functools.lru_cache(maxsize=64)
-def _load_labels_cached(path: str, mtime_ns: int, category: str) -> SeqLabels:
+def _load_labels_cached(path: str, mtime_ns: int, category: str, num_frames: int | None) -> SeqLabels:
     del mtime_ns  # part of the cache key only: an edited label file is read again
-    table, kinds = _parse_rows(Path(path), LABEL_COLUMNS, category)
+    table, kinds, dropped = _parse_rows(Path(path), LABEL_COLUMNS, category, num_frames)
     kinds_arr = np.asarray(kinds, dtype=object)
     obj = kinds_arr != DONTCARE
     dc = ~obj
@@ -234,15 +291,21 @@ def _load_labels_cached(path: str, mtime_ns: int, category: str) -> SeqLabels:
         rot_y=gt[:, _COL_ROTY],
         dc_frame=table[dc, _COL_FRAME].astype(np.int64),
         dc_box2d=table[dc, _COL_BOX2D],
+        dropped=dropped,
     )
 
 
-def load_labels(root: str | os.PathLike, seq: str, category: str) -> SeqLabels:
-    """GT rows of ``<root>/labels/<seq>.txt`` loaded for ``category`` (cached per file)."""
+def load_labels(root: str | os.PathLike, seq: str, category: str, num_frames: int | None = None) -> SeqLabels:
+    """GT rows of ``<root>/labels/<seq>.txt`` loaded for ``category`` (cached per file).
+
+    ``num_frames`` (the seqmap's length, None = unchecked) bounds the frame column.
+    """
     path = Path(root) / "labels" / f"{seq}.txt"
     if not path.is_file():
         raise InputError(f"{path}: label file not found (sequence {seq})")
-    return _load_labels_cached(str(path.resolve()), path.stat().st_mtime_ns, _check_category(category))
+    return _load_labels_cached(
+        str(path.resolve()), path.stat().st_mtime_ns, _check_category(category), num_frames
+    )
 
 
 @functools.lru_cache(maxsize=8)
@@ -420,8 +483,9 @@ _TRACK_SHAPES = {
 }
 
 
-def _checked_tracks(tracks: SeqTracks, seq: str) -> SeqTracks:
-    """In-memory tracks as NumPy arrays of consistent shapes (InputError naming the field otherwise)."""
+def _checked_tracks(tracks: SeqTracks, seq: str, num_frames: int | None = None) -> SeqTracks:
+    """In-memory tracks as NumPy arrays of consistent shapes and frames in 0..num_frames-1
+    (InputError naming the field otherwise)."""
     where = f"in-memory results of sequence {seq}"
     fields = {name: np.asarray(getattr(tracks, name)) for name in _TRACK_SHAPES}
     num = fields["frame"].shape[0] if fields["frame"].ndim else -1
@@ -431,15 +495,29 @@ def _checked_tracks(tracks: SeqTracks, seq: str) -> SeqTracks:
     fields["frame"] = fields["frame"].astype(np.int64)
     fields["track_id"] = fields["track_id"].astype(np.int64)
     fields["neighbour"] = fields["neighbour"].astype(bool)
+    frame = fields["frame"]
+    if frame.size and (frame.min() < 0 or (num_frames is not None and frame.max() >= num_frames)):
+        bad = int(frame.min()) if frame.min() < 0 else int(frame.max())
+        span = "frames >= 0" if num_frames is None else f"frames 0..{num_frames - 1}"
+        raise InputError(f"{where}: field frame: frame {bad} is outside the sequence ({span})")
     out = SeqTracks(**fields)
     _check_unique_ids(out, where)
     return out
 
 
 def load_results(
-    results_dir: str | os.PathLike, seqs: Sequence[str], category: str, allow_missing: bool = True
+    results_dir: str | os.PathLike,
+    seqs: Sequence[str],
+    category: str,
+    allow_missing: bool = True,
+    num_frames: Mapping[str, int] | None = None,
+    dropped: dict[str, dict[str, int]] | None = None,
 ) -> tuple[dict[str, SeqTracks], list[str]]:
-    """Read ``<results_dir>/<seq>.txt`` for each sequence -> ({seq: SeqTracks}, missing seqs)."""
+    """Read ``<results_dir>/<seq>.txt`` for each sequence -> ({seq: SeqTracks}, missing seqs).
+
+    ``num_frames`` ({seq: N}) bounds each file's frames; ``dropped``, when given, receives
+    {file: {reason: rows}} for the files with rows the protocol left out.
+    """
     base = Path(results_dir)
     if not base.is_dir():
         raise InputError(f"{base}: results folder not found")
@@ -447,7 +525,9 @@ def load_results(
     for seq in seqs:
         path = base / f"{seq}.txt"
         if path.is_file():
-            out[seq] = load_result_file(path, category)
+            out[seq], drops = read_result_file(path, category, (num_frames or {}).get(seq))
+            if drops and dropped is not None:
+                dropped[str(path)] = drops
         elif allow_missing:
             missing.append(seq)
             out[seq] = SeqTracks.empty()
@@ -489,22 +569,30 @@ def evaluate(
     Returns:
       {str(threshold): {"sAMOTA", "AMOTA", "AMOTP", "MOTA", "MOTP" (percent), "IDS", "FRAG", "FP",
       "FN", "TP" (counts), "MT", "ML", "recall", "precision" (percent), "nGT", "best_threshold",
-      "num_thresholds", "missing_sequences"}}.
+      "num_thresholds", "missing_sequences", "dropped" ({file: {reason: rows}} left out by the
+      protocol, results and label files)}}.
     """
     category = _check_category(category)
     base, seq_list = _resolve(root, seqs)
+    seqmap = _seqmap_slots(str(base.resolve()))
+    # The seqmap's N + 1 slots hold frames 0..N-1 (and the devkit's spare slot): a frame >= N is beyond
+    # the sequence. Without a seqmap line the frames are not bounded.
+    lengths = {s: seqmap[s] - 1 for s in seq_list if s in seqmap}
+    labels = [load_labels(base, s, category, lengths.get(s)) for s in seq_list]
+    dropped: dict[str, dict[str, int]] = {}
     if isinstance(results, Mapping):
         missing = [s for s in seq_list if s not in results]
         if missing and not allow_missing:
             raise InputError(f"in-memory results: no tracks for sequences {missing}")
-        tracks = {s: _checked_tracks(results.get(s, SeqTracks.empty()), s) for s in seq_list}
+        tracks = {s: _checked_tracks(results.get(s, SeqTracks.empty()), s, lengths.get(s)) for s in seq_list}
     else:
-        tracks, missing = load_results(results, seq_list, category, allow_missing)
+        tracks, missing = load_results(results, seq_list, category, allow_missing, lengths, dropped)
     if missing:
         message = f"KITTI results: no result file for sequences {missing}; evaluated as empty"
         warnings.warn(message, stacklevel=2)
-    labels = [load_labels(base, s, category) for s in seq_list]
-    seqmap = _seqmap_slots(str(base.resolve()))
+    for seq, lab in zip(seq_list, labels, strict=True):
+        if lab.dropped:
+            dropped[str(base / "labels" / f"{seq}.txt")] = dict(lab.dropped)
     slots = []
     for seq, lab in zip(seq_list, labels, strict=True):
         # Without a seqmap line: last labelled frame + 2, i.e. N + 1 slots for frames 0..N-1.
@@ -515,8 +603,27 @@ def evaluate(
     for thr in iou_thresholds:
         metrics = evaluate_class(_inputs_at(flat, float(thr)))
         metrics["missing_sequences"] = list(missing)
+        metrics["dropped"] = {f: dict(r) for f, r in dropped.items()}
         out[str(thr)] = metrics
     return out
+
+
+def drop_message(dropped: Mapping[str, Mapping[str, int]]) -> str | None:
+    """One line for the rows the protocol left out (``evaluate``'s ``dropped``), None if none."""
+    parts = []
+    for what, test in (("results", lambda f: Path(f).parent.name != "labels"),
+                       ("labels", lambda f: Path(f).parent.name == "labels")):
+        by_reason: dict[str, int] = {}
+        for f, reasons in dropped.items():
+            if test(f):
+                for reason, n in reasons.items():
+                    by_reason[reason] = by_reason.get(reason, 0) + n
+        if by_reason:
+            detail = ", ".join(f"{r} {n}" for r, n in sorted(by_reason.items()))
+            parts.append(f"{what}: {sum(by_reason.values())} rows ({detail})")
+    if not parts:
+        return None
+    return "rows left out by the protocol: " + "; ".join(parts) + " (per file in metrics.json)"
 
 
 METRIC_COLUMNS = ("sAMOTA", "AMOTA", "AMOTP", "MOTA", "MOTP", "IDS", "FRAG", "FP", "FN")
