@@ -6,9 +6,12 @@ ICRA 2021. The public API of the tracker core is re-exported here; the data form
 (``mmot_jax.nn``) are imported from their subpackages.
 """
 
+# First: importing mmot_jax.errors before JAX lets an entry point of experiments/ that is interrupted
+# while still importing end with one line (mmot_jax.errors.guard_imports).
+from mmot_jax.errors import InputError  # isort: split
+
 from mmot_jax.covariance import Covariances, estimate, make_params, preset
 from mmot_jax.distances import mahalanobis_matrix
-from mmot_jax.errors import InputError
 from mmot_jax.geometry import giou_3d_matrix, iou_3d_matrix, iou_bev_matrix
 from mmot_jax.kalman import innovation, predict, update
 from mmot_jax.lifecycle import TrackState

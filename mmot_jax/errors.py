@@ -32,6 +32,8 @@ INTERRUPT_EXIT = 128 + signal.SIGINT  # 130, the shell's code for a process stop
 HYDRA_ERROR_EXIT = 1  # what Hydra exits with after printing a config-composition error
 # While a Ctrl-C waits for a native library call to return, the handler looks again this often.
 INTERRUPT_POLL_S = 0.05
+INTERRUPT_RETRY_S = 1.0  # a raised KeyboardInterrupt that no entry point caught is raised again
+ENTRY_POINT_DIR = Path(__file__).resolve().parents[1] / "experiments"
 # Ctrl-C is held back while the main thread runs code of these packages: a KeyboardInterrupt raised
 # inside a JAX trace or an XLA compilation unwinds through C++ frames (it crashed the process with a
 # segfault in 2 of 5 tries), and one raised inside orbax leaves its asyncio loops half-closed.
@@ -77,6 +79,7 @@ def clean_exit(fn: Callable[..., Any]) -> Callable[..., Any]:
             print(f"error: {err}", file=sys.stderr)
             sys.exit(INPUT_ERROR_EXIT)
         except KeyboardInterrupt:
+            _acknowledge_interrupt()
             print(interrupt_message(mio.written_since(start)), file=sys.stderr)
             sys.exit(INTERRUPT_EXIT)
 
@@ -93,24 +96,39 @@ class _DeferredInterrupt:
     Python runs a signal handler between two bytecodes of the main thread; if that thread is inside one
     of ``DEFERRING_PACKAGES`` (tracing, lowering, waiting on a compile or a checkpoint), the interrupt
     is held and re-checked every ``INTERRUPT_POLL_S`` by a SIGALRM timer until the stack has left them.
-    A second Ctrl-C while one is held ends the process at once (exit 130, the same one line).
+    It is raised again every ``INTERRUPT_RETRY_S`` until an entry point has caught it
+    (:func:`_acknowledge_interrupt`): a KeyboardInterrupt raised inside a garbage-collector callback or
+    a ``__del__`` is printed as "Exception ignored" and lost, and the run would go on. A second Ctrl-C
+    ends the process at once (exit 130, the same one line).
     """
 
     def __init__(self) -> None:
-        self.pending = False
+        self.requested = False
         self.written_start = mio.written_count()
         self.previous: dict[int, Any] = {}
 
     def install(self) -> None:
+        global _active
+        if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+            return  # started with Ctrl-C ignored (a background job of a shell): keep it so
         self.previous = {
             signal.SIGINT: signal.signal(signal.SIGINT, self.on_sigint),
             signal.SIGALRM: signal.signal(signal.SIGALRM, self.on_alarm),
         }
+        _active = self
 
     def uninstall(self) -> None:
+        global _active
+        if not self.previous:
+            return
         signal.setitimer(signal.ITIMER_REAL, 0)
         for sig, handler in self.previous.items():
             signal.signal(sig, handler)
+        _active = None
+
+    def acknowledge(self) -> None:
+        self.requested = False
+        signal.setitimer(signal.ITIMER_REAL, 0)
 
     @staticmethod
     def _deferring_dirs() -> tuple[str, ...]:
@@ -122,7 +140,8 @@ class _DeferredInterrupt:
                 dirs.append(os.path.dirname(path) + os.sep)
         return tuple(dirs)
 
-    def _must_wait(self, frame: Any) -> bool:
+    def must_wait(self, frame: Any) -> bool:
+        """Whether any frame of the main thread's stack is in one of ``DEFERRING_PACKAGES``."""
         dirs = self._deferring_dirs()
         while frame is not None and dirs:
             if frame.f_code.co_filename.startswith(dirs):
@@ -130,24 +149,54 @@ class _DeferredInterrupt:
             frame = frame.f_back
         return False
 
-    def on_sigint(self, signum: int, frame: Any) -> None:
-        if self.pending:
-            print(interrupt_message(mio.written_since(self.written_start)), file=sys.stderr, flush=True)
-            _hard_exit(INTERRUPT_EXIT)
-        if self._must_wait(frame):
-            self.pending = True
+    def _deliver(self, frame: Any) -> None:
+        if self.must_wait(frame):
             signal.setitimer(signal.ITIMER_REAL, INTERRUPT_POLL_S)
             return
+        signal.setitimer(signal.ITIMER_REAL, INTERRUPT_RETRY_S)
         raise KeyboardInterrupt
 
+    def on_sigint(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            print(interrupt_message(mio.written_since(self.written_start)), file=sys.stderr, flush=True)
+            _hard_exit(INTERRUPT_EXIT)
+        self.requested = True
+        self._deliver(frame)
+
     def on_alarm(self, signum: int, frame: Any) -> None:
-        if not self.pending:
-            return
-        if self._must_wait(frame):
-            signal.setitimer(signal.ITIMER_REAL, INTERRUPT_POLL_S)
-            return
-        self.pending = False
-        raise KeyboardInterrupt
+        if self.requested:
+            self._deliver(frame)
+
+
+_active: _DeferredInterrupt | None = None
+
+
+def _acknowledge_interrupt() -> None:
+    """The KeyboardInterrupt reached an entry point: stop raising it again."""
+    if _active is not None:
+        _active.acknowledge()
+
+
+def _exit_on_sigint(signum: int, frame: Any) -> None:
+    print(interrupt_message([]), file=sys.stderr, flush=True)
+    _hard_exit(INTERRUPT_EXIT)
+
+
+def guard_imports() -> None:
+    """Ctrl-C while an entry point of ``experiments/`` is still importing: one line, exit 130.
+
+    Importing JAX takes seconds; a KeyboardInterrupt raised there prints a long traceback, or is lost
+    in one of JAX's garbage-collector callbacks and the run goes on. Nothing is written yet, so the
+    process just ends. Only for a ``__main__`` that is a script in ``experiments/`` and only while the
+    interpreter's own handler is installed; :func:`run` replaces it with the deferring handler.
+    """
+    main = sys.modules.get("__main__")
+    script = getattr(main, "__file__", None)
+    if script is None or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        return
+    if Path(script).resolve().parent != ENTRY_POINT_DIR:
+        return
+    signal.signal(signal.SIGINT, _exit_on_sigint)
 
 
 def _hard_exit(code: int) -> None:
@@ -173,6 +222,8 @@ def run(main: Callable[[], Any]) -> None:
     the task started is a genuine failure and keeps its code. Ctrl-C is deferred out of JAX/orbax code
     (see ``_DeferredInterrupt``) and ends with one line and exit 130.
     """
+    global _task_started
+    _task_started = False
     handler = _DeferredInterrupt()
     handler.install()
     code: Any = 0
@@ -181,6 +232,7 @@ def run(main: Callable[[], Any]) -> None:
     except SystemExit as exc:
         code = exc.code
     except KeyboardInterrupt:  # before the task started (config composition) or after it returned
+        _acknowledge_interrupt()
         print(interrupt_message(mio.written_since(handler.written_start)), file=sys.stderr)
         code = INTERRUPT_EXIT
     finally:
@@ -190,3 +242,6 @@ def run(main: Callable[[], Any]) -> None:
     if code == INTERRUPT_EXIT:
         _hard_exit(code)
     sys.exit(code)
+
+
+guard_imports()  # at import: mmot_jax/__init__.py imports this module before JAX

@@ -72,7 +72,7 @@ def input_message(counts: dict) -> str | None:
     if by_reason:
         total = sum(by_reason.values())
         detail = ", ".join(f"{reason} {n}" for reason, n in sorted(by_reason.items()))
-        parts.append(f"{total} input rows left out by the protocol ({detail}; per file in summary.json)")
+        parts.append(f"{total} input rows not used ({detail}; per file in summary.json)")
     return "; ".join(parts) if parts else None
 
 
