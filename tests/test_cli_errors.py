@@ -282,7 +282,11 @@ def cli_cases(tmp_path: Path) -> list[dict]:
         ("train", "config_unknown_option", ["model=nope"], "nope", 2),
         (str(bug), "genuine_bug", [], "a genuine bug", 1),
     ]
-    return [dict(script=s, case=c, argv=a, needle=n, rc=rc) for s, c, a, n, rc in out]
+    # Hydra's config-error message keeps its own several lines; every InputError is one line
+    return [
+        dict(script=s, case=c, argv=a, needle=n, rc=rc, one_line=not c.startswith("config_"))
+        for s, c, a, n, rc in out
+    ]
 
 
 @pytest.fixture(scope="module")

@@ -177,6 +177,10 @@ def damage(src: Path, dst: Path, how: str) -> Path:
         for f in (step / "state").rglob("*"):
             if f.is_file() and f.stat().st_size > 8 and f.suffix != ".json" and "metadata" not in f.name:
                 f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    elif how == "truncated_array":  # one array's data file cut in half, every metadata file intact
+        data = [f for f in (step / "state").rglob("*") if f.is_file() and f.parent.name == "d"]
+        big = max(data, key=lambda f: f.stat().st_size)
+        big.write_bytes(big.read_bytes()[: big.stat().st_size // 2])
     elif how == "partial":
         shutil.rmtree(step / "state")
     elif how == "meta_garbage":
@@ -194,7 +198,7 @@ def damage(src: Path, dst: Path, how: str) -> Path:
     return dst
 
 
-DAMAGE = ["corrupt", "truncated", "partial", "meta_garbage", "shape_mismatch", "empty"]
+DAMAGE = ["corrupt", "truncated", "truncated_array", "partial", "meta_garbage", "shape_mismatch", "empty"]
 
 
 @pytest.mark.parametrize("how", DAMAGE)
@@ -204,12 +208,39 @@ def test_damaged_checkpoint_clear_error_on_tracking_load(trained_dir, tmp_path, 
         lt.load_for_tracking(bad)
 
 
-@pytest.mark.parametrize("how", ["corrupt", "partial", "meta_garbage", "shape_mismatch"])
+@pytest.mark.parametrize("how", ["corrupt", "truncated_array", "partial", "meta_garbage", "shape_mismatch"])
 def test_damaged_checkpoint_clear_error_on_training_resume(trained_dir, tmp_path, how):
     bad = damage(trained_dir, tmp_path / f"bad_{how}", how)
     ds, latents = tiny_training_data()
     with pytest.raises(InputError, match=str(bad)):
         train.train(ds, latents, train.RawFeatures(), TINY, TCFG, checkpoint_dir=bad)
+
+
+@pytest.mark.parametrize("how", ["truncated_array", "truncated"])
+def test_damaged_checkpoint_is_one_console_line(trained_dir, tmp_path, how):
+    """The command line: one line naming the folder, none of orbax's or TensorStore's own output."""
+    bad = damage(trained_dir, tmp_path / f"bad_{how}", how)
+    run_dir = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(EXP / "track.py"), "data=tiny", f"model.checkpoint={bad}",
+                           f"hydra.run.dir={run_dir}"], cwd=REPO, env=env(), capture_output=True, text=True,
+                          timeout=600)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert len(lines) == 1 and str(bad) in lines[0] and len(lines[0]) < 600, lines[:5]
+    assert "Event loop" not in proc.stdout + proc.stderr and "Traceback" not in proc.stdout + proc.stderr
+
+
+def test_resume_is_said_and_recorded(full_run, tmp_path, caplog):
+    ds, latents = tiny_training_data()
+    d = tmp_path / "ck"
+    first = train.train(ds, latents, train.RawFeatures(), TINY, TCFG, checkpoint_dir=d, stop_after=1)
+    assert first.resumed_from is None
+    with caplog.at_level("INFO", logger="mmot_jax.nn.train"):
+        resumed = train.train(ds, latents, train.RawFeatures(), TINY, TCFG, checkpoint_dir=d)
+    assert resumed.resumed_from == 1
+    said = [r.getMessage() for r in caplog.records if r.name == "mmot_jax.nn.train"]
+    assert any(f"resumed from {d} at step 1 of {len(full_run[0].history)}" in m for m in said), said
+    assert_trees_equal(full_run[0].params, resumed.params)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -318,7 +349,7 @@ DRIVER = textwrap.dedent(
 
 ENTRY_POINTS = ("track", "evaluate", "train", "make_world", "ablation", "sweep", "estimate_covariance",
                 "world_stats")
-HYDRA_EXIT = 1  # hydra's own exit code for a config error (unknown key); InputError exits 2
+HYDRA_EXIT = 2  # a config error (unknown key): Hydra's message, exit 2 like an InputError (errors.run)
 
 
 def quat(yaw: float) -> list[float]:
@@ -400,7 +431,9 @@ def cases(p: dict[str, Path]) -> list[dict]:
     ]
     out += [(e, "unknown_hydra_key", ["nonexistent_key=1"], "nonexistent_key", HYDRA_EXIT)
             for e in ENTRY_POINTS]
-    return [dict(entry=e, case=c, argv=a, needle=n, rc=rc) for e, c, a, n, rc in out]
+    # Hydra's config-error message keeps its own several lines; every InputError is one line
+    return [dict(entry=e, case=c, argv=a, needle=n, rc=rc, one_line=c != "unknown_hydra_key")
+            for e, c, a, n, rc in out]
 
 
 CASE_IDS = [f"{c['entry']}-{c['case']}" for c in cases({k: Path(k) for k in (
@@ -448,7 +481,7 @@ def check_clean_failure(case: dict, res: dict, run_dir: Path) -> None:
     assert res["rc"] == case["rc"], f"exit {res['rc']} (expected {case['rc']}); stderr:\n{err[-3000:]}"
     assert "Traceback" not in err, err[-3000:]
     assert case["needle"] in err, err[-3000:]
-    if case["rc"] == 2:  # clean_exit: exactly one message line (progress bars aside)
+    if case["rc"] == 2 and case.get("one_line", True):  # clean_exit: one message line (progress bars aside)
         lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and not TQDM_LINE.search(ln)]
         assert len(lines) == 1, lines
     for name in OUTPUT_NAMES:

@@ -336,7 +336,7 @@ def _check_label_rows(path: Path, table: np.ndarray, types: np.ndarray, lines: n
     if not known.all():
         i = int(np.argmin(known))
         raise InputError(
-            f"{path}: line {lines[i]}, field type: unknown object type {types[i]!r}"
+            f"{path}: line {lines[i]}, field type: unknown object type {str(types[i])!r}"
             f" (expected one of {list(KITTI_LABEL_TYPES)})"
         )
     obj = types != KITTI_DONTCARE
