@@ -159,6 +159,9 @@ BAD_CASES = [
         r"sample sA0: translation .* not finite",
     ),
     (("det", "results", "sA0", 0, "size"), [2.0, 0.0, 1.0], r"sample sA0: size .* must be positive"),
+    # finite in float64, inf once tracked in float32
+    (("det", "results", "sA0", 0, "translation"), [1e39, 0.0, 0.0], r"sA0: translation .* overflows float32"),
+    (("det", "results", "sA0", 0, "detection_score"), 1e39, r"sA0: detection_score is not finite in float32"),
     (("det", "results", "sA0", 0, "rotation"), [0.0, 0.0, 0.0, 0.0], r"sample sA0: rotation .* not a unit"),
     (("det", "results", "sA0", 0, "rotation"), [2.0, 0.0, 0.0, 0.0], r"not a unit quaternion"),
     (

@@ -47,6 +47,7 @@ from mmot_jax.types import Detections, SceneGT, SceneMeta
 NOMINAL_FRAME_INTERVAL_S = 0.5  # nuScenes keyframes are annotated at 2 Hz
 US_PER_S = 1e6
 QUAT_NORM_TOL = 1e-2  # |‖q‖ - 1| above this is a broken quaternion, not rounding in the file
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # detections are tracked in float32
 DEVKIT_MAX_BOXES_PER_SAMPLE = 500  # TrackingConfig.max_boxes_per_sample of tracking_nips_2019
 # nuscenes-devkit eval/detection/constants.py DETECTION_NAMES (a superset of the tracking classes).
 DETECTION_NAMES: tuple[str, ...] = (
@@ -287,6 +288,12 @@ def _box_arrays(boxes: list[Any], tokens: list[str], extra_keys: Sequence[str], 
     if bad.any():
         i = int(np.argmax(bad))
         raise InputError(f"{where}: sample {tokens[i]}: size {cols['size'][i]} must be positive")
+    for key in ("translation", "size", "velocity"):  # tracked in float32: a larger value becomes inf
+        with np.errstate(invalid="ignore"):
+            bad = (np.abs(out[key]) > FLOAT32_MAX).any(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"{where}: sample {tokens[i]}: {key} {cols[key][i]} overflows float32")
     norm = np.linalg.norm(out["rotation"], axis=1)
     bad = np.abs(norm - 1) > QUAT_NORM_TOL
     if bad.any():
@@ -481,8 +488,8 @@ def _scene_dets(
                     f"{sorted(set(classes) | set(DETECTION_NAMES))}"
                 )
         score = _numeric([[s] for s in arr["detection_score"]], 1, "detection_score", box_tokens, where)
-        if not np.isfinite(score).all():
-            raise InputError(f"{where}: sample {tok}: detection_score is not finite")
+        if not (np.isfinite(score) & (np.abs(score) <= FLOAT32_MAX)).all():
+            raise InputError(f"{where}: sample {tok}: detection_score is not finite in float32")
         keep = np.asarray(keep, dtype=np.int64)
         sub = {k: arr[k][keep] for k in _BOX_KEYS}
         vel, nan = _velocity(sub, np.full(keep.shape[0], dt[t]))

@@ -49,7 +49,14 @@ def manager(
     """A CheckpointManager over ``directory`` (created unless read-only)."""
     directory = Path(directory).absolute()
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=not read_only, read_only=read_only)
-    return ocp.CheckpointManager(directory, options=options)
+    absl = logging.getLogger("absl")
+    level = absl.level
+    if read_only:  # orbax warns that a read-only manager does not save: what read-only means
+        absl.setLevel(logging.ERROR)
+    try:
+        return ocp.CheckpointManager(directory, options=options)
+    finally:
+        absl.setLevel(level)
 
 
 def save(mgr: ocp.CheckpointManager, step: int, state: Any, meta: dict) -> None:
