@@ -133,5 +133,6 @@ def test_train_command_records_the_data_guard(tmp_path, caplog):
     lines = [r.getMessage() for r in caplog.records if r.name == "mmot_jax.nn.run"]
     assert lines == [guard["warning"]] and "track initialisation (G4) off" in lines[0]
     assert (tmp_path / "checkpoints").is_dir()
+    assert written["resumed_from_step"] is None  # trained from scratch
     model = run.load_model({"checkpoint": str(tmp_path / "checkpoints")})
     assert (model.cfg.use_dc, model.cfg.use_ti) == (True, False)
