@@ -484,3 +484,18 @@ def test_sigint_during_ablation_is_one_line_exit_130(tmp_path):
     run_dir = tmp_path / "run"
     proc = interrupt([str(EXP / "ablation.py"), "data=tiny", "train=quick"], run_dir, 8.0)
     check_interrupted(proc, run_dir)
+
+
+def test_interrupt_message_names_the_last_complete_file(tmp_path):
+    from mmot_jax import io as mio
+    from mmot_jax.errors import interrupt_message
+
+    mark = mio.written_count()
+    assert interrupt_message(mio.written_since(mark)) == "interrupted; nothing written"
+    mio.atomic_write_text(tmp_path / "results" / "0001.txt", "")
+    mio.atomic_write_text(tmp_path / "results" / "0006.txt", "")
+    want = f"interrupted; partial results in {tmp_path / 'results'} are complete up to 0006.txt (2 written)"
+    assert interrupt_message(mio.written_since(mark)) == want
+    mio.atomic_write_json(tmp_path / "summary.json", {})
+    want = f"interrupted; partial results in {tmp_path} are complete up to summary.json (3 written)"
+    assert interrupt_message(mio.written_since(mark)) == want
