@@ -34,10 +34,19 @@ HYDRA_ERROR_EXIT = 1  # what Hydra exits with after printing a config-compositio
 INTERRUPT_POLL_S = 0.05
 INTERRUPT_RETRY_S = 1.0  # a raised KeyboardInterrupt that no entry point caught is raised again
 ENTRY_POINT_DIR = Path(__file__).resolve().parents[1] / "experiments"
-# Ctrl-C is held back while the main thread runs code of these packages: a KeyboardInterrupt raised
-# inside a JAX trace or an XLA compilation unwinds through C++ frames (it crashed the process with a
-# segfault in 2 of 5 tries), and one raised inside orbax leaves its asyncio loops half-closed.
-DEFERRING_PACKAGES = ("jax", "jaxlib", "orbax", "tensorstore")
+# Ctrl-C is held back while the main thread traces, lowers or compiles (a KeyboardInterrupt raised
+# inside an XLA compilation crashed the process with a segfault in 2 of 5 tries), runs jaxlib's own
+# Python, or reads / writes a checkpoint (one raised inside orbax leaves its asyncio loops
+# half-closed): frames of these packages and of these JAX modules. The rest of JAX (dispatching a
+# compiled call, waiting for its result) is interrupted as usual, so Ctrl-C stays prompt.
+DEFERRING_PACKAGES = ("jaxlib", "orbax", "tensorstore")
+DEFERRING_MODULES = (
+    "jax._src.pjit",  # jit's trace -> lower -> compile on a cache miss
+    "jax._src.stages",  # .lower() / .compile()
+    "jax._src.interpreters.pxla",
+    "jax._src.interpreters.mlir",
+    "jax._src.compiler",
+)
 
 
 class InputError(ValueError):
@@ -91,10 +100,10 @@ def clean_exit(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 
 class _DeferredInterrupt:
-    """A SIGINT handler that raises KeyboardInterrupt only where the main thread runs no JAX/orbax code.
+    """A SIGINT handler that raises KeyboardInterrupt only outside JAX compilation and checkpoint I/O.
 
-    Python runs a signal handler between two bytecodes of the main thread; if that thread is inside one
-    of ``DEFERRING_PACKAGES`` (tracing, lowering, waiting on a compile or a checkpoint), the interrupt
+    Python runs a signal handler between two bytecodes of the main thread; if that thread is inside
+    deferring code (tracing, lowering, waiting on a compile or a checkpoint, writing a result), the interrupt
     is held and re-checked every ``INTERRUPT_POLL_S`` by a SIGALRM timer until the stack has left them.
     It is raised again every ``INTERRUPT_RETRY_S`` until an entry point has caught it
     (:func:`_acknowledge_interrupt`): a KeyboardInterrupt raised inside a garbage-collector callback or
@@ -131,20 +140,27 @@ class _DeferredInterrupt:
         signal.setitimer(signal.ITIMER_REAL, 0)
 
     @staticmethod
-    def _deferring_dirs() -> tuple[str, ...]:
-        dirs = []
-        for name in DEFERRING_PACKAGES:
-            module = sys.modules.get(name)  # a package not imported yet has no frame on the stack
-            path = getattr(module, "__file__", None)
+    def _deferring_code() -> tuple[tuple[str, ...], frozenset[str]]:
+        """(package folders, module files) of the deferring code imported so far (a module not
+        imported yet has no frame on the stack)."""
+        dirs, files = [], set()
+        for name in DEFERRING_PACKAGES:  # orbax is a namespace package: no __file__, a __path__
+            dirs += [os.path.join(p, "") for p in getattr(sys.modules.get(name), "__path__", [])]
+        for name in DEFERRING_MODULES:
+            path = getattr(sys.modules.get(name), "__file__", None)
             if path:
-                dirs.append(os.path.dirname(path) + os.sep)
-        return tuple(dirs)
+                files.add(path)
+        return tuple(dirs), frozenset(files)
 
     def must_wait(self, frame: Any) -> bool:
-        """Whether any frame of the main thread's stack is in one of ``DEFERRING_PACKAGES``."""
-        dirs = self._deferring_dirs()
-        while frame is not None and dirs:
-            if frame.f_code.co_filename.startswith(dirs):
+        """Whether a result is being written (``mmot_jax.io.uninterruptible``) or any frame of the main
+        thread's stack runs deferring code (``DEFERRING_PACKAGES``, ``DEFERRING_MODULES``)."""
+        if mio.in_uninterruptible():
+            return True
+        dirs, files = self._deferring_code()
+        while frame is not None:
+            name = frame.f_code.co_filename
+            if name in files or (dirs and name.startswith(dirs)):
                 return True
             frame = frame.f_back
         return False

@@ -2,16 +2,37 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 # Files completed by this process, in order (the Ctrl-C message names the last one): every writer of
 # results appends here once its file is complete, ``atomic_write_text`` and the checkpoint saver.
 _WRITTEN: list[Path] = []
+
+
+_critical_depth = 0  # > 0 while a write and its record must not be split by Ctrl-C
+
+
+@contextlib.contextmanager
+def uninterruptible() -> Iterator[None]:
+    """A section Ctrl-C waits for (``mmot_jax.errors`` defers SIGINT while one is open): a file and its
+    entry in the written list are done together, so the interrupt line names every complete file."""
+    global _critical_depth
+    _critical_depth += 1
+    try:
+        yield
+    finally:
+        _critical_depth -= 1
+
+
+def in_uninterruptible() -> bool:
+    return _critical_depth > 0
 
 
 def record_written(path: str | os.PathLike) -> None:
@@ -44,7 +65,11 @@ def _json_safe(obj: Any) -> Any:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
+    with uninterruptible():
+        _atomic_write_text(Path(path), text)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     # mkstemp creates 0600 files; results are meant to be shared like any file the user writes.

@@ -62,9 +62,11 @@ def manager(
 def save(mgr: ocp.CheckpointManager, step: int, state: Any, meta: dict) -> None:
     """Save ``state`` (a pytree) and ``meta`` (JSON-able) as ``step``; waits until written."""
     meta = {"format": FORMAT, **meta}
-    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
-    mgr.wait_until_finished()
-    mio.record_written(Path(mgr.directory) / str(step))
+    with mio.uninterruptible():  # Ctrl-C waits for the step to be complete and recorded
+        items = ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta))
+        mgr.save(step, args=items)
+        mgr.wait_until_finished()
+        mio.record_written(Path(mgr.directory) / str(step))
 
 
 def latest_step(directory: str | Path) -> int | None:
