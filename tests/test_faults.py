@@ -228,6 +228,7 @@ def test_damaged_checkpoint_is_one_console_line(trained_dir, tmp_path, how):
     assert proc.returncode == 2, proc.stderr[-3000:]
     assert len(lines) == 1 and str(bad) in lines[0] and len(lines[0]) < 600, lines[:5]
     assert "Event loop" not in proc.stdout + proc.stderr and "Traceback" not in proc.stdout + proc.stderr
+    assert "[absl]" not in proc.stdout, proc.stdout  # nor orbax's log lines
 
 
 def test_resume_is_said_and_recorded(full_run, tmp_path, caplog):

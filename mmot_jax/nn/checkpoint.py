@@ -48,12 +48,14 @@ def manager(
 ) -> ocp.CheckpointManager:
     """A CheckpointManager over ``directory`` (created unless read-only)."""
     directory = Path(directory).absolute()
-    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=not read_only, read_only=read_only)
     absl = logging.getLogger("absl")
     level = absl.level
     if read_only:  # orbax warns that a read-only manager does not save: what read-only means
         absl.setLevel(logging.ERROR)
     try:
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep, create=not read_only, read_only=read_only
+        )
         return ocp.CheckpointManager(directory, options=options)
     finally:
         absl.setLevel(level)
