@@ -24,7 +24,7 @@ from omegaconf import DictConfig
 from mmot_jax import compile_cache
 from mmot_jax.config import Settings, to_settings  # (importing it registers the schemas)
 from mmot_jax.console import quiet_library_logs
-from mmot_jax.errors import clean_exit
+from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib.ablation import run_ablation
 from mmot_jax.settings import AblationJob, AblationOutput
 
@@ -52,4 +52,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
 from mmot_jax import compile_cache
 from mmot_jax.console import quiet_library_logs
-from mmot_jax.errors import InputError, clean_exit
+from mmot_jax.errors import InputError, clean_exit, run
 from mmot_jax.io import atomic_write_json
 from mmot_jax.metrics import kitti, kitti_hota, nuscenes
 
@@ -52,11 +52,16 @@ def _evaluate_kitti_clear3d(cfg: DictConfig) -> tuple[dict, str]:
     missing = next(iter(metrics.values()))["missing_sequences"] if metrics else []
     if missing:
         text += f"\nmissing result files (evaluated as empty): {missing}"
-    # metrics.json holds numbers only; the missing sequences are reported on stdout.
+    dropped = next(iter(metrics.values()))["dropped"] if metrics else {}
+    if kitti.drop_message(dropped):
+        text += "\n" + kitti.drop_message(dropped)
+    # metrics.json holds numbers per threshold (the missing sequences are reported on stdout) and
+    # the rows the protocol left out, per file.
     numeric = {
-        thr: {k: v for k, v in row.items() if k != "missing_sequences"} for thr, row in metrics.items()
+        thr: {k: v for k, v in row.items() if k not in ("missing_sequences", "dropped")}
+        for thr, row in metrics.items()
     }
-    return numeric, text
+    return {**numeric, "dropped": dropped}, text
 
 
 KITTI_METRICS = ("clear3d", "hota2d", "hota3d")
@@ -108,4 +113,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

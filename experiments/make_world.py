@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from mmot_jax import compile_cache
 from mmot_jax.console import quiet_library_logs
 from mmot_jax.data.world import SPLITS, preset_config, write_split
-from mmot_jax.errors import InputError, clean_exit
+from mmot_jax.errors import InputError, clean_exit, run
 from mmot_jax.io import atomic_write_json
 
 
@@ -41,4 +41,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

@@ -19,7 +19,7 @@ from omegaconf import DictConfig
 from mmot_jax import compile_cache
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.console import quiet_library_logs
-from mmot_jax.errors import clean_exit
+from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib import sweep as sweep_lib
 from mmot_jax.settings import SweepJob, SweepOutput
 
@@ -49,4 +49,4 @@ def main(cfg: DictConfig) -> float | None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

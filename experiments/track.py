@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 from mmot_jax import compile_cache
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
 from mmot_jax.console import quiet_library_logs
-from mmot_jax.errors import clean_exit
+from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib.track_command import run_track
 from mmot_jax.settings import TrackOutput
 
@@ -33,4 +33,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

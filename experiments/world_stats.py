@@ -19,7 +19,7 @@ from mmot_jax.config import data_settings  # (importing it registers the schemas
 from mmot_jax.console import quiet_library_logs
 from mmot_jax.data import world
 from mmot_jax.data.synthetic_stats import markdown_report, world_statistics
-from mmot_jax.errors import InputError, clean_exit
+from mmot_jax.errors import InputError, clean_exit, run
 from mmot_jax.io import atomic_write_json, atomic_write_text
 
 
@@ -43,4 +43,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

@@ -147,6 +147,7 @@ def run_train(s: Settings, out_dir: str | Path) -> dict:
         # the data-sufficiency guard: which trained switches tracking will use (train.min_positive_*)
         "data_guard": {**data_guard, "warning": message},
         "epochs": result.history,
+        "resumed_from_step": result.resumed_from,  # None: trained from scratch
         "stages": _stage_summary(result.history),
         "checkpoints": str(ckpt),
         "covariance": {k: v for k, v in cov_info.items() if k in ("source", "fallback")},

@@ -18,6 +18,7 @@ from mmot_jax import compile_cache, covariance_learn, covariance_source, dataset
 from mmot_jax import covariance as cov_lib
 from mmot_jax import settings as st
 from mmot_jax.config import Settings
+from mmot_jax.data.report import report_inputs
 from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import learned
 from mmot_jax.io import atomic_write_json
@@ -51,6 +52,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
     ds = datasets.load_data(s.data)
     if not ds.metas:
         raise InputError(f"{ds.split}: no scenes to track")
+    inputs_report = report_inputs(ds.dets, ds.gts, ds.metas)  # per-scene counts; drops and empty files said
     cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
     load_s = time.perf_counter() - t_load
     config = tracker_config(s.tracker, len(ds.classes))
@@ -105,6 +107,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
             "use_ti": bool(model.cfg.use_ti),
         },
         "written": written,
+        "inputs": inputs_report,
         **compile_cache.report(cache_window),
     }
     atomic_write_json(out_dir / s.output.summary, summary)
