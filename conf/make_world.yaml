@@ -2,7 +2,7 @@
 # writes OUT/<split>/{detections.json, gt.json, features.npz, features.json, world.json}.
 preset: tiny
 seed: 0
-splits: [train, val, test]
+splits: [train, val, test, tune]  # tune: held-out tuning split (its own seed stream)
 scenes: {}   # optional per-split scene counts, e.g. {val: 10}
 world: {}    # optional world-config overrides, e.g. {detector: {r_scale: 0.5}, density_scale: 0.8}
 progress: true

@@ -3,7 +3,7 @@
     python experiments/make_world.py preset=tiny|small|medium|nuscenes seed=S hydra.run.dir=OUT
 
 writes OUT/<split>/detections.json, OUT/<split>/gt.json, OUT/<split>/features.npz (+ features.json,
-world.json) for split in train, val, test, and OUT/make_world.json (summary with timings).
+world.json) for split in train, val, test, tune, and OUT/make_world.json (summary with timings).
 """
 
 from __future__ import annotations

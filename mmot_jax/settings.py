@@ -190,6 +190,7 @@ class WorldData:
     seed: int = 0
     split: str = "val"
     train_split: str = "train"
+    tune_split: str = "tune"  # held-out split for hyperparameter tuning (neither train_split nor split)
     cache_dir: Optional[str] = None  # null: $MMOT_CACHE/worlds (or .cache/worlds)
     has_velocity: bool = True
     scenes: Dict[str, int] = dataclasses.field(default_factory=dict)  # {split: number of scenes}

@@ -3,6 +3,7 @@ the make_world command end to end (files, formats, devkit loading), and the spli
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -215,6 +216,68 @@ def test_make_world_is_deterministic(tiny_world, tmp_path):
         b = np.load(tmp_path / "again" / split / "features.npz")
         for k in a.files:
             np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_tune_split_is_disjoint_from_the_others(tiny_world):
+    # Held-out tuning must share no scene, sample, timestamp or object with train / val / test.
+    seen: dict[str, set] = {"scene": set(), "sample": set(), "timestamp": set(), "tracking_id": set()}
+    for split in world.SPLITS:
+        gt = json.loads((tiny_world / split / "gt.json").read_text())
+        frames = [f for fr in gt["frames"].values() for f in fr]
+        mine = {"scene": set(gt["frames"]), "sample": {f["sample_token"] for f in frames},
+                "timestamp": {f["timestamp"] for f in frames},
+                "tracking_id": {b["tracking_id"] for v in gt["scenes"].values() for b in v}}
+        for key, values in mine.items():
+            assert values and not values & seen[key], f"{split}: {key} shared with an earlier split"
+            seen[key] |= values
+    assert world.PRESETS["small"].scenes["tune"] == world.PRESETS["small"].scenes["val"] == 20
+
+
+def _array_digest(path: Path) -> str:
+    z = np.load(path)
+    h = hashlib.sha256()
+    for key in sorted(z.files):
+        a = z[key]
+        h.update(f"{key}{a.dtype.str}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+# Written by the generator before the tune split existed (GENERATOR_VERSION 1, seed 0): adding a split
+# must leave the others byte-identical, since cached worlds, checkpoints and published figures are
+# keyed by these splits. Cache keys of the presets' default split sizes, and the files of one tiny scene.
+PRE_TUNE_CACHE_KEYS = {
+    ("tiny", "train"): "82fe9ade99417cc2", ("tiny", "val"): "d32ece2e09554fb5",
+    ("tiny", "test"): "5093731f928e3940", ("small", "train"): "b7a5ff14849fc10c",
+    ("small", "val"): "72fcd7e3c5299304", ("small", "test"): "64d23b7064275377",
+    ("medium", "train"): "8a40ebf8897645a3", ("medium", "val"): "a25988b1a80e6652",
+    ("medium", "test"): "c53aa01aa2ffce7d", ("nuscenes", "train"): "d5bb4d3fd8c067c2",
+    ("nuscenes", "val"): "035e0043a63fddb6", ("nuscenes", "test"): "102c93870bfe8250",
+}
+PRE_TUNE_TINY_SCENE = {
+    "train": ("c73beeb16da777ef89c7c2e658a8451f9729a881cb75636fff974ed6240c2997",
+              "fede9a08eb44d098660f3dc89c0fe9c62531cbb33113695e6f0419d57e683bbb",
+              "983a260deba582c193d833f7e485bdce688b815002c80ff9a7df00581b6010c1"),
+    "val": ("1bed023d48683f69b17650b68a9c67c55c4b12591db03828d6dcb761a7fe3155",
+            "71dbeb566445c864362bb16a6d7e0ef87b23a90f05603a79bfe562a409a35fc0",
+            "39af1eaa88723259544e1a816917e2606fbb8b94b4e196d35899e208b5f27de9"),
+    "test": ("74668cdecd287b5d76881066de960e53885adad8aa1c99a614547827c9252de6",
+             "75f4b4ff0875813c6ec161997ec9a6eb8f84b1d1fbb07ed2a46a9314a1ef113c",
+             "74750f6a84dea9555c9d82f27659cfa83432ba482c77e7e36b623fe79caf0e2d"),
+}
+
+
+def test_existing_splits_unchanged_by_the_tune_split(tmp_path):
+    for (preset, split), key in PRE_TUNE_CACHE_KEYS.items():
+        p, cfg = world.preset_config(preset)
+        assert world.cache_key(preset, p.scenes[split], cfg, 0, split) == key, (preset, split)
+    _, cfg = world.preset_config("tiny")
+    for split, (det, gt, feats) in PRE_TUNE_TINY_SCENE.items():
+        world.write_split(cfg, 0, split, 1, tmp_path / split)
+        got = [hashlib.sha256((tmp_path / split / name).read_bytes()).hexdigest()
+               for name in ("detections.json", "gt.json")]
+        assert got == [det, gt], split
+        assert _array_digest(tmp_path / split / "features.npz") == feats, split
 
 
 def test_make_world_bad_preset_is_one_clean_message(tmp_path):

@@ -1,4 +1,4 @@
-# Synthetic nuScenes-like world, preset "medium" (100/40/20 scenes, features 64x3x3 / 128+6).
+# Synthetic nuScenes-like world, preset "medium" (100/40/20/40 train/val/test/tune scenes, features 64x3x3 / 128+6).
 # Generated on first use into cache_dir (keyed by a hash of preset, scene count, world config, seed,
 # generator version) by mmot_jax.data.world.ensure_split, then read through the nuScenes JSON path.
 defaults:
@@ -9,6 +9,7 @@ preset: medium
 seed: 0
 split: val  # tracked split
 train_split: train  # split on which covariance=estimate estimates Q/R/P0 and the learned modules train
+tune_split: tune  # held-out split for choosing tracker hyperparameters (neither train_split nor split)
 cache_dir: ${oc.env:MMOT_CACHE,.cache}/worlds
 has_velocity: true  # the synthetic CenterPoint-like detector reports velocity
 scenes: {}  # optional per-split scene counts overriding the preset, e.g. {val: 10}

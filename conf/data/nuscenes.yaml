@@ -1,4 +1,4 @@
-# Synthetic nuScenes-like world, preset "nuscenes" (700/150/150 scenes, ~40 GT boxes per frame in range, paper feature sizes 512x3x3 / 1024+6).
+# Synthetic nuScenes-like world, preset "nuscenes" (700/150/150/150 train/val/test/tune scenes, ~40 GT boxes per frame in range, paper feature sizes 512x3x3 / 1024+6).
 # Generated on first use into cache_dir (keyed by a hash of preset, scene count, world config, seed,
 # generator version) by mmot_jax.data.world.ensure_split, then read through the nuScenes JSON path.
 defaults:
@@ -9,6 +9,7 @@ preset: nuscenes
 seed: 0
 split: val  # tracked split
 train_split: train  # split on which covariance=estimate estimates Q/R/P0 and the learned modules train
+tune_split: tune  # held-out split for choosing tracker hyperparameters (neither train_split nor split)
 cache_dir: ${oc.env:MMOT_CACHE,.cache}/worlds
 has_velocity: true  # the synthetic CenterPoint-like detector reports velocity
 scenes: {}  # optional per-split scene counts overriding the preset, e.g. {val: 10}

@@ -23,7 +23,9 @@ from mmot_jax.classes import NUSCENES_CLASS_RANGE, NUSCENES_CLASSES
 from mmot_jax.data.synthetic_config import WorldConfig
 from mmot_jax.geometry import wrap_angle_np
 
-SPLIT_IDS: dict[str, int] = {"train": 0, "val": 1, "test": 2}
+# Each split is its own seed stream; "tune" (held-out hyperparameter tuning) was added after the
+# others with the next id, so train / val / test are generated exactly as before it existed.
+SPLIT_IDS: dict[str, int] = {"train": 0, "val": 1, "test": 2, "tune": 3}
 MAX_SCENES_PER_SPLIT = 10_000  # keeps timestamps of different splits apart
 
 

@@ -54,7 +54,7 @@ from mmot_jax.errors import InputError
 from mmot_jax.io import atomic_write_json
 from mmot_jax.settings import WorldData
 
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test", "tune")  # tune: held-out tuning, neither trained on nor reported
 DETECTION_META = {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
                   "use_external": False}
 DETECTOR_STREAM = 1
@@ -74,16 +74,16 @@ class WorldPreset:
 
 PRESETS: dict[str, WorldPreset] = {
     # seconds: a handful of scenes with few objects and small features, for tests
-    "tiny": WorldPreset({"train": 6, "val": 4, "test": 2}, {
+    "tiny": WorldPreset({"train": 6, "val": 4, "test": 2, "tune": 4}, {
         "density_scale": 0.3, "features": {"f3d_channels": 16, "f2d_dim": 32}}),
     # quick experiments; the ablation job's default (tracking + training + evaluation, ~13 min on 2 cores)
-    "small": WorldPreset({"train": 40, "val": 20, "test": 10}, {
+    "small": WorldPreset({"train": 40, "val": 20, "test": 10, "tune": 20}, {
         "features": {"f3d_channels": 64, "f2d_dim": 128}}),
     # larger experiments (the ablation job: data=medium)
-    "medium": WorldPreset({"train": 100, "val": 40, "test": 20}, {
+    "medium": WorldPreset({"train": 100, "val": 40, "test": 20, "tune": 40}, {
         "features": {"f3d_channels": 64, "f2d_dim": 128}}),
     # nuScenes-sized, paper feature sizes
-    "nuscenes": WorldPreset({"train": 700, "val": 150, "test": 150}, {}),
+    "nuscenes": WorldPreset({"train": 700, "val": 150, "test": 150, "tune": 150}, {}),
 }
 
 
@@ -280,7 +280,7 @@ def ensure_split(data: WorldData, split: str | None = None, progress: bool = Fal
     Args:
       data: the world's settings (conf/data/<preset>.yaml): preset, seed, split, cache_dir, ``scenes``
         ({split: n}) and ``world`` (WorldConfig overrides).
-      split: train | val | test (default: ``data.split``).
+      split: train | val | test | tune (default: ``data.split``).
     Returns:
       {"detections": Path, "gt": Path, "features": Path, "feature_model": Path, "dir": Path}.
     """

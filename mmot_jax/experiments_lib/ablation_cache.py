@@ -29,11 +29,11 @@ PARTIAL_SUFFIX = ".partial"
 KEY_FILE = "key.json"
 METRICS_FILE = "train_metrics.json"
 CHECKPOINTS = "checkpoints"
-# Keys that do not change the trained weights: the tracked split / sequences, where a world is cached,
-# the checkpoint a run tracks with, and whether bars are drawn. Everything else of the groups in
+# Keys that do not change the trained weights: the tracked and tuning splits / sequences, where a world
+# is cached, the checkpoint a run tracks with, and whether bars are drawn. Everything else of the groups in
 # HASHED_GROUPS is hashed (including the world's split sizes and overrides, KITTI's category and root).
 IGNORED_KEYS = {
-    "data": ("split", "sequences", "cache_dir"),
+    "data": ("split", "tune_split", "sequences", "cache_dir"),
     "model": ("checkpoint",),
     "train": ("progress",),
 }
