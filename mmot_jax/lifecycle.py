@@ -5,7 +5,10 @@ Per frame: predict every live track (age + 1, time_since_update + 1), match, upd
 time_since_update >= max_age, give every unmatched active detection a new track (lowest free slots,
 detections in index order, new ids from a per-scene counter, never reused; births that do not fit are
 counted, never silently lost), and report a track iff time_since_update < max_age and
-(hits >= min_hits or frame_index < min_hits) (frame_index 0-based: PT's 1-based frame_count <= min_hits).
+(hits >= min_hits or frame_index < min_hits or the track is ``confirmed``) (frame_index 0-based: PT's
+1-based frame_count <= min_hits). A track is ``confirmed`` from birth when the birth decision itself
+confirmed it (the paper's Track Initialization: G4's P > 0.5 replaces the min_hits probation); the
+baseline never confirms at birth, so its rule is exactly PT-2020's.
 
 Deletion happens before birth so that the slot of a track that dies this frame can host a newborn: a
 dying track is never reported (its time_since_update >= max_age), so this only differs from PT-2020
@@ -47,6 +50,7 @@ class TrackState:
     age: jax.Array  # [M] int32 frames since birth
     score: jax.Array  # [M] score of the last assigned detection
     valid: jax.Array  # [M] bool live slot
+    confirmed: jax.Array  # [M] bool reported from birth on, whatever min_hits (births confirmed by G4)
     next_id: jax.Array  # [] int32 next unused track id of this scene
     frame_index: jax.Array  # [] int32 0-based index of the next valid frame
     feature: Any  # pytree of [M, ...] per-track features for the learned hooks (None when unused)
@@ -73,6 +77,7 @@ def empty_state(capacity: int, dtype, feature: Any = None) -> TrackState:
         age=zeros_i,
         score=jnp.zeros((capacity,), dtype),
         valid=jnp.zeros((capacity,), bool),
+        confirmed=jnp.zeros((capacity,), bool),
         next_id=jnp.zeros((), jnp.int32),
         frame_index=jnp.zeros((), jnp.int32),
         feature=feature,
@@ -216,6 +221,7 @@ def birth(
     det_label: jax.Array,
     P0: jax.Array,
     obs_mask: jax.Array,
+    confirm: jax.Array | bool = False,
 ) -> tuple[TrackState, jax.Array, jax.Array]:
     """New tracks for the requesting detections: mean (box, dx, dy, 0, 0), cov P0[label], hits 1.
 
@@ -231,6 +237,8 @@ def birth(
       det_label: [N] int32 classes.
       P0: [C, 11, 11] per-class initial covariance.
       obs_mask: [9] observation mask.
+      confirm: [N] bool (or a scalar for all): the new track is reported from its first frame, without
+        the min_hits probation (:func:`reported`).
     Returns:
       (state, born [M] int32 detection born into each slot or NO_DET, overflow [] int32).
     """
@@ -248,6 +256,7 @@ def birth(
     label = det_label[src]
     mean = jnp.concatenate([box[src].T, vel[src].T, jnp.zeros((STATE_DIM - OBS_DIM, m), dtype)], axis=0)
     new_id = state.next_id + rank[src]
+    confirmed = jnp.broadcast_to(jnp.asarray(confirm, bool), (n,))[src]
 
     state = state.replace(
         mean=_where_cols(new, mean, state.mean),
@@ -259,14 +268,16 @@ def birth(
         age=jnp.where(new, 0, state.age),
         score=jnp.where(new, det_score[src].astype(state.score.dtype), state.score),
         valid=state.valid | new,
+        confirmed=jnp.where(new, confirmed, state.confirmed),
         next_id=state.next_id + jnp.sum(new, dtype=jnp.int32),
     )
     return state, born, overflow
 
 
 def reported(state: TrackState, max_age: jax.Array, min_hits: jax.Array) -> jax.Array:
-    """PT-2020 reporting rule: [M] bool, tsu < max_age and (hits >= min_hits or frame_index < min_hits)."""
-    confirmed = (state.hits >= min_hits) | (state.frame_index < min_hits)
+    """PT-2020 reporting rule: [M] bool, tsu < max_age and (hits >= min_hits or frame_index < min_hits
+    or confirmed at birth)."""
+    confirmed = (state.hits >= min_hits) | (state.frame_index < min_hits) | state.confirmed
     return state.valid & (state.time_since_update < max_age) & confirmed
 
 

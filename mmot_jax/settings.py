@@ -240,6 +240,7 @@ class LearnedModel:
     mode: str = "2d3d"  # 3d | 2d3d
     use_dc: bool = True
     use_ti: bool = True
+    ti_mode: str = "paper"  # paper: a G4 birth is reported at once | gate: G4 gates, min_hits confirms
     f3d_channels: Optional[int] = None
     f3d_size: Optional[int] = None
     f2d_dim: Optional[int] = None
@@ -258,6 +259,7 @@ class NoModel:
     checkpoint: Optional[str] = None
     use_dc: Optional[bool] = None
     use_ti: Optional[bool] = None
+    ti_mode: Optional[str] = None  # paper | gate (conf/model/learned.yaml); null: as in the checkpoint
 
 
 ModelSettings = Union[LearnedModel, NoModel]

@@ -23,7 +23,10 @@ weights go in ``hook_params`` (a traced pytree, e.g. flax params), reachable as 
   The returned cost is gated with the same rule (cost < threshold) and masked by validity and class.
 - ``hooks.birth_prob(det_feat, ctx) -> [N]``: probability that an unmatched active detection starts a
   track; a track is born iff P > :data:`BIRTH_PROB_THRESHOLD`. (ctx is passed so that traced network
-  weights reach the hook; ctx.det_to_trk tells which detections were matched.)
+  weights reach the hook; ctx.det_to_trk tells which detections were matched.) With
+  ``hooks.birth_confirms`` (static) such a track is reported from its first frame: the decision
+  replaces the min_hits probation (the paper's Track Initialization); without, it is a gate in front
+  of the PT-2020 rule and the track still waits for min_hits.
 - ``hooks.update_feature(trk_row, det_row) -> trk_row``: per-slot feature update on a match.
 
 Hooks must be hashable (plain functions or frozen dataclasses) because they are static arguments.
@@ -69,6 +72,11 @@ class Hooks:
     combine_cost: Callable | None = None  # (D[N,M], det_feat, trk_feat, ctx) -> D[N,M]
     birth_prob: Callable | None = None  # (det_feat, ctx) -> [N] probability
     update_feature: Callable | None = None  # (trk_row, det_row) -> trk_row; default: replace
+    birth_confirms: bool = False  # a birth_prob birth is reported at once (True) or after min_hits
+
+    def __post_init__(self) -> None:
+        if self.birth_confirms and self.birth_prob is None:
+            raise ValueError("Hooks.birth_confirms needs a birth_prob hook (the decision that confirms)")
 
 
 NO_HOOKS = Hooks()
@@ -210,10 +218,12 @@ def step(
     # max_age now: the deletion and the births below are no-ops on it.
     state = lifecycle.delete_dead(state, params.max_age)
     want = det_active & (det_to_trk == matching.UNMATCHED)
+    confirm = False
     if hooks.birth_prob is not None:
         want = want & (hooks.birth_prob(det_feat, ctx.replace(det_to_trk=det_to_trk)) > BIRTH_PROB_THRESHOLD)
+        confirm = hooks.birth_confirms
     state, born, overflow = lifecycle.birth(
-        state, want, det_obs, frame.score, frame.label, params.P0, obs_mask
+        state, want, det_obs, frame.score, frame.label, params.P0, obs_mask, confirm
     )
     if state.feature is not None:
         state = state.replace(

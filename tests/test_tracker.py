@@ -8,6 +8,7 @@ those of the float64 oracle; a float32 run is checked separately on its agreemen
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -124,16 +125,18 @@ def stack(scenes: list[dict], dtype) -> Detections:
     )
 
 
-def scan_with_states(params, dets, config):
+def scan_with_states(params, dets, config, hooks=tracker.NO_HOOKS, det_feat=None):
     """Per-frame outputs plus the full state table (means [M, 11], covariances [M, 11, 11]) of one scene."""
-    state = tracker.init_state(params, config)
+    template = None if det_feat is None else jax.tree.map(lambda x: x[0], det_feat)
+    state = tracker.init_state(params, config, template)
 
-    def body(state, frame):
-        state, out = tracker.step(params, state, frame, config)
+    def body(state, xs):
+        frame, feat = xs
+        state, out = tracker.step(params, state, frame, config, hooks, feat)
         # the table stores slots last ([11, M], [11, 11, M]); the oracle lists them first
         return state, (out, state.mean.T, jnp.moveaxis(state.cov, -1, 0), state.valid, state.track_id)
 
-    return jax.lax.scan(body, state, dets)[1]
+    return jax.lax.scan(body, state, (dets, det_feat))[1]
 
 
 def compare(scene, expected, got, tol) -> list[str]:
@@ -175,16 +178,21 @@ def compare(scene, expected, got, tol) -> list[str]:
 BATCH = 100  # every jitted oracle run is padded to this many scenes: one compiled shape per config/dtype
 
 
-@functools.partial(jax.jit, static_argnums=2)
-def scan_batch(params, dets, config):
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def scan_batch(params, dets, config, hooks=tracker.NO_HOOKS, det_feat=None):
     """Jitted vmap of :func:`scan_with_states`; params traced (not baked in) so compiles are shared."""
-    return jax.vmap(lambda d: scan_with_states(params, d, config))(dets)
+    return jax.vmap(lambda d, f: scan_with_states(params, d, config, hooks, f))(dets, det_feat)
 
 
-def run_scenes(params, scenes, config, dtype):
-    """Outputs and states of the scenes, run as one [BATCH]-scene batch (extra rows repeat scene 0)."""
-    pad = [scenes[0]] * (-len(scenes) % BATCH) if scenes else []
-    got = scan_batch(params, stack(scenes + pad, dtype), config)
+def run_scenes(params, scenes, config, dtype, hooks=tracker.NO_HOOKS):
+    """Outputs and states of the scenes, run as one [BATCH]-scene batch (extra rows repeat scene 0;
+    with hooks, a compile of its own anyway, unpadded). With a birth hook the scenes' ``birth_prob``
+    [T, N] is the detection feature it reads."""
+    pad = [scenes[0]] * (-len(scenes) % BATCH) if scenes and hooks == tracker.NO_HOOKS else []
+    feat = None
+    if hooks.birth_prob is not None:
+        feat = {"p": jnp.asarray(np.stack([sc["birth_prob"] for sc in scenes + pad]), dtype)}
+    got = scan_batch(params, stack(scenes + pad, dtype), config, hooks, feat)
     return jax.tree.map(lambda x: np.asarray(x)[: len(scenes)], got)
 
 
@@ -233,6 +241,45 @@ def test_oracle_agreement_other_distance_and_matcher(distance, matcher):
     with jax.enable_x64(True):
         bad, *_ = run_case(11, 30, masked=False, distance=distance, matcher=matcher)
     assert not bad, bad
+
+
+@dataclasses.dataclass(frozen=True)
+class GivenBirthProb:
+    """Birth hook returning the probability given per detection (the det feature ``p``)."""
+
+    def __call__(self, det_feat, ctx):
+        return det_feat["p"]
+
+
+@pytest.mark.parametrize("ti_mode", ["gate", "paper"])
+def test_oracle_agreement_birth_decision(ti_mode):
+    # Births decided by a probability per detection (exactly 0.5 on some: refused), min_hits 2-3 so
+    # that reporting at once ("paper") and after min_hits ("gate") differ.
+    hooks = tracker.Hooks(birth_prob=GivenBirthProb(), birth_confirms=ti_mode == "paper")
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(23)
+        host, params = make_params(rng, masked=False)
+        host = dataclasses.replace(host, min_hits=int(rng.integers(2, 4)))
+        params = params.replace(min_hits=jnp.int32(host.min_hits))
+        scenes = [make_scene(rng) for _ in range(40)]
+        for sc in scenes:
+            p = rng.uniform(0, 1, (T, N))
+            p[rng.random((T, N)) < 0.1] = 0.5
+            sc["birth_prob"] = p
+        config = TrackerConfig(capacity=M, num_classes=C)
+        got = run_scenes(params, scenes, config, jnp.float64, hooks)
+        bad, early = {}, 0
+        for k, scene in enumerate(scenes):
+            expected = ref.track_scene(host, scene, M, birth_mode=ti_mode)
+            errs = compare(scene, expected, jax.tree.map(lambda x, k=k: x[k], got), 1e-6)
+            if errs:
+                bad[k] = errs[:3]
+            for t in range(host.min_hits, len(expected)):  # ids are never reused: new id = born at t
+                born = set(expected[t].tracks) - set(expected[t - 1].tracks)
+                early += sum(expected[t].tracks[i]["reported"] for i in born)
+    assert not bad, bad
+    # newborn tracks reported at birth after the first min_hits frames: only when the decision confirms
+    assert (early > 0) == (ti_mode == "paper"), early
 
 
 def test_float32_agreement_rate():

@@ -6,6 +6,9 @@ defaults:
 mode: 2d3d  # 3d (F_fused = F3D, no G1) | 2d3d (F_fused = G1(F2D) + F3D)
 use_dc: true  # distance combination: G2 (feature distance) + G3 (alpha, beta)
 use_ti: true  # track initialisation: G4 (birth iff P > 0.5)
+# how G4's decision enters the life cycle (tracking only): paper = a track born by G4 is reported from
+# its first frame (the decision replaces the min_hits probation); gate = G4 gates births, min_hits confirms
+ti_mode: paper
 f3d_channels: null
 f3d_size: null
 f2d_dim: null

@@ -7,3 +7,4 @@ defaults:
 checkpoint: null
 use_dc: null
 use_ti: null
+ti_mode: null  # paper | gate (see conf/model/learned.yaml); null: as in the checkpoint

@@ -175,7 +175,8 @@ def row_model(s: Settings, spec: RowSpec, session: Session, progress: bool) -> t
     """The trained modules of a learned row (trained on a cache miss), with the row's switches less
     those the data guard turns off: (model, info for the row's summary)."""
     entry, hit = cache.ensure_trained(s, s.job.cache_dir, progress)
-    model = session.model(entry / cache.CHECKPOINTS).with_switches(spec.use_dc, spec.use_ti)
+    model = session.model(entry / cache.CHECKPOINTS)
+    model = model.with_switches(spec.use_dc, spec.use_ti, s.model.ti_mode)
     category = getattr(s.data, "category", None)
     if s.job.ablation.tune and s.job.tuning.module_switch:
         # the held-out module switch of the tuning decides instead of the guard's count thresholds
@@ -190,6 +191,7 @@ def row_model(s: Settings, spec: RowSpec, session: Session, progress: bool) -> t
         "mode": s.model.mode,
         "use_dc": bool(model.cfg.use_dc),  # what tracked: the row's switches less the guard's
         "use_ti": bool(model.cfg.use_ti),
+        "ti_mode": model.cfg.ti_mode,
         "data_guard": data_guard,
     }
     return model, info

@@ -30,11 +30,12 @@ KEY_FILE = "key.json"
 METRICS_FILE = "train_metrics.json"
 CHECKPOINTS = "checkpoints"
 # Keys that do not change the trained weights: the tracked and tuning splits / sequences, where a world
-# is cached, the checkpoint a run tracks with, and whether bars are drawn. Everything else of the groups in
+# is cached, the checkpoint a run tracks with, how G4's decision is used when tracking (model.ti_mode),
+# and whether bars are drawn. Everything else of the groups in
 # HASHED_GROUPS is hashed (including the world's split sizes and overrides, KITTI's category and root).
 IGNORED_KEYS = {
     "data": ("split", "tune_split", "sequences", "cache_dir"),
-    "model": ("checkpoint",),
+    "model": ("checkpoint", "ti_mode"),
     "train": ("progress",),
 }
 HASHED_GROUPS = ("data", "covariance", "tracker", "model", "train", "pairs")

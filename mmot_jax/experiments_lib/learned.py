@@ -37,12 +37,13 @@ logger = logging.getLogger(__name__)
 
 
 def load_model(model: st.ModelSettings | None) -> lt.LearnedModel | None:
-    """The trained model of ``model.checkpoint`` with the ``use_dc`` / ``use_ti`` switches (None: as
-    trained), less those the data-sufficiency guard switches off, or None when ``model.checkpoint`` is
-    null (the baseline). The guard record is ``model.meta["tracking_guard"]``."""
+    """The trained model of ``model.checkpoint`` with the ``use_dc`` / ``use_ti`` switches and
+    ``ti_mode`` (None: as trained), less those the data-sufficiency guard switches off, or None when
+    ``model.checkpoint`` is null (the baseline). The guard record is ``model.meta["tracking_guard"]``."""
     if model is None or not model.checkpoint:
         return None
-    loaded = lt.load_for_tracking(model.checkpoint).with_switches(model.use_dc, model.use_ti)
+    loaded = lt.load_for_tracking(model.checkpoint)
+    loaded = loaded.with_switches(model.use_dc, model.use_ti, model.ti_mode)
     loaded, record = guard.apply_data_guard(loaded, str(model.checkpoint))
     loaded.meta["tracking_guard"] = record
     return loaded

@@ -105,6 +105,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
             "mode": model.cfg.mode,
             "use_dc": bool(model.cfg.use_dc),
             "use_ti": bool(model.cfg.use_ti),
+            "ti_mode": model.cfg.ti_mode,
         },
         "written": written,
         "inputs": inputs_report,

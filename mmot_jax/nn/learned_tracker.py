@@ -9,7 +9,10 @@ N encodings + one [N, M, K] broadcast-add and the small MLP, never N x M raw fea
 
 Switches (the paper's Table IV rows): ``use_dc`` — D = D_mah + alpha (D_feat - (0.5 + beta)) replaces
 the Mahalanobis cost and is gated with the same threshold T; ``use_ti`` — an unmatched detection
-starts a track iff G4's P > 0.5. Mode "3d" / "2d3d" is the model's (whether G1 fuses F2D).
+starts a track iff G4's P > 0.5, and with ``ti_mode="paper"`` (the default) that track is reported from
+its first frame (G4's decision replaces the min_hits probation, as in the paper); ``ti_mode="gate"``
+keeps the probation (G4 as a gate in front of the PT-2020 rule). Mode "3d" / "2d3d" is the model's
+(whether G1 fuses F2D).
 """
 
 from __future__ import annotations
@@ -50,10 +53,12 @@ class BirthProb:
 
 
 def make_hooks(cfg: mod.ModelConfig) -> tracker.Hooks:
-    """Static tracker hooks of a model config (``use_dc`` -> cost hook, ``use_ti`` -> birth hook)."""
+    """Static tracker hooks of a model config (``use_dc`` -> cost hook, ``use_ti`` -> birth hook that
+    confirms its births when ``ti_mode`` is "paper")."""
     return tracker.Hooks(
         combine_cost=CombineCost(cfg) if cfg.use_dc else None,
         birth_prob=BirthProb() if cfg.use_ti else None,
+        birth_confirms=bool(cfg.use_ti and cfg.ti_mode == "paper"),
     )
 
 
@@ -69,10 +74,14 @@ class LearnedModel:
     def hooks(self) -> tracker.Hooks:
         return make_hooks(self.cfg)
 
-    def with_switches(self, use_dc: bool | None = None, use_ti: bool | None = None) -> LearnedModel:
-        """The same weights with distance combination / track initialisation switched (ablation rows).
+    def with_switches(
+        self, use_dc: bool | None = None, use_ti: bool | None = None, ti_mode: str | None = None
+    ) -> LearnedModel:
+        """The same weights with distance combination / track initialisation switched (ablation rows),
+        and G4's decision entering the life cycle as ``ti_mode`` (None: unchanged).
 
-        Raises InputError when a switch asks for a module the checkpoint was not trained with.
+        Raises InputError when a switch asks for a module the checkpoint was not trained with, or for
+        an unknown ``ti_mode``.
         """
         dc = self.cfg.use_dc if use_dc is None else bool(use_dc)
         ti = self.cfg.use_ti if use_ti is None else bool(use_ti)
@@ -81,7 +90,10 @@ class LearnedModel:
                 f"model: switches use_dc={dc}, use_ti={ti} need modules the checkpoint lacks "
                 f"(trained with use_dc={self.cfg.use_dc}, use_ti={self.cfg.use_ti})"
             )
-        cfg = dataclasses.replace(self.cfg, use_dc=dc, use_ti=ti)
+        mode = self.cfg.ti_mode if ti_mode is None else str(ti_mode)
+        if mode not in mod.TI_MODES:
+            raise InputError(f"model.ti_mode: expected one of {list(mod.TI_MODES)}, got {mode!r}")
+        cfg = dataclasses.replace(self.cfg, use_dc=dc, use_ti=ti, ti_mode=mode)
         keep = set(mod.build_modules(cfg))
         return LearnedModel({k: v for k, v in self.params.items() if k in keep}, cfg, self.meta)
 

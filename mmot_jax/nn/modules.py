@@ -29,6 +29,11 @@ import jax.numpy as jnp
 from flax import struct
 
 MODES = ("3d", "2d3d")
+# How G4's decision enters the life cycle (tracking only, the weights do not depend on it):
+# "paper": P > 0.5 starts a track that is reported from its first frame, P <= 0.5 starts none (the
+# decision replaces the min_hits probation, as in the paper); "gate": P > 0.5 only lets the detection
+# start a track, which then waits for min_hits like a baseline track.
+TI_MODES = ("paper", "gate")
 # Channel order of the concatenated pair feature: detection channels first, then track channels.
 DET_HALF, TRK_HALF = 0, 1
 
@@ -38,12 +43,14 @@ class ModelConfig:
     """Structural (static) settings of the learned modules. Defaults are the paper's sizes.
 
     ``use_dc`` (distance combination, G2 + G3) and ``use_ti`` (track initialisation, G4) are the
-    switches of the paper's Table IV ablation rows; ``mode`` "3d" drops G1 (F_fused = F3D).
+    switches of the paper's Table IV ablation rows; ``mode`` "3d" drops G1 (F_fused = F3D);
+    ``ti_mode`` (one of :data:`TI_MODES`) is how G4's decision enters the life cycle.
     """
 
     mode: str = "2d3d"  # 3d | 2d3d
     use_dc: bool = True
     use_ti: bool = True
+    ti_mode: str = "paper"  # paper | gate (see TI_MODES)
     f3d_channels: int = 512  # C of F3D [C, S, S]
     f3d_size: int = 3  # S of F3D [C, S, S]
     f2d_dim: int = 1030  # F of F2D [F] = image feature + camera one-hot
@@ -60,6 +67,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"ModelConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.ti_mode not in TI_MODES:
+            raise ValueError(f"ModelConfig.ti_mode must be one of {TI_MODES}, got {self.ti_mode!r}")
 
     @property
     def f3d_shape(self) -> tuple[int, int, int]:

@@ -4,6 +4,11 @@ Written from the specification (docs/DESIGN.md, issue 2), in the style of the PT
 a track object with predict/update, a reduced observation (switched-off rows are simply left out, so a
 masked velocity is the genuine 7-D filter), a per-pair Mahalanobis loop, and greedy matching by walking
 a sorted Python list. It shares no code with mmot_jax.
+
+Birth decisions (the learned Track Initialization): with ``birth_mode`` set, each frame comes with a
+birth probability per detection; an unmatched active detection starts a track only if P > 0.5. In
+"paper" mode such a track is reported from its first frame (the decision replaces the min_hits
+probation); in "gate" mode it still waits for min_hits like a baseline track.
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ class Track:
         self.hits = 1
         self.time_since_update = 0
         self.age = 0
+        self.confirmed = False  # reported whatever min_hits (born by a "paper" birth decision)
 
     def predict(self, A, Q):
         self.x = A @ self.x
@@ -145,7 +151,10 @@ class FrameResult:
 class NumpyTracker:
     """Per-scene PT-2020 tracker with a static number of slots (lowest free slot first)."""
 
-    def __init__(self, params: Params, capacity: int, distance="mahalanobis", matcher="greedy"):
+    def __init__(self, params: Params, capacity: int, distance="mahalanobis", matcher="greedy",
+                 birth_mode=None):
+        assert birth_mode in (None, "gate", "paper")
+        self.birth_mode = birth_mode
         self.p = params
         self.capacity = capacity
         self.distance = distance
@@ -176,7 +185,7 @@ class NumpyTracker:
             return self.p.centre_gate[trk.label]
         return self.p.threshold
 
-    def step(self, box, vel, score, label, valid, frame_valid=True) -> FrameResult:
+    def step(self, box, vel, score, label, valid, frame_valid=True, birth_prob=None) -> FrameResult:
         res = FrameResult()
         if not frame_valid:
             return res
@@ -213,6 +222,8 @@ class NumpyTracker:
         for d in active:
             if d in matched_dets:
                 continue
+            if self.birth_mode is not None and not birth_prob[d] > 0.5:
+                continue  # refused by the birth decision: no track, and no slot requested
             used = {t.slot for t in self.tracks}
             free = [s for s in range(self.capacity) if s not in used]
             if not free:
@@ -220,11 +231,12 @@ class NumpyTracker:
                 continue
             trk = Track(obs_all[d], label[d], score[d], p.P0[int(label[d])], self.rows, self.next_id, free[0])
             self.next_id += 1
+            trk.confirmed = self.birth_mode == "paper"
             self.tracks.append(trk)
             det_of[trk.id] = d
         for trk in self.tracks:
             rep = trk.time_since_update < p.max_age and (
-                trk.hits >= p.min_hits or self.frame_count < p.min_hits
+                trk.hits >= p.min_hits or self.frame_count < p.min_hits or trk.confirmed
             )
             res.tracks[trk.id] = dict(
                 slot=trk.slot,
@@ -239,10 +251,11 @@ class NumpyTracker:
         return res
 
 
-def track_scene(params: Params, scene: dict, capacity: int, distance="mahalanobis", matcher="greedy"):
+def track_scene(params: Params, scene: dict, capacity: int, distance="mahalanobis", matcher="greedy",
+                birth_mode=None):
     """Run the oracle over one scene dict of NumPy arrays (box [T,N,7], vel, score, label, valid,
-    frame_valid [T]); returns a list of FrameResult."""
-    trk = NumpyTracker(params, capacity, distance, matcher)
+    frame_valid [T]; with ``birth_mode`` also birth_prob [T,N]); returns a list of FrameResult."""
+    trk = NumpyTracker(params, capacity, distance, matcher, birth_mode)
     return [
         trk.step(
             scene["box"][t],
@@ -251,6 +264,7 @@ def track_scene(params: Params, scene: dict, capacity: int, distance="mahalanobi
             scene["label"][t],
             scene["valid"][t],
             bool(scene["frame_valid"][t]),
+            None if birth_mode is None else scene["birth_prob"][t],
         )
         for t in range(len(scene["frame_valid"]))
     ]
