@@ -154,6 +154,32 @@ def test_birth_gate_and_cost_shift():
     assert births == np.asarray(dets.valid).sum()
 
 
+def test_ti_mode_paper_reports_g4_births_at_once():
+    # G4 accepts every birth (P = sigmoid(50)), min_hits 3. "gate": G4 in front of the PT rule, so the
+    # baseline with min_hits 3; "paper": every track is born by G4 and reported from its first frame,
+    # which is the baseline's rule with min_hits 1 (every live track with tsu < max_age).
+    dets, _, latents = scenes(s=3, t=8, seed=4)
+    params = mod.init_params(jax.random.key(0), CFG)
+    params = _set(params, "g4", ("out", "kernel"), jnp.zeros_like)
+    params = _set(params, "g4", ("out", "bias"), lambda b: b + 50.0)
+    model = lt.LearnedModel(params, CFG, {}).with_switches(use_dc=False)
+    three = tparams().replace(min_hits=jnp.int32(3))
+    jdets = jax.tree.map(jnp.asarray, dets)
+    for ti_mode, baseline_hits in (("gate", 3), ("paper", 1)):
+        m = model.with_switches(ti_mode=ti_mode)
+        assert m.hooks.birth_confirms == (ti_mode == "paper")
+        out = lt.track_batch(three, dets, TCONF, m, latents, train.RawFeatures())
+        base = tracker.track_batch(tparams().replace(min_hits=jnp.int32(baseline_hits)), jdets, TCONF)
+        _assert_same(out, base)
+    gated = model.with_switches(ti_mode="gate")
+    gate = lt.track_batch(three, dets, TCONF, gated, latents, train.RawFeatures())
+    paper = lt.track_batch(three, dets, TCONF, model, latents, train.RawFeatures())
+    assert np.asarray(paper.reported).sum() > np.asarray(gate.reported).sum()  # the modes do differ here
+    assert model.cfg.ti_mode == "paper"  # the default
+    with pytest.raises(InputError, match="ti_mode"):
+        model.with_switches(ti_mode="always")
+
+
 def test_tracks_store_projections_of_last_matched_detection():
     dets, _, latents = scenes(s=1)
     params = mod.init_params(jax.random.key(1), CFG)
