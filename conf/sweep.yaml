@@ -22,6 +22,9 @@ pairs:
   # record a pair iff its Mahalanobis distance < this; null: every same-class pair (the paper's
   # "pairs at every frame"; a gate re-weights L_neg towards hard negatives: see mmot_jax/nn/pairs.py)
   record_gate: null
+  # G4's target: free_gt = 1 iff the unmatched detection is near a GT object no live track holds (the
+  # decision G4 makes; a duplicate of a tracked object is 0); near_gt = 1 iff near any same-class GT box
+  init_target: free_gt
 
 run:
   batch_mode: map  # scenes of the whole-batch tracker (pointwise check, points layout): lax.map | vmap

@@ -14,6 +14,9 @@ pairs:  # training examples recorded by running the baseline tracker on the trai
   # record a pair iff its Mahalanobis distance < this; null: every same-class pair (the paper's
   # "pairs at every frame"; a gate re-weights L_neg towards hard negatives: see mmot_jax/nn/pairs.py)
   record_gate: null
+  # G4's target: free_gt = 1 iff the unmatched detection is near a GT object no live track holds (the
+  # decision G4 makes; a duplicate of a tracked object is 0); near_gt = 1 iff near any same-class GT box
+  init_target: free_gt
 
 output:
   dir: null  # null: the Hydra run dir (hydra.run.dir=OUT)

@@ -368,6 +368,13 @@ class PairConfig:
 
     match_radius: float = 2.0  # metres, GT association radius for K and for the G4 target
     record_gate: Optional[float] = None  # record a pair iff D_mah < this; None: every same-class pair
+    # G4's target (mmot_jax.nn.pairs): free_gt = 1 iff near a GT object no live track holds (its
+    # decision); near_gt = 1 iff near any same-class GT box (duplicates of tracked objects count real)
+    init_target: str = "free_gt"
+
+    def __post_init__(self) -> None:
+        _require(self.init_target in ("free_gt", "near_gt"), "pairs.init_target",
+                 f"must be free_gt or near_gt, got {self.init_target!r}")
 
 
 @dataclasses.dataclass

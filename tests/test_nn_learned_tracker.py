@@ -239,7 +239,10 @@ def test_pair_labels_of_a_hand_made_scene():
     assert list(ds.frame) == [0, 1, 2]  # frame 0: births only (G4 targets), no pairs
     assert not ds.pair_mask[0].any()
     np.testing.assert_array_equal(ds.init_mask[0], [True, True, True])
-    np.testing.assert_array_equal(ds.init_target[0], [1.0, 1.0, 1.0])  # the duplicate is within 2 m of GT
+    # both objects are free; the duplicate (1.5 m aside) is the second detection of object 7 this frame
+    np.testing.assert_array_equal(ds.init_target[0], [1.0, 1.0, 0.0])
+    old = pairs.record_pairs(p, dets, [gt], TCONF, pairs.PairConfig(record_gate=1e6, init_target="near_gt"))
+    np.testing.assert_array_equal(old.init_target[0], [1.0, 1.0, 1.0])  # near_gt: within 2 m of a GT box
     # Frame 1: tracks from frame-0 births in slots 0, 1, 2 (det order). Det 1 invalid.
     f1 = 1
     np.testing.assert_array_equal(ds.trk_frame[f1][:3], [0, 0, 0])
@@ -253,6 +256,66 @@ def test_pair_labels_of_a_hand_made_scene():
     assert ds.positive[f2][1, 1] and ds.trk_frame[f2][1] == 0 and ds.trk_det[f2][1] == 1
     st = ds.stats()
     assert st["pairs_pos"] == int((ds.positive & ds.pair_mask).sum())
+
+
+def _g4_scene():
+    """Hand-built scene for G4's targets (one class, 3 frames, 4 detection slots, GT objects A-D).
+
+    t=0: a0 on A, f0 a false positive at (50, 50).  t=1: a1 on A, d1 a duplicate of A 1 m aside, c1 on C
+    (new).  t=2: A missed (its track coasts), e2 a duplicate of A 1.5 m aside, b2 on B (never tracked so
+    far), c2 on C, g2 on D (new) 3 m from the false positive's coasting track.
+    """
+    xy = {0: [(0, 0), (50, 50)], 1: [(0, 0), (1, 0), (20, 0)], 2: [(0, 1.5), (10, 0), (20, 0), (50, 53)]}
+    t, n = 3, 4
+    box = np.zeros((1, t, n, 7), np.float32)
+    box[..., 4:7] = [1.0, 1.0, 1.5]
+    valid = np.zeros((1, t, n), bool)
+    for f, rows in xy.items():
+        box[0, f, : len(rows), :2] = rows
+        valid[0, f, : len(rows)] = True
+    dets = Detections(box=box, vel=np.zeros((1, t, n, 2), np.float32), score=np.ones((1, t, n), np.float32),
+                      label=np.zeros((1, t, n), np.int32), valid=valid, frame_valid=np.ones((1, t), bool))
+    gbox = np.zeros((t, 4, 7))
+    gbox[:, :, :2] = [(0, 0), (10, 0), (20, 0), (50, 53)]  # A, B, C, D
+    gvalid = np.array([[1, 1, 0, 0], [1, 1, 1, 0], [1, 1, 1, 1]], bool)
+    gt = SceneGT(box=gbox, vel=np.zeros((t, 4, 2)), track_id=np.broadcast_to([11, 12, 13, 14], (t, 4)),
+                 label=np.zeros((t, 4), np.int32), valid=gvalid)
+    return dets, gt
+
+
+def test_g4_target_is_the_decision_on_a_hand_built_scene():
+    dets, gt = _g4_scene()
+    # T = 0.3: only the exact re-detections match (a1, c2); every duplicate stays unmatched
+    p = tparams(threshold=0.3).replace(max_age=jnp.int32(3))
+    ds = pairs.record_pairs(p, dets, [gt], TCONF)
+    old = pairs.record_pairs(p, dets, [gt], TCONF, pairs.PairConfig(init_target="near_gt"))
+    assert list(ds.frame) == [0, 1, 2]
+    mask = [[1, 1, 0, 0], [0, 1, 1, 0], [1, 1, 0, 1]]
+    np.testing.assert_array_equal(ds.init_mask[:, :4], np.array(mask, bool))
+    # t=0: A free -> a0 1; f0 near no GT -> 0.  t=1: d1 duplicates A, held by the track that took a1 -> 0;
+    # C free -> 1.  t=2: e2 duplicates A, held by its coasting track -> 0; B free -> 1; D free (the
+    # false positive's track holds no object) -> 1.
+    want = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 1]], np.float32)
+    np.testing.assert_array_equal(np.where(ds.init_mask, ds.init_target, 0)[:, :4], want)
+    want_old = np.array([[1, 0, 0, 0], [0, 1, 1, 0], [1, 1, 0, 1]], np.float32)  # every near-GT one is 1
+    np.testing.assert_array_equal(np.where(old.init_mask, old.init_target, 0)[:, :4], want_old)
+    assert ds.stats()["init_pos"] == 4 and old.stats()["init_pos"] == 6
+
+
+def test_free_gt_target_one_birth_per_free_object():
+    gt = {"xy": jnp.array([[0.0, 0.0], [5.0, 0.0], [9.0, 0.0]]), "track_id": jnp.array([0, 1, 2]),
+          "label": jnp.array([0, 0, 1]), "valid": jnp.array([True, True, True])}
+    det_xy = jnp.array([[0.5, 0.0], [-0.2, 0.0], [5.0, 1.0], [9.0, 0.0], [5.5, 0.0], [30.0, 0.0]])
+    det_label = jnp.array([0, 0, 0, 0, 0, 0])
+    candidate = jnp.array([True, True, True, True, False, True])
+    # object 1 held by a track; det 4 (on object 1, not a candidate) plays no part; det 3 is class 0
+    # but object 2 is class 1
+    held = jnp.array([1, pairs.NO_GT])
+    got = pairs.free_gt_target(det_xy, det_label, candidate, gt, held, 2.0)
+    np.testing.assert_array_equal(got, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0])  # det 1 is the closest to object 0
+    free = pairs.free_gt_target(det_xy, det_label, candidate, gt, jnp.array([pairs.NO_GT] * 2), 2.0)
+    np.testing.assert_array_equal(free, [0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    assert pairs.free_gt_target(det_xy[:0], det_label[:0], candidate[:0], gt, held, 2.0).shape == (0,)
 
 
 def test_load_for_tracking_round_trip(tmp_path):

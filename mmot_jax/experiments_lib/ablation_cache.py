@@ -24,7 +24,8 @@ from mmot_jax.io import atomic_write_json
 # 2: G3 starts at alpha = beta = 0 (zero output layer); stage 2 with the exact fast L_contr.
 # 3: KITTI pair labels / G4 targets from descriptors.training_gt (Car + Van); the data guard's meta.
 # 4: G4 reads the detection score (model.g4_score, on by default); pair records hold det_score.
-CACHE_VERSION = 4
+# 5: G4's target is its decision (pairs.init_target=free_gt: near a GT object no live track holds).
+CACHE_VERSION = 5
 PARTIAL_SUFFIX = ".partial"
 KEY_FILE = "key.json"
 METRICS_FILE = "train_metrics.json"

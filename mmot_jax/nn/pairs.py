@@ -10,8 +10,19 @@ Per frame (scene s, frame t) one padded example holds:
 - the Mahalanobis distance D_mah of each pair (the prediction of the baseline tracker at t);
 - where each track's stored feature comes from: (frame, detection index) of its last matched detection
   (the tracker's feature hook records it, so this is exactly what the learned tracker stores);
-- for G4: the active detections the baseline left unmatched, target 1 iff a GT box of the class lies
-  within ``match_radius``.
+- for G4: the active detections the baseline left unmatched, with the target of the decision G4 makes
+  (``PairConfig.init_target``, :func:`free_gt_target`). "free_gt" (default): 1 iff the detection lies
+  within ``match_radius`` of a same-class GT object that no live track holds, and is the closest such
+  unmatched detection to it (one birth per free object: a second detection of the same untracked
+  object in the frame is a duplicate too); else 0, so a duplicate of a tracked object is 0. "near_gt":
+  1 iff a same-class GT box lies within ``match_radius`` (the target before it was the decision; it
+  labels most near-duplicates real).
+
+  A live track *holds* GT object g at frame t iff the detection it was last matched to (or born from)
+  was associated to g: g is that detection's closest same-class GT box in its frame, within
+  ``match_radius``. The live tracks are those of the table before frame t that survive the frame's
+  deletion (after matching and update at t; a track matched at t holds the object of its detection at
+  t); the frame's own births do not count, as G4 decides each detection on its own.
 
 By default every same-class pair is recorded, as the paper records "track-detection pairs at every
 frame". A record gate (e.g. 2 T) drops far pairs that the gated matching never considers, but it is not
@@ -36,6 +47,7 @@ from mmot_jax.settings import PairConfig
 from mmot_jax.types import Detections, SceneGT, TrackerConfig, TrackerParams
 
 NO_GT = -1  # identity of "no GT box of the class in this frame"
+INIT_TARGETS = ("free_gt", "near_gt")  # PairConfig.init_target (see the module docstring)
 
 
 @dataclasses.dataclass
@@ -179,14 +191,58 @@ def closest_gt(xy: jax.Array, label: jax.Array, gt: dict) -> tuple[jax.Array, ja
     return ident, best_d
 
 
+def free_gt_target(
+    det_xy: jax.Array,
+    det_label: jax.Array,
+    candidate: jax.Array,
+    gt: dict,
+    held: jax.Array,
+    match_radius: float,
+) -> jax.Array:
+    """G4's target "free_gt" of one frame: the unmatched detections that should start a track.
+
+    A GT object is free iff no live track holds it (``held``). Each free GT object justifies one birth:
+    the candidate of its class closest to it within ``match_radius`` (ties: the lowest index).
+
+    Args:
+      det_xy: [N, 2] detection centres; det_label: [N] int classes.
+      candidate: [N] bool the unmatched active detections (the ones G4 decides).
+      gt: one frame's GT: xy [G, 2], track_id [G], label [G], valid [G].
+      held: [M] int32 the GT identity each live track holds (NO_GT: none, or not a live track).
+      match_radius: metres.
+    Returns:
+      [N] float32 target, 1 for the births that start a free object's track, else 0.
+    """
+    n, g = det_xy.shape[0], gt["xy"].shape[0]
+    if n == 0 or g == 0:
+        return jnp.zeros((n,), jnp.float32)
+    diff = det_xy[:, None, :] - gt["xy"][None, :, :]
+    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))  # [N, G]
+    is_held = jnp.any((gt["track_id"][None, :] == held[:, None]) & (held != NO_GT)[:, None], axis=0)  # [G]
+    ok = (
+        candidate[:, None]
+        & (gt["valid"] & ~is_held)[None, :]
+        & (gt["label"][None, :] == det_label[:, None])
+        & (dist < match_radius)
+    )
+    dist = jnp.where(ok, dist, jnp.inf)
+    winner = jnp.argmin(dist, axis=0)  # [G] closest candidate of each GT object
+    claimed = jnp.any(ok, axis=0)  # [G] some candidate is within the radius
+    hit = (winner[None, :] == jnp.arange(n)[:, None]) & claimed[None, :]  # [N, G]
+    return jnp.any(hit, axis=1).astype(jnp.float32)
+
+
 def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: TrackerConfig, pcfg: PairConfig):
     """Records of one scene: a dict of [T, ...] arrays (see :class:`PairDataset`)."""
     num_t, n = dets.valid.shape
     dtype = params.P0.dtype
     obs_mask = params.obs_mask.astype(dtype)
+    # Per-track features written by the tracker's feature hook: the (frame, index) of the last matched
+    # detection, and "g", the GT identity that detection was associated to (what the track holds).
     src = {
         "t": jnp.broadcast_to(jnp.arange(num_t, dtype=jnp.int32)[:, None], (num_t, n)),
         "n": jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], (num_t, n)),
+        "g": jnp.full((num_t, n), NO_GT, jnp.int32),
     }
     gt_prev = jax.tree.map(lambda x: jnp.concatenate([x[:1], x[:-1]], axis=0), gt)
     state = tracker.init_state(params, config, jax.tree.map(lambda x: x[0], src))
@@ -206,6 +262,7 @@ def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: Tra
             pair_mask = pair_mask & (d_mah < pcfg.record_gate)
         near_det = det_d < pcfg.match_radius
         near_trk = trk_d < pcfg.match_radius
+        feat = {**feat, "g": jnp.where(near_det, det_id, NO_GT).astype(jnp.int32)}
         positive = (
             (det_id[:, None] == trk_id[None, :])
             & (det_id != NO_GT)[:, None]
@@ -217,13 +274,20 @@ def _record_scene(params: TrackerParams, dets: Detections, gt: dict, config: Tra
         kept = state.valid & (out.track_id == state.track_id)
         took = (out.det_index[None, :] == jnp.arange(n)[:, None]) & kept[None, :]
         init_mask = det_active & ~jnp.any(took, axis=-1)
+        if pcfg.init_target == "near_gt":
+            init_target = near_det.astype(jnp.float32)
+        else:
+            held = jnp.where(kept, new_state.feature["g"], NO_GT)
+            init_target = free_gt_target(
+                frame.box[:, :2], frame.label, init_mask, gt_t, held, pcfg.match_radius
+            )
         rec = {
             "trk_frame": state.feature["t"],
             "trk_det": state.feature["n"],
             "positive": positive & pair_mask,
             "pair_mask": pair_mask,
             "d_mah": jnp.where(pair_mask, d_mah, 0.0).astype(jnp.float32),
-            "init_target": near_det.astype(jnp.float32),
+            "init_target": init_target,
             "init_mask": init_mask,
             "det_score": frame.score.astype(jnp.float32),
         }
