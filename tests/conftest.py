@@ -57,6 +57,7 @@ TEST_INDEX: dict[str, tuple[str, ...]] = {
     "mmot_jax.metrics.hota": ("test_metrics_hota.py", "test_metrics_kitti_hota.py"),
     "mmot_jax.metrics.kitti_hota": ("test_metrics_kitti_hota.py",),
     "mmot_jax.metrics.kitti_rows": ("test_metrics_kitti_rows.py",),
+    "mmot_jax.metrics.births": ("test_metrics_births.py",),
     "mmot_jax.metrics.kitti": ("test_metrics_kitti.py",),
     "mmot_jax.metrics.kitti_clear": ("test_metrics_kitti.py",),
     "mmot_jax.metrics.nuscenes": ("test_metrics_nuscenes.py",),
