@@ -23,4 +23,4 @@ progress: true
 #   Car (+Van): 16575 pairs, 467 births; synthetic tiny world: 3270 pairs, 406 births.
 # (roughly the geometric means of the failing and working counts; 0 turns the guard off)
 min_positive_pairs: 600  # DC (G2 + G3): positive track-detection pairs (K = 0)
-min_positive_births: 30  # TI (G4): unmatched detections with target 1 (a GT box within 2 m)
+min_positive_births: 30  # TI (G4): unmatched detections with target 1 (pairs.init_target)
