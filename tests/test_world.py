@@ -16,7 +16,6 @@ import pytest
 
 from mmot_jax.classes import NUSCENES_CLASS_RANGE, NUSCENES_CLASSES
 from mmot_jax.data import features, nuscenes, world
-from mmot_jax.data.synthetic import wrap_angle
 from mmot_jax.data.synthetic_config import PT2020_R_STD, WorldConfig, config_from_overrides
 from mmot_jax.data.synthetic_detector import (
     KIND_CONFUSED,
@@ -25,6 +24,7 @@ from mmot_jax.data.synthetic_detector import (
     flip_prob,
     noise_factor,
 )
+from mmot_jax.geometry import wrap_angle_np as wrap_angle
 
 REPO = Path(__file__).resolve().parents[1]
 PT2020_JSON = REPO.parent / "shared" / "reference" / "pt2020_nuscenes_covariances.json"
