@@ -254,7 +254,8 @@ def main(argv: list[str] | None = None) -> dict:
     # ---- one long scene, scanned in chunks with the state carried between compiled calls
     dets, lat = synthetic_stream(rng, args.frames, args.detections, objects=args.detections // 2)
     run = jax.jit(make_scan(config, cfg, feature_fn))
-    state = tracker.init_state(params, config, lt._encoding_template(cfg, args.detections))
+    state = tracker.init_state(params, config, lt._encoding_template(cfg, args.detections),
+                               lt.make_hooks(cfg))
     healths, rss, outs = [], [], []
     t0 = time.perf_counter()
     for lo in range(0, args.frames, args.chunk):
@@ -293,7 +294,8 @@ def main(argv: list[str] | None = None) -> dict:
     bd = Detections(**{k: jnp.asarray(v) for k, v in stack([s[0] for s in scenes]).items()})
     bl = {k: jnp.asarray(v) for k, v in stack([s[1] for s in scenes]).items()}
     del scenes
-    state0 = tracker.init_state(params, config, lt._encoding_template(cfg, args.detections))
+    state0 = tracker.init_state(params, config, lt._encoding_template(cfg, args.detections),
+                               lt.make_hooks(cfg))
     batch_run = jax.jit(jax.vmap(make_scan(config, cfg, feature_fn), in_axes=(None, None, 0, 0, None, None)))
     model = lt.LearnedModel(params=model_params, cfg=cfg, meta={})
     batch = {"scenes": args.scenes, "frames_per_scene": args.scene_frames, "runs": []}

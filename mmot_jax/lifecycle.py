@@ -50,19 +50,22 @@ class TrackState:
     age: jax.Array  # [M] int32 frames since birth
     score: jax.Array  # [M] score of the last assigned detection
     valid: jax.Array  # [M] bool live slot
-    confirmed: jax.Array  # [M] bool reported from birth on, whatever min_hits (births confirmed by G4)
+    # [M] bool reported from birth on, whatever min_hits (births confirmed by G4); None in a table whose
+    # births are never confirmed (the baseline), so its program is exactly the PT-2020 one
+    confirmed: Any
     next_id: jax.Array  # [] int32 next unused track id of this scene
     frame_index: jax.Array  # [] int32 0-based index of the next valid frame
     feature: Any  # pytree of [M, ...] per-track features for the learned hooks (None when unused)
 
 
-def empty_state(capacity: int, dtype, feature: Any = None) -> TrackState:
+def empty_state(capacity: int, dtype, feature: Any = None, confirmable: bool = False) -> TrackState:
     """An empty track table.
 
     Args:
       capacity: static M.
       dtype: float dtype of means, covariances and scores.
       feature: optional pytree of [M, ...] initial per-track features (zeros of the right shape).
+      confirmable: static; whether births may be confirmed (the table then has ``confirmed`` [M]).
     Returns:
       TrackState with no live track.
     """
@@ -77,7 +80,7 @@ def empty_state(capacity: int, dtype, feature: Any = None) -> TrackState:
         age=zeros_i,
         score=jnp.zeros((capacity,), dtype),
         valid=jnp.zeros((capacity,), bool),
-        confirmed=jnp.zeros((capacity,), bool),
+        confirmed=jnp.zeros((capacity,), bool) if confirmable else None,
         next_id=jnp.zeros((), jnp.int32),
         frame_index=jnp.zeros((), jnp.int32),
         feature=feature,
@@ -256,7 +259,8 @@ def birth(
     label = det_label[src]
     mean = jnp.concatenate([box[src].T, vel[src].T, jnp.zeros((STATE_DIM - OBS_DIM, m), dtype)], axis=0)
     new_id = state.next_id + rank[src]
-    confirmed = jnp.broadcast_to(jnp.asarray(confirm, bool), (n,))[src]
+    if state.confirmed is None and confirm is not False:
+        raise ValueError("birth: confirm needs a table made with confirmable=True")
 
     state = state.replace(
         mean=_where_cols(new, mean, state.mean),
@@ -268,7 +272,8 @@ def birth(
         age=jnp.where(new, 0, state.age),
         score=jnp.where(new, det_score[src].astype(state.score.dtype), state.score),
         valid=state.valid | new,
-        confirmed=jnp.where(new, confirmed, state.confirmed),
+        confirmed=None if state.confirmed is None else jnp.where(
+            new, jnp.broadcast_to(jnp.asarray(confirm, bool), (n,))[src], state.confirmed),
         next_id=state.next_id + jnp.sum(new, dtype=jnp.int32),
     )
     return state, born, overflow
@@ -277,7 +282,9 @@ def birth(
 def reported(state: TrackState, max_age: jax.Array, min_hits: jax.Array) -> jax.Array:
     """PT-2020 reporting rule: [M] bool, tsu < max_age and (hits >= min_hits or frame_index < min_hits
     or confirmed at birth)."""
-    confirmed = (state.hits >= min_hits) | (state.frame_index < min_hits) | state.confirmed
+    confirmed = (state.hits >= min_hits) | (state.frame_index < min_hits)
+    if state.confirmed is not None:
+        confirmed = confirmed | state.confirmed
     return state.valid & (state.time_since_update < max_age) & confirmed
 
 

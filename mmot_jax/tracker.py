@@ -107,7 +107,9 @@ def _feature_rows(det_feat: Any, capacity: int) -> Any:
     return jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape[1:], x.dtype), det_feat)
 
 
-def init_state(params: TrackerParams, config: TrackerConfig, feature_template: Any = None) -> TrackState:
+def init_state(
+    params: TrackerParams, config: TrackerConfig, feature_template: Any = None, hooks: Hooks = NO_HOOKS
+) -> TrackState:
     """Empty track table of one scene.
 
     Args:
@@ -115,11 +117,13 @@ def init_state(params: TrackerParams, config: TrackerConfig, feature_template: A
       config: static tracker config (capacity M).
       feature_template: optional per-frame detection feature pytree (leaves [N, ...]); tracks then
         store zero-initialised features of shape [M, ...].
+      hooks: the hooks the table will be stepped with (``birth_confirms`` adds the ``confirmed`` flags).
     Returns:
       TrackState with capacity M and no live track.
     """
     return lifecycle.empty_state(
-        config.capacity, params.P0.dtype, _feature_rows(feature_template, config.capacity)
+        config.capacity, params.P0.dtype, _feature_rows(feature_template, config.capacity),
+        hooks.birth_confirms,
     )
 
 
@@ -256,7 +260,7 @@ def track_scene(
       TrackOutputs [T, M, ...] (overflow [T]).
     """
     template = None if det_feat is None else jax.tree.map(lambda x: x[0], det_feat)
-    state = init_state(params, config, template)
+    state = init_state(params, config, template, hooks)
 
     def body(state, xs):
         frame, feat = xs

@@ -128,7 +128,7 @@ def stack(scenes: list[dict], dtype) -> Detections:
 def scan_with_states(params, dets, config, hooks=tracker.NO_HOOKS, det_feat=None):
     """Per-frame outputs plus the full state table (means [M, 11], covariances [M, 11, 11]) of one scene."""
     template = None if det_feat is None else jax.tree.map(lambda x: x[0], det_feat)
-    state = tracker.init_state(params, config, template)
+    state = tracker.init_state(params, config, template, hooks)
 
     def body(state, xs):
         frame, feat = xs

@@ -154,7 +154,7 @@ def track_scene(
       TrackOutputs [T, M, ...].
     """
     hooks = make_hooks(cfg)
-    state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]))
+    state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]), hooks)
 
     def body(state, xs):
         frame, lat = xs
