@@ -190,6 +190,7 @@ class WorldData:
     seed: int = 0
     split: str = "val"
     train_split: str = "train"
+    tune_split: str = "tune"  # held-out split for hyperparameter tuning (neither train_split nor split)
     cache_dir: Optional[str] = None  # null: $MMOT_CACHE/worlds (or .cache/worlds)
     has_velocity: bool = True
     scenes: Dict[str, int] = dataclasses.field(default_factory=dict)  # {split: number of scenes}
@@ -239,6 +240,7 @@ class LearnedModel:
     mode: str = "2d3d"  # 3d | 2d3d
     use_dc: bool = True
     use_ti: bool = True
+    ti_mode: str = "paper"  # paper: a G4 birth is reported at once | gate: G4 gates, min_hits confirms
     f3d_channels: Optional[int] = None
     f3d_size: Optional[int] = None
     f2d_dim: Optional[int] = None
@@ -257,6 +259,7 @@ class NoModel:
     checkpoint: Optional[str] = None
     use_dc: Optional[bool] = None
     use_ti: Optional[bool] = None
+    ti_mode: Optional[str] = None  # paper | gate (conf/model/learned.yaml); null: as in the checkpoint
 
 
 ModelSettings = Union[LearnedModel, NoModel]
@@ -365,6 +368,13 @@ class PairConfig:
 
     match_radius: float = 2.0  # metres, GT association radius for K and for the G4 target
     record_gate: Optional[float] = None  # record a pair iff D_mah < this; None: every same-class pair
+    # G4's target (mmot_jax.nn.pairs): free_gt = 1 iff near a GT object no live track holds (its
+    # decision); near_gt = 1 iff near any same-class GT box (duplicates of tracked objects count real)
+    init_target: str = "free_gt"
+
+    def __post_init__(self) -> None:
+        _require(self.init_target in ("free_gt", "near_gt"), "pairs.init_target",
+                 f"must be free_gt or near_gt, got {self.init_target!r}")
 
 
 @dataclasses.dataclass
