@@ -35,10 +35,9 @@ ablation:
   baseline: pt_baseline  # the row the others' gaps and ordering claims are measured against
 
 # Held-out tuning (mmot_jax/experiments_lib/ablation_tune.py): per row ONE compiled grid sweep on the
-# tuning split (never the split the modules train on, never the reported split), each class taking its
+# world's data.tune_split (never the split the modules train on, never the reported split), each class taking its
 # best point; then one tracking of the reported split at the chosen knobs. A grid per tracker.distance.
 tuning:
-  split: tune  # the world preset's tuning split (conf/data/*.yaml scenes.tune)
   per_class: true
   grids:
     mahalanobis: {threshold: [8.0, 11.0, 14.0], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}

@@ -464,7 +464,6 @@ class TuneSettings:
     train on nor the reported split), then the row is evaluated once on the reported split.
     """
 
-    split: str = "tune"  # world: the tuning split of the preset; KITTI: see kitti_folds
     per_class: bool = True  # nuScenes: each class takes its own best point (AMOTA averages the classes)
     # learned rows: also tune the baseline's rules (modules off) and keep the modules only if they score
     # higher on the tuning data (the held-out form of the data guard; the ablation sets the guard's

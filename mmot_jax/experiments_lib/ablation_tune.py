@@ -64,7 +64,7 @@ def grid_for(grids: Mapping[str, Mapping[str, Sequence[float]]], distance: str) 
 def with_split(data: st.DataSettings, split: str) -> st.DataSettings:
     """The same dataset settings tracking ``split`` instead."""
     if not isinstance(data, st.WorldData):
-        raise InputError(f"tuning.split: a tuning split needs a synthetic world (data.name={data.name!r})")
+        raise InputError(f"data.tune_split: a tuning split needs a synthetic world (data.name={data.name!r})")
     return dataclasses.replace(data, split=split)
 
 
@@ -110,7 +110,7 @@ def tune_world(
       classes: the tracked classes.
     """
     tuning = s.job.tuning
-    data = with_split(s.data, tuning.split)
+    data = with_split(s.data, s.data.tune_split)
     ds = datasets.load_data(data)
     if tuple(ds.classes) != tuple(classes):
         raise InputError(f"tuning split classes {ds.classes} differ from the tracked classes {classes}")
@@ -124,7 +124,7 @@ def tune_world(
     distinct, class_point, score = choose(points, records, classes, tuning.per_class)
     params = ({c: distinct[i] for c, i in zip(classes, class_point, strict=True)} if tuning.per_class
               else distinct[0])
-    record = {"split": tuning.split, "params": params, "score": score, "per_class": tuning.per_class,
+    record = {"split": s.data.tune_split, "params": params, "score": score, "per_class": tuning.per_class,
               "grid": {"names": list(grid.names), "size": grid.size}, "timing_s": timing,
               "overflow": int(np.asarray(outputs.overflow).sum())}
     return Choice(distinct, class_point, score, record)
