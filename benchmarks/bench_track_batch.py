@@ -20,11 +20,12 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import yaml
-from omegaconf import OmegaConf
+from hydra import compose, initialize_config_dir
 
-from mmot_jax import covariance, pipeline
-from mmot_jax.types import Detections
+from mmot_jax import covariance_source, datasets, runner
+from mmot_jax.config import to_settings
+from mmot_jax.settings import BATCH_MODES, RunSettings, TrackOutput
+from mmot_jax.types import Detections, tracker_config, tracker_params
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -48,14 +49,14 @@ def windows(dets: Detections, metas, frames: int, scenes: int, jitter: float, se
 def bench(params, dets: Detections, config, batch_mode: str, repeat: int) -> dict:
     """Compile once, then ``repeat`` timed calls; frames/s over the real (valid) frames."""
     dj = jax.tree.map(jax.numpy.asarray, dets)
-    fn = jax.jit(pipeline.batched_tracker(config, batch_mode))
-    t0 = time.perf_counter()
-    compiled = fn.lower(params, dj).compile()
-    compile_s = time.perf_counter() - t0
+    inputs = runner.baseline_inputs(config)
+    fn = runner.batched(inputs, RunSettings(batch_mode=batch_mode))
+    args = (params, dj, inputs.scene_aux, inputs.shared_aux)
+    compiled, compile_s = runner.compile_timed(fn, *args)
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(params, dj))
+        jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
     best = min(times)
     s, t = np.asarray(dets.box).shape[:2]
@@ -79,18 +80,18 @@ def main(argv=None) -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--jitter", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--batch-mode", default="map", choices=pipeline.BATCH_MODES)
+    ap.add_argument("--batch-mode", default="map", choices=BATCH_MODES)
     ap.add_argument("--skip-full", action="store_true", help="skip the 11-sequence KITTI val run")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
-    data_cfg = OmegaConf.load(REPO / "conf" / "data" / "kitti.yaml")
-    cov_cfg = OmegaConf.load(REPO / "conf" / "covariance" / "estimate.yaml")
-    tracker_cfg = yaml.safe_load((REPO / "conf" / "tracker" / "mahalanobis.yaml").read_text())
-    val = pipeline.load_data(data_cfg)
-    cov, _ = pipeline.resolve_covariances(cov_cfg, data_cfg, val.classes)
-    params = covariance.make_params(cov, tracker_cfg)
-    config = pipeline.tracker_config(tracker_cfg, len(val.classes))
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose("track", overrides=["data=kitti", "covariance=estimate", "tracker=mahalanobis"])
+    s = to_settings(cfg, output=TrackOutput)
+    val = datasets.load_data(s.data)
+    cov, _ = covariance_source.resolve(s.covariance, s.data, val.classes)
+    params = tracker_params(cov, s.tracker)
+    config = tracker_config(s.tracker, len(val.classes))
     report = {}
     batch = windows(val.dets, val.metas, args.frames, args.scenes, args.jitter, args.seed)
     report["batch"] = bench(params, batch, config, args.batch_mode, args.repeat)

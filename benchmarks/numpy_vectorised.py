@@ -26,7 +26,7 @@ UNMATCHED = -1
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap to [-pi, pi) (the half-open interval kept as in ``mmot_jax.kalman.wrap_angle``)."""
+    """Wrap to [-pi, pi) (the half-open interval of ``mmot_jax.geometry.wrap_angle``)."""
     w = np.mod(a + np.pi, 2.0 * np.pi) - np.pi
     return np.where(w >= np.pi, w - 2.0 * np.pi, w)
 

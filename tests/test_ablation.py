@@ -15,8 +15,11 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from mmot_jax import datasets
 from mmot_jax.classes import NUSCENES_CLASSES
+from mmot_jax.config import to_settings
 from mmot_jax.experiments_lib import ablation, ablation_cache, ablation_tables
+from mmot_jax.settings import AblationJob, AblationOutput
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = str(REPO / "conf")
@@ -29,6 +32,9 @@ SMALL = ["train.stage1_epochs=2", "train.stage2_epochs=2", "model.g1_hidden=32",
          "model.mlp_hidden=16"]
 # a cut-down layout: two baselines, one learned mode with two switch settings (one training)
 ROWS = ["tables.table1=[pt_baseline,centerpoint,ours_3d]", "tables.table4=[pt_baseline,ours_3d_dc,ours_3d]"]
+# the rows with their configs' fixed knobs: what a separate track.py run uses (held-out tuning of the
+# knobs, ablation.tune=true, is checked by tests/test_ablation_tune.py)
+FIXED = ["ablation.tune=false"]
 TABLE1_ROWS = ["ab3dmot", "pt_baseline", "centerpoint", "ours_3d", "ours_2d3d"]
 TABLE4_ROWS = [
     "pt_baseline", "ours_3d_dc", "ours_3d_ti", "ours_3d", "ours_2d3d_dc", "ours_2d3d_ti", "ours_2d3d"
@@ -54,7 +60,7 @@ def job(tmp_path_factory):
     root = tmp_path_factory.mktemp("ablation")
     cache = root / "cache"
     env = _env(cache)
-    args = [*DATA, *SMALL, *ROWS, "progress=false", f"jax_cache_dir={SHARED_CACHE / 'jax'}"]
+    args = [*DATA, *SMALL, *ROWS, *FIXED, "progress=false", f"jax_cache={SHARED_CACHE / 'jax'}"]
     first = _run("ablation.py", [*args, f"hydra.run.dir={root / 'run1'}"], env)
     second = _run("ablation.py", [*args, f"hydra.run.dir={root / 'run2'}"], env)
     return {"root": root, "cache": cache, "env": env, "stdout": first.stdout, "rerun_stdout": second.stdout}
@@ -100,9 +106,7 @@ def test_row_equals_separate_track_and_evaluate(job, tmp_path):
     env = job["env"]
     track_dir = tmp_path / "track"
     _run("track.py", [*DATA, "tracker=centerpoint", f"hydra.run.dir={track_dir}"], env)
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(config_name="ablation", overrides=DATA)
-    gt = ablation._gt_path(cfg.data)
+    gt = datasets.gt_path(_settings(DATA).data)
     eval_dir = tmp_path / "eval"
     _run("evaluate.py", ["data=nuscenes_json", f"data.gt={gt}", f"results={track_dir / 'results.json'}",
                          f"hydra.run.dir={eval_dir}"], env)
@@ -132,23 +136,28 @@ def _compose(overrides):
         return compose(config_name="ablation", overrides=overrides)
 
 
+def _settings(overrides):
+    """The composed ablation config as the job's typed settings (what experiments/ablation.py passes)."""
+    return to_settings(_compose(overrides), output=AblationOutput, job=AblationJob)
+
+
 def test_default_layouts_and_every_row_composes():
-    cfg = _compose([])
+    cfg = _settings([])
     assert cfg.data.name == "world" and (REPO / "conf" / "data" / f"{cfg.data.preset}.yaml").is_file()
     assert ablation.table_layout(cfg) == {"table1": TABLE1_ROWS, "table4": TABLE4_ROWS}
-    kitti = _compose(["data=kitti"])
+    kitti = _settings(["data=kitti"])
     assert list(ablation.table_layout(kitti)) == ["table3"]
     rows = {p.stem for p in (REPO / "conf" / "experiment").glob("*.yaml")}
     assert set(TABLE1_ROWS + TABLE4_ROWS) <= rows
     for row in sorted(rows):
         for base in ([], ["data=kitti", "data.category=Cyclist"]):
-            c = _compose([*base, f"+experiment={row}"])
+            c = _settings([*base, f"+experiment={row}"])
             spec = ablation.row_spec(row, c)
             assert spec.label and spec.label != row
             if spec.learned:
                 assert c.tracker.distance == "mahalanobis" and c.model.mode in ("3d", "2d3d")
     assert _compose(["+experiment=ab3dmot"]).tracker.distance == "iou"
-    ti = ablation.row_spec("ours_2d3d_ti", _compose(["+experiment=ours_2d3d_ti"]))
+    ti = ablation.row_spec("ours_2d3d_ti", _settings(["+experiment=ours_2d3d_ti"]))
     assert (ti.learned, ti.use_dc, ti.use_ti) == (True, False, True)
 
 
@@ -173,12 +182,12 @@ def test_model_and_train_groups_chosen_on_the_command_line_apply():
 
 
 def test_checkpoint_key_covers_what_determines_the_weights():
-    base = _compose(["+experiment=ours_3d"])
-    key = ablation_cache.checkpoint_key(ablation_cache.training_config(base, progress=False))
+    base = _settings(["+experiment=ours_3d"])
+    key = ablation_cache.checkpoint_key(ablation_cache.training_settings(base, progress=False))
 
     def key_of(overrides, progress=False, row="ours_3d"):
-        cfg = _compose([f"+experiment={row}", *overrides])
-        return ablation_cache.checkpoint_key(ablation_cache.training_config(cfg, progress))
+        cfg = _settings([f"+experiment={row}", *overrides])
+        return ablation_cache.checkpoint_key(ablation_cache.training_settings(cfg, progress))
 
     # tracking-only settings leave the key alone
     assert key_of([], progress=True) == key
@@ -242,11 +251,11 @@ def test_guarded_cells_are_noted_in_the_markdown():
 def test_guarded_row_tracks_with_the_baseline(tmp_path):
     # A births threshold above any count: the TI-only row has no learned switch left, so it must equal
     # the PT-style baseline row (same covariances, tracker and evaluation), and its note says so.
-    base = [*DATA, *SMALL, "train.min_positive_births=1000000000", "tables.table4=[pt_baseline,ours_3d_ti]",
-            "progress=false", "figures.enabled=false", f"cache_dir={tmp_path / 'cache'}",
-            f"jax_cache_dir={SHARED_CACHE / 'jax'}"]
-    cfg = _compose(base)
-    result = ablation.run_ablation(cfg, lambda row, extra: _compose([*base, f"+experiment={row}", *extra]),
+    base = [*DATA, *SMALL, *FIXED, "train.min_positive_births=1000000000",
+            "tables.table4=[pt_baseline,ours_3d_ti]", "progress=false", "figures.enabled=false",
+            f"cache_dir={tmp_path / 'cache'}", f"jax_cache={SHARED_CACHE / 'jax'}"]
+    cfg = _settings(base)
+    result = ablation.run_ablation(cfg, lambda row, extra: _settings([*base, f"+experiment={row}", *extra]),
                                    tmp_path / "run")
     table = result["tables"]["table4"]
     assert table["ours_3d_ti"] == table["pt_baseline"]

@@ -10,7 +10,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
+import re
 import shutil
 from pathlib import Path
 
@@ -22,6 +24,8 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from mmot_jax import config as schemas
+from mmot_jax import settings as st
+from mmot_jax.errors import InputError
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 PRIMARIES = sorted(p.stem for p in CONF.glob("*.yaml"))
@@ -276,7 +280,8 @@ def test_entry_points_register_the_schemas(primary: str) -> None:
     """``optional`` schema lines are skipped silently where nothing registered them: every entry point
     that composes groups must import mmot_jax.config before hydra.main."""
     source = (CONF.parent / "experiments" / f"{primary}.py").read_text()
-    assert "import mmot_jax.config" in source or "from mmot_jax import config" in source
+    imports = ("import mmot_jax.config", "from mmot_jax import config", "from mmot_jax.config import")
+    assert any(line in source for line in imports)
 
 
 @pytest.mark.parametrize(
@@ -287,3 +292,62 @@ def test_entry_points_register_the_schemas(primary: str) -> None:
 def test_wrong_type_fails_on_the_real_conf(primary: str, override: str, word: str) -> None:
     with pytest.raises(COMPOSE_ERRORS, match=word):
         _compose(CONF, primary, [override])
+
+
+# ---------------------------------------------------------------------------------------------
+# The typed settings (mmot_jax.settings): the boundary conversion and the knobs' validation
+
+# primary config -> (output dataclass, job dataclass) its entry point passes to to_settings
+ENTRY_SETTINGS = {
+    "ablation": (st.AblationOutput, st.AblationJob),
+    "estimate_covariance": (None, None),
+    "sweep": (st.SweepOutput, st.SweepJob),
+    "track": (st.TrackOutput, None),
+    "train": (st.TrainOutput, None),
+}
+
+
+@pytest.mark.parametrize("primary", sorted(ENTRY_SETTINGS))
+def test_default_configs_convert_to_settings(primary: str) -> None:
+    output, job = ENTRY_SETTINGS[primary]
+    s = schemas.to_settings(_compose(CONF, primary, []), output=output, job=job)
+    for group in _groups(primary):
+        if group in {f.name for f in dataclasses.fields(schemas.Settings)}:
+            assert dataclasses.is_dataclass(getattr(s, group)), group
+    if output is not None:
+        assert isinstance(s.output, output)
+    if job is not None:
+        assert isinstance(s.job, job)
+
+
+@pytest.mark.parametrize(
+    ("cls", "kwargs", "key"),
+    [
+        (st.TrackerSettings, {"capacity": 0}, "tracker.capacity"),
+        (st.TrackerSettings, {"max_age": 0}, "tracker.max_age"),
+        (st.TrackerSettings, {"min_hits": -1}, "tracker.min_hits"),
+        (st.TrackerSettings, {"threshold": 0.0}, "tracker.threshold"),
+        (st.TrackerSettings, {"distance": "iou", "threshold": 0.5}, "tracker.threshold"),
+        (st.TrackerSettings, {"distance": "euclid"}, "tracker.distance"),
+        (st.TrackerSettings, {"matcher": "auction"}, "tracker.matcher"),
+        (st.TrackerSettings, {"centre_gate": {"car": 0.0}}, "tracker.centre_gate.car"),
+        (st.RunSettings, {"batch_mode": "pmap"}, "run.batch_mode"),
+        (st.RunSettings, {"scene_chunk": 0}, "run.scene_chunk"),
+        (st.RunSettings, {"grid_layout": "cells"}, "run.grid_layout"),
+        (st.EstimateCovariance, {"p0_velocity": "zero"}, "covariance.p0_velocity"),
+        (st.EstimateCovariance, {"min_samples": 0}, "covariance.min_samples"),
+        (st.SweepSettings, {"mode": "random"}, "sweep.mode"),
+        (st.TrainConfig, {"batch_size": 0}, "train.batch_size"),
+    ],
+)
+def test_settings_reject_bad_knobs(cls: type, kwargs: dict, key: str) -> None:
+    with pytest.raises(InputError, match=re.escape(key)):
+        cls(**kwargs)
+
+
+def test_bad_knob_on_the_command_line_is_an_input_error_naming_the_key() -> None:
+    cfg = _compose(CONF, "track", ["tracker.capacity=0"])  # the right type: composes
+    with pytest.raises(InputError, match=re.escape("tracker.capacity")):
+        schemas.to_settings(cfg, output=st.TrackOutput)
+    with pytest.raises(InputError, match="tracker"):
+        schemas.settings_from(st.TrackerSettings, {"thresold": 3.0}, "tracker")

@@ -12,8 +12,10 @@ from scipy.optimize import linear_sum_assignment
 
 from mmot_jax import covariance
 from mmot_jax.classes import NUSCENES_CLASSES
+from mmot_jax.config import settings_from
 from mmot_jax.errors import InputError
-from mmot_jax.types import Detections, SceneGT, SceneMeta
+from mmot_jax.settings import EstimateCovariance, TrackerSettings
+from mmot_jax.types import Detections, SceneGT, SceneMeta, tracker_params
 
 REPO = Path(__file__).resolve().parents[1]
 PT_JSON = REPO.parent / "shared" / "reference" / "pt2020_nuscenes_covariances.json"
@@ -24,6 +26,13 @@ def _yaml(path: Path) -> dict:
     import yaml
 
     return yaml.safe_load(path.read_text())
+
+
+def _tracker(path: Path) -> TrackerSettings:
+    """A conf/tracker/*.yaml file as TrackerSettings (its Hydra ``defaults:`` list dropped)."""
+    node = _yaml(path)
+    node.pop("defaults", None)
+    return settings_from(TrackerSettings, node, "tracker")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -63,16 +72,16 @@ def test_preset_rejects_bad_values():
         covariance.preset(cfg, NUSCENES_CLASSES)
 
 
-def test_make_params_shapes_and_gates():
+def test_tracker_params_shapes_and_gates():
     import jax.numpy as jnp
 
     cov = covariance.preset(_yaml(CONF / "pt2020.yaml"), ("Car", "Pedestrian", "Cyclist"))
-    tracker = _yaml(REPO / "conf" / "tracker" / "centerpoint.yaml")
-    params = covariance.make_params(cov, tracker)
+    tracker = _tracker(REPO / "conf" / "tracker" / "centerpoint.yaml")
+    params = tracker_params(cov, tracker)
     assert params.P0.dtype == jnp.float32 and params.R.shape == (3, 9, 9)
     np.testing.assert_allclose(np.asarray(params.centre_gate), [4.0, 1.0, 3.0])
     assert int(params.max_age) == 2 and int(params.min_hits) == 3
-    params = covariance.make_params(cov, _yaml(REPO / "conf" / "tracker" / "mahalanobis.yaml"))
+    params = tracker_params(cov, _tracker(REPO / "conf" / "tracker" / "mahalanobis.yaml"))
     assert float(params.threshold) == 11.0
     assert np.all(np.isfinite(np.asarray(params.centre_gate)))
     assert float(params.min_score) == -np.inf
@@ -134,7 +143,8 @@ def _hand_case():
 def test_estimate_hand_computed():
     dets, gts, metas = _hand_case()
     cov = covariance.estimate(
-        dets, gts, metas, ("car", "bus"), has_velocity=True, p0_velocity="pt", min_samples=2
+        dets, gts, metas, ("car", "bus"), has_velocity=True,
+        settings=EstimateCovariance(p0_velocity="pt", min_samples=2),
     )
     r = np.diag(cov.R[0])
     # x errors [.1,-.1,.1,-.1,.2,.2,.2,.2]: mean .1, squared deviations sum .12 over 8
@@ -166,9 +176,7 @@ def test_estimate_options_gt_motion_raw_yaw_no_velocity():
         metas,
         ("car",),
         has_velocity=False,
-        p0_velocity="gt_motion",
-        yaw_residual="raw",
-        min_samples=2,
+        settings=EstimateCovariance(p0_velocity="gt_motion", yaw_residual="raw", min_samples=2),
     )
     p0 = np.diag(cov.P0[0])
     # GT first differences of x: A (1, 1, 2), B (0, 0, 0) -> mean square 1
@@ -176,11 +184,13 @@ def test_estimate_options_gt_motion_raw_yaw_no_velocity():
     assert np.diag(cov.R[0])[3] == pytest.approx(36.0 / 4)  # raw error -6.0 on B's 4 frames
     np.testing.assert_array_equal(cov.obs_mask, [1, 1, 1, 1, 1, 1, 1, 0, 0])
     cov = covariance.estimate(
-        dets, gts, metas, ("car",), has_velocity=False, yaw_residual="mod_pi", min_samples=2
+        dets, gts, metas, ("car",), has_velocity=False,
+        settings=EstimateCovariance(p0_velocity="pt", yaw_residual="mod_pi", min_samples=2),
     )
     assert np.diag(cov.R[0])[3] == pytest.approx((2 * np.pi - 6.0) ** 2 / 4, rel=1e-5)
-    with pytest.raises(InputError):
-        covariance.estimate(dets, gts, metas, ("car",), has_velocity=False, yaw_residual="nope")
+    with pytest.raises(InputError):  # the settings validate the option on construction now
+        covariance.estimate(dets, gts, metas, ("car",), has_velocity=False,
+                            settings=EstimateCovariance(p0_velocity="pt", yaw_residual="nope"))
 
 
 def test_estimate_too_few_samples_warns_and_falls_back():
@@ -188,7 +198,8 @@ def test_estimate_too_few_samples_warns_and_falls_back():
     # car has 8 matched pairs < 100: pooled (car only, also < 100) -> default_variance, warned + counted
     with pytest.warns(UserWarning, match="pooled"):
         cov = covariance.estimate(
-            dets, gts, metas, ("car",), has_velocity=False, min_samples=100, default_variance=0.5
+            dets, gts, metas, ("car",), has_velocity=False,
+            settings=EstimateCovariance(p0_velocity="pt", min_samples=100, default_variance=0.5),
         )
     np.testing.assert_allclose(np.diag(cov.R[0])[:7], 0.5)
     np.testing.assert_allclose(np.diag(cov.Q[0])[:4], 0.5)
@@ -199,13 +210,15 @@ def test_estimate_empty_split_uses_default():
     dets, gts, metas = _hand_case()
     dets = dets.replace(valid=np.zeros_like(dets.valid))
     gts = [SceneGT(g.box, g.vel, g.track_id, g.label, np.zeros_like(g.valid)) for g in gts]
-    cov = covariance.estimate(dets, gts, metas, ("car",), has_velocity=False, default_variance=0.5)
+    cov = covariance.estimate(dets, gts, metas, ("car",), has_velocity=False,
+                              settings=EstimateCovariance(p0_velocity="pt", default_variance=0.5))
     assert np.all(np.isfinite(cov.R)) and np.diag(cov.R[0])[0] == 0.5 and cov.absent == ("car",)
 
 
 def test_write_and_load_file_round_trip(tmp_path):
     dets, gts, metas = _hand_case()
-    cov = covariance.estimate(dets, gts, metas, ("car",), has_velocity=True, min_samples=2)
+    cov = covariance.estimate(dets, gts, metas, ("car",), has_velocity=True,
+                              settings=EstimateCovariance(p0_velocity="pt", min_samples=2))
     path = tmp_path / "cov.yaml"
     covariance.write_file(path, cov, name="hand", description="test", extra={"counts": cov.counts})
     back = covariance.load_file(path, ("Car",))
@@ -291,8 +304,10 @@ def test_estimate_kitti_train_matches_independent_loop(kitti_dir, category):
     dets, metas, gts = kitti.load_sequences(kitti_dir, list(KITTI_TRAIN), category)
     classes = metas[0].classes
     c = list(classes).index(category)
-    cov_pt = covariance.estimate(dets, gts, metas, classes, has_velocity=False, p0_velocity="pt")
-    cov_gm = covariance.estimate(dets, gts, metas, classes, has_velocity=False, p0_velocity="gt_motion")
+    cov_pt = covariance.estimate(dets, gts, metas, classes, has_velocity=False,
+                                 settings=EstimateCovariance(p0_velocity="pt"))
+    cov_gm = covariance.estimate(dets, gts, metas, classes, has_velocity=False,
+                                 settings=EstimateCovariance(p0_velocity="gt_motion"))
     r_ref, change_ref, accel_ref, motion_ref, n_err = _reference_kitti(kitti_dir, category)
     assert cov_pt.counts[category]["err"] == n_err
     np.testing.assert_allclose(np.diag(cov_pt.R[c])[:7], r_ref, rtol=1e-4)

@@ -11,15 +11,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mmot_jax import pipeline
+from mmot_jax import datasets
 from mmot_jax.nn import descriptors
+from mmot_jax.settings import KittiData
 
 SEQS = ["0001", "0006"]  # two short val sequences with Cars and Vans
 
 
-def _load(root: Path, category: str) -> pipeline.Dataset:
-    cfg = {"name": "kitti", "root": str(root), "split": "val", "category": category, "sequences": SEQS}
-    return pipeline.load_data(cfg)
+def _load(root: Path, category: str) -> datasets.Dataset:
+    data = KittiData(root=str(root), split="val", category=category, sequences=SEQS)
+    return datasets.load_data(data)
 
 
 def _label_rows(root: Path, seq: str, types: tuple[str, ...]) -> dict[tuple[int, int], np.ndarray]:

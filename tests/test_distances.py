@@ -12,6 +12,7 @@ import pytest
 from scipy.spatial.distance import mahalanobis as scipy_mahalanobis
 
 from mmot_jax import distances
+from tests.reference.layouts import mahalanobis_rows
 
 
 def rand_spd(rng, d, scale=1.0):
@@ -53,7 +54,7 @@ def test_mahalanobis_matches_scipy(n, m, masked):
         S_in[:, :, 7:] = 0
         S_in[:, 7:, 7:] = np.eye(2)
     with jax.enable_x64(True):
-        got = np.asarray(distances.mahalanobis_matrix(*map(jnp.asarray, (det, o_hat, S_in, mask))))
+        got = np.asarray(mahalanobis_rows(*map(jnp.asarray, (det, o_hat, S_in, mask))))
     assert got.shape == (n, m)
     for i in range(n):
         for j in range(m):
@@ -73,9 +74,9 @@ def test_mahalanobis_float32_far_from_origin_keeps_gate_decisions():
     det = trk[rng.integers(0, m, n)] + rng.normal(size=(n, 9)) * 1.5
     S = np.stack([rand_spd(rng, 9, 0.5) for _ in range(m)])
     args = (det, trk, S, np.ones(9))
-    d32 = np.asarray(distances.mahalanobis_matrix(*(jnp.asarray(a, jnp.float32) for a in args)))
+    d32 = np.asarray(mahalanobis_rows(*(jnp.asarray(a, jnp.float32) for a in args)))
     with jax.enable_x64(True):
-        d64 = np.asarray(distances.mahalanobis_matrix(*map(jnp.asarray, args)))
+        d64 = np.asarray(mahalanobis_rows(*map(jnp.asarray, args)))
     far = np.abs(d64 - gate) > 1e-3 * gate
     np.testing.assert_array_equal((d32 < gate)[far], (d64 < gate)[far])
     np.testing.assert_allclose(d32, d64, rtol=1e-3, atol=1e-3)
@@ -119,9 +120,9 @@ def test_admissible_masks_class_validity_and_gate():
 
 
 def test_unknown_distance_is_a_clear_error():
-    z = jnp.zeros((1, 9))
+    z = jnp.zeros((1, 9))  # one detection, one track slot (table layout: track axis last)
     with pytest.raises(ValueError, match="distance"):
-        distances.raw_cost_matrix("euclid", z, z, jnp.eye(9)[None], z[:, :2], jnp.ones(9))
+        distances.raw_cost_matrix("euclid", z, z.T, jnp.eye(9)[..., None], z[:, :2].T, jnp.ones(9))
 
 
 @pytest.mark.skipif(importlib.util.find_spec("mmot_jax.geometry") is None, reason="geometry.py not there yet")
@@ -131,7 +132,7 @@ def test_iou_costs_hand_cases():
     b = np.array([[2, 0, 0, 0, 4, 2, 1.5]], np.float32)  # half overlap: IoU = 1/3
     for name in ("iou", "giou"):
         obs = jnp.asarray(np.c_[box, np.zeros((2, 2))])
-        c = np.asarray(distances.raw_cost_matrix(name, obs, obs, None, None, jnp.ones(9)))
+        c = np.asarray(distances.raw_cost_matrix(name, obs, obs.T, None, None, jnp.ones(9)))
         assert c[0, 0] == pytest.approx(-1.0, abs=1e-5) and c[1, 1] == pytest.approx(-1.0, abs=1e-5)
         half = float(distances.iou_cost_matrix(jnp.asarray(a), jnp.asarray(b), name == "giou")[0, 0])
         assert half == pytest.approx(-1.0 / 3.0, abs=1e-5)

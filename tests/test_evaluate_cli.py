@@ -144,7 +144,7 @@ def test_kitti_hota_metrics_keys(kitti_dir, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     metrics = json.loads((out / "metrics.json").read_text())
-    assert sorted(metrics) == sorted([*OFFICIAL, "hota2d", "hota3d"])
+    assert sorted(metrics) == sorted([*OFFICIAL, "dropped", "hota2d", "hota3d"])
     for name in ("hota2d", "hota3d"):
         assert set(metrics[name]) == HOTA_KEYS
         assert isinstance(metrics[name]["IDSW"], int)

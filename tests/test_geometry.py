@@ -215,3 +215,28 @@ def test_wrap_angle_range_float32():
     w = np.asarray(geometry.wrap_angle(a))
     assert np.all(w >= -np.float32(math.pi)) and np.all(w < np.float32(math.pi))
     np.testing.assert_allclose(np.cos(w), np.cos(np.asarray(a)), atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "angle,expected",
+    [(0.0, 0.0), (math.pi, -math.pi), (-math.pi, -math.pi), (3 * math.pi, -math.pi), (7.0, 7.0 - 2 * math.pi),
+     (-3.9, -3.9 + 2 * math.pi), (1.0, 1.0)],
+)
+def test_wrap_angle_np(angle, expected):
+    """The NumPy twin (host code) on the hand cases of the JAX form."""
+    got = float(geometry.wrap_angle_np(np.float64(angle)))
+    assert -math.pi <= got < math.pi
+    assert got == pytest.approx(expected, abs=1e-12)
+
+
+def test_wrap_angle_np_mod_rounding_up_stays_half_open():
+    a = np.nextafter(-math.pi, -4.0)  # a + pi = -4e-16: np.mod rounds it up to exactly 2 pi
+    got = float(geometry.wrap_angle_np(a))
+    assert -math.pi <= got < math.pi
+    assert math.sin(got) == pytest.approx(math.sin(a), abs=1e-12)
+    assert math.cos(got) == pytest.approx(math.cos(a), abs=1e-12)
+
+
+def test_wrap_angle_np_equals_the_jax_form_float32():
+    a = np.linspace(-50.0, 50.0, 10001, dtype=np.float32)
+    np.testing.assert_array_equal(geometry.wrap_angle_np(a), np.asarray(geometry.wrap_angle(jnp.asarray(a))))

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmot_jax import kalman
+from mmot_jax import geometry, kalman
 
 
 def rand_spd(rng, d, scale=1.0):
@@ -40,8 +40,8 @@ def test_matrices_match_the_definition():
 def test_wrap_angle():
     a = jnp.array([math.pi, -math.pi, 3 * math.pi / 2, -3 * math.pi / 2, 0.3, 7.0])
     want = np.array([-math.pi, -math.pi, -math.pi / 2, math.pi / 2, 0.3, 7.0 - 2 * math.pi])
-    np.testing.assert_allclose(np.asarray(kalman.wrap_angle(a)), want, atol=1e-6)
-    w = np.asarray(kalman.wrap_angle(jnp.linspace(-20, 20, 10001, dtype=jnp.float32)))
+    np.testing.assert_allclose(np.asarray(geometry.wrap_angle(a)), want, atol=1e-6)
+    w = np.asarray(geometry.wrap_angle(jnp.linspace(-20, 20, 10001, dtype=jnp.float32)))
     assert (w >= -math.pi).all() and (w < math.pi).all()
 
 
@@ -155,7 +155,7 @@ def test_update_with_yaw_alignment_residual_is_short():
         x[3] = 3.1
         P = np.eye(11)
         z = np.zeros(9)
-        z[3] = kalman.wrap_angle(jnp.float64(3.1 + math.pi + 0.1))  # flipped and 0.1 further
+        z[3] = geometry.wrap_angle(jnp.float64(3.1 + math.pi + 0.1))  # flipped and 0.1 further
         m, _ = kalman.update_with_yaw_alignment(
             *map(jnp.asarray, (x, P, z)), kalman.observation_matrix(jnp.float64), jnp.eye(9), jnp.ones(9)
         )

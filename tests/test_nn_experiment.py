@@ -9,13 +9,30 @@ import jax
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
+from mmot_jax.config import Settings, to_settings
 from mmot_jax.errors import InputError
-from mmot_jax.nn import descriptors, run
+from mmot_jax.experiments_lib import learned
+from mmot_jax.nn import descriptors, inputs
 from mmot_jax.nn import modules as mod
+from mmot_jax.settings import (
+    KittiData,
+    LearnedModel,
+    NoModel,
+    PairConfig,
+    TrackerSettings,
+    TrainOutput,
+    WorldData,
+)
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def _train_settings(overrides: list[str]) -> Settings:
+    """conf/train.yaml composed with ``overrides``, as the typed settings experiments/train.py passes."""
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="train", overrides=overrides)
+    return to_settings(cfg, output=TrainOutput)
 
 
 @pytest.mark.parametrize(
@@ -23,29 +40,28 @@ CONF = str(Path(__file__).resolve().parents[1] / "conf")
     [[], ["model.mode=3d"], ["data=kitti", "model.mode=2d3d"], ["train=quick", "model.use_ti=false"]],
 )
 def test_train_config_composes(overrides):
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(config_name="train", overrides=overrides)
-    feats = run.FeatureInputs({}, None, None, (16, 3, 3), 38, "test")
-    m = run.model_config(cfg.model, feats)
+    cfg = _train_settings(overrides)
+    feats = inputs.FeatureInputs({}, None, None, (16, 3, 3), 38, "test")
+    m = inputs.model_config(cfg.model, feats)
     assert (m.f3d_channels, m.f3d_size, m.f2d_dim) == (16, 3, 38)
     assert m.mode == cfg.model.mode and m.g1_hidden == 1536
-    t = run.train_config(cfg.train)
+    t = cfg.train
     assert t.learning_rate == pytest.approx(1e-3) and t.c_contr == 6.0
-    assert run.pair_config(cfg.pairs).match_radius == 2.0
+    assert cfg.pairs.match_radius == 2.0
 
 
 def test_model_none_is_baseline():
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(config_name="train", overrides=["model=none"])
-    assert run.load_model(cfg.model) is None
+    cfg = _train_settings(["model=none"])
+    assert isinstance(cfg.model, NoModel)
+    assert learned.load_model(cfg.model) is None
 
 
 def test_model_size_mismatch_is_an_input_error():
-    feats = run.FeatureInputs({}, None, None, (16, 3, 3), 38, "test")
+    feats = inputs.FeatureInputs({}, None, None, (16, 3, 3), 38, "test")
     with pytest.raises(InputError, match="f3d_channels"):
-        run.model_config({"f3d_channels": 512}, feats)
+        inputs.model_config(LearnedModel(f3d_channels=512), feats)
     with pytest.raises(InputError, match="mode"):
-        run.model_config({"mode": "2d"}, feats)
+        inputs.model_config(LearnedModel(mode="2d"), feats)
 
 
 def test_rrc_descriptor_hand_case():
@@ -79,14 +95,13 @@ def test_paper_sizes_parameter_total():
 def test_training_examples_are_recorded_once_per_data_config():
     # The ablation trains modes 3d and 2d3d from the same baseline-tracker records: the second
     # run_train of a process reuses them; another pairs / data config records afresh.
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(config_name="train", overrides=["data=tiny", "model.mode=3d"])
-        cfg_2d3d = compose(config_name="train", overrides=["data=tiny", "model.mode=2d3d"])
-        other = compose(config_name="train", overrides=["data=tiny", "pairs.record_gate=11.0"])
-    first, _ = run._training_examples(cfg, "train")
-    again, (t0, t1, t2) = run._training_examples(cfg_2d3d, "train")
+    cfg = _train_settings(["data=tiny", "model.mode=3d"])
+    cfg_2d3d = _train_settings(["data=tiny", "model.mode=2d3d"])
+    other = _train_settings(["data=tiny", "pairs.record_gate=11.0"])
+    first, _ = learned.training_examples(cfg)
+    again, (t0, t1, t2) = learned.training_examples(cfg_2d3d)
     assert again[3] is first[3] and t0 == t1 == t2
-    fresh, _ = run._training_examples(other, "train")
+    fresh, _ = learned.training_examples(other)
     assert fresh[3] is not first[3]
     # a smaller record gate records a subset of the pairs
     assert fresh[3].stats()["pairs_pos"] + fresh[3].stats()["pairs_neg"] < (
@@ -96,43 +111,45 @@ def test_training_examples_are_recorded_once_per_data_config():
 def test_kitti_pairs_are_labelled_with_the_training_gt(monkeypatch):
     # KITTI: record_pairs sees descriptors.training_gt (category + the evaluator's neighbour class);
     # any other dataset its loader's GT. The loaders, tracker and features are stand-ins.
-    from mmot_jax import pipeline
+    from mmot_jax import covariance_source, datasets
     from mmot_jax.nn import pairs as pairs_lib
 
     seen = []
-    monkeypatch.setattr(run, "_EXAMPLES_MEMO", {})
+    monkeypatch.setattr(learned, "_EXAMPLES_MEMO", {})
     tconfig = SimpleNamespace(distance="mahalanobis")
-    monkeypatch.setattr(run, "baseline_tracker", lambda cfg, ds: (None, tconfig, {}))
-    monkeypatch.setattr(run, "feature_inputs", lambda *args, **kwargs: None)
+    monkeypatch.setattr(learned, "tracker_config", lambda tracker, num_classes: tconfig)
+    monkeypatch.setattr(covariance_source, "resolve", lambda cov, data, classes: (None, {}))
+    monkeypatch.setattr(learned, "tracker_params", lambda cov, tracker: None)
+    monkeypatch.setattr(inputs, "feature_inputs", lambda *args, **kwargs: None)
     monkeypatch.setattr(descriptors, "training_gt", lambda ds: ("with neighbours", ds.name))
     monkeypatch.setattr(pairs_lib, "record_pairs", lambda params, dets, gts, tconfig, pcfg: seen.append(gts))
-    for name in (pipeline.KITTI, pipeline.WORLD):
-        ds = SimpleNamespace(name=name, metas=["scene"], dets=None, gts=("loader", name))
-        monkeypatch.setattr(pipeline, "load_data", lambda data_cfg, train, ds=ds: ds)
-        cfg = OmegaConf.create({"data": {"name": name}, "covariance": {}, "tracker": {}, "pairs": {}})
-        run._training_examples(cfg, "train")
-    assert seen == [("with neighbours", pipeline.KITTI), ("loader", pipeline.WORLD)]
+    for name, data in ((datasets.KITTI, KittiData()), (datasets.WORLD, WorldData())):
+        ds = SimpleNamespace(name=name, metas=["scene"], dets=None, gts=("loader", name), classes=("car",),
+                             split="train")
+        monkeypatch.setattr(datasets, "load_data", lambda data, train, ds=ds: ds)
+        cfg = Settings(data=data, tracker=TrackerSettings(), pairs=PairConfig())
+        learned.training_examples(cfg)
+    assert seen == [("with neighbours", datasets.KITTI), ("loader", datasets.WORLD)]
 
 
 def test_train_command_records_the_data_guard(tmp_path, caplog):
     # run_train on the tiny world with a births threshold above any count: train_metrics.json says TI
     # is off (with the counts), DC stays on (threshold 0), one warning line; the checkpoint then tracks
     # with DC only through load_model (experiments/track.py's path).
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(config_name="train", overrides=[
-            "data=tiny", "model.mode=3d", "train=quick", "train.stage1_epochs=1", "train.stage2_epochs=1",
-            "model.conv_channels=8", "model.mlp_hidden=8", "train.progress=false",
-            "train.min_positive_pairs=0", "train.min_positive_births=1000000000"])
-    with caplog.at_level(logging.WARNING, logger="mmot_jax.nn.run"):
-        metrics = run.run_train(cfg, tmp_path)
+    cfg = _train_settings([
+        "data=tiny", "model.mode=3d", "train=quick", "train.stage1_epochs=1", "train.stage2_epochs=1",
+        "model.conv_channels=8", "model.mlp_hidden=8", "train.progress=false",
+        "train.min_positive_pairs=0", "train.min_positive_births=1000000000"])
+    with caplog.at_level(logging.WARNING, logger=learned.__name__):
+        metrics = learned.run_train(cfg, tmp_path)
     written = json.loads((tmp_path / "train_metrics.json").read_text())
     guard = written["data_guard"]
     assert guard["init_pos"] == written["data_stats"]["init_pos"] > 0
     assert (guard["use_dc"], guard["use_ti"], guard["min_positive_births"]) == (True, False, 1_000_000_000)
     assert written["data_stats"]["guard"]["use_ti"] is False and metrics["data_guard"] == guard
-    lines = [r.getMessage() for r in caplog.records if r.name == "mmot_jax.nn.run"]
+    lines = [r.getMessage() for r in caplog.records if r.name == learned.__name__]
     assert lines == [guard["warning"]] and "track initialisation (G4) off" in lines[0]
     assert (tmp_path / "checkpoints").is_dir()
     assert written["resumed_from_step"] is None  # trained from scratch
-    model = run.load_model({"checkpoint": str(tmp_path / "checkpoints")})
+    model = learned.load_model(NoModel(checkpoint=str(tmp_path / "checkpoints")))
     assert (model.cfg.use_dc, model.cfg.use_ti) == (True, False)

@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from mmot_jax.errors import InputError
-from mmot_jax.nn import checkpoint, losses, run, train
+from mmot_jax.experiments_lib.learned import load_model
+from mmot_jax.nn import checkpoint, guard, losses, train
 from mmot_jax.nn import learned_tracker as lt
 from mmot_jax.nn import modules as mod
 from mmot_jax.nn.pairs import PairDataset, pair_list_size, take
+from mmot_jax.settings import NoModel
 
 CFG = mod.ModelConfig(
     mode="2d3d", f3d_channels=4, f3d_size=3, f2d_dim=6, g1_hidden=8, conv_channels=6, mlp_hidden=5
@@ -226,30 +228,30 @@ def test_track_time_guard_reads_the_checkpoint(tmp_path, caplog):
                                min_positive_births=2)
     d = tmp_path / "ck"
     train.train(ds, latents, train.RawFeatures(), CFG, tcfg, checkpoint_dir=d)
-    with caplog.at_level(logging.WARNING, logger="mmot_jax.nn.run"):
-        model = run.load_model({"checkpoint": str(d)})
+    with caplog.at_level(logging.WARNING, logger=guard.__name__):
+        model = load_model(NoModel(checkpoint=str(d)))
     assert (model.cfg.use_dc, model.cfg.use_ti) == (False, True)  # 3 < 4 positive pairs; 2 >= 2 births
     assert set(model.params) == {"g1", "g4"}
-    lines = [r.getMessage() for r in caplog.records if r.name == "mmot_jax.nn.run"]
+    lines = [r.getMessage() for r in caplog.records if r.name == guard.__name__]
     assert len(lines) == 1 and "\n" not in lines[0]
     assert "3 positive pairs < train.min_positive_pairs=4" in lines[0] and "baseline rule" in lines[0]
     record = model.meta["tracking_guard"]
     assert record["requested"] == {"use_dc": True, "use_ti": True}
     assert record["used"] == {"use_dc": False, "use_ti": True} and record["warning"] == lines[0]
-    assert run.uses_learned_modules(model)
+    assert guard.uses_learned_modules(model)
     # a row that does not ask for DC loses nothing: no warning
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="mmot_jax.nn.run"):
-        ti_only = run.load_model({"checkpoint": str(d), "use_dc": False})
+    with caplog.at_level(logging.WARNING, logger=guard.__name__):
+        ti_only = load_model(NoModel(checkpoint=str(d), use_dc=False))
     assert ti_only.meta["tracking_guard"]["warning"] is None
-    assert not [r for r in caplog.records if r.name == "mmot_jax.nn.run"]
+    assert not [r for r in caplog.records if r.name == guard.__name__]
     # thresholds above both counts (as KITTI Cyclist): nothing learned is left -> the baseline runs
     full = lt.load_for_tracking(d)
     strict = dataclasses.replace(full, meta={**full.meta, "train": {**full.meta["train"],
                                                                    "min_positive_births": 3}})
-    guarded, record = run.apply_data_guard(strict, "hand case")
+    guarded, record = guard.apply_data_guard(strict, "hand case")
     assert record["used"] == {"use_dc": False, "use_ti": False}
-    assert not run.uses_learned_modules(guarded) and "2 positive births < train.min_positive_births=3" in (
+    assert not guard.uses_learned_modules(guarded) and "2 positive births < train.min_positive_births=3" in (
         record["warning"])
 
 

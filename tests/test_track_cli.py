@@ -293,16 +293,23 @@ def test_bad_input_is_one_line_exit_2(tmp_path, overrides, needle):
 def test_every_config_composes(tracker, cov):
     from hydra import compose, initialize_config_dir
 
-    from mmot_jax import covariance, pipeline
+    from mmot_jax import covariance
+    from mmot_jax.config import to_settings
+    from mmot_jax.settings import TrackOutput
+    from mmot_jax.types import tracker_config, tracker_params
 
+    # covariance=file leaves its path mandatory (???): the typed settings need one
+    path = ["covariance.path=cov.yaml"] if cov == "file" else []
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = compose("track", overrides=[f"tracker={tracker}", f"covariance={cov}", "data=nuscenes_json"])
+        cfg = compose("track", overrides=[f"tracker={tracker}", f"covariance={cov}", "data=nuscenes_json",
+                                          *path])
         est = compose("estimate_covariance")
-    assert cfg.covariance.source in ("preset", "estimate", "file") and est.covariance.source == "estimate"
+    s, s_est = to_settings(cfg, output=TrackOutput), to_settings(est)
+    assert s.covariance.source in ("preset", "estimate", "file") and s_est.covariance.source == "estimate"
     classes = ("car", "pedestrian", "bicycle")
     preset_cfg = compose_preset()
-    params = covariance.make_params(covariance.preset(preset_cfg, classes), cfg.tracker)
-    config = pipeline.tracker_config(cfg.tracker, len(classes))
+    params = tracker_params(covariance.preset(preset_cfg, classes), s.tracker)
+    config = tracker_config(s.tracker, len(classes))
     assert config.distance in ("mahalanobis", "centre", "iou", "giou")
     assert config.matcher in ("greedy", "hungarian")
     assert params.centre_gate.shape == (3,) and np.isfinite(float(params.threshold))

@@ -3,6 +3,7 @@ the make_world command end to end (files, formats, devkit loading), and the spli
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -25,6 +26,7 @@ from mmot_jax.data.synthetic_detector import (
     noise_factor,
 )
 from mmot_jax.geometry import wrap_angle_np as wrap_angle
+from mmot_jax.settings import WorldData
 
 REPO = Path(__file__).resolve().parents[1]
 PT2020_JSON = REPO.parent / "shared" / "reference" / "pt2020_nuscenes_covariances.json"
@@ -367,17 +369,16 @@ def test_devkit_loads_world_files(tiny_world, tmp_path, devkit_python):
 
 
 def test_ensure_split_caches_atomically(tmp_path):
-    data = {"name": "world", "preset": "tiny", "seed": 1, "split": "test", "cache_dir": str(tmp_path),
-            "scenes": {"test": 1}}
+    data = WorldData(preset="tiny", seed=1, split="test", cache_dir=str(tmp_path), scenes={"test": 1})
     first = world.ensure_split(data)
     assert set(first) >= {"detections", "gt", "features"}
     assert all(first[k].exists() for k in ("gt", "features"))
     stamp = first["detections"].stat().st_mtime_ns
     again = world.ensure_split(data)
     assert again["detections"] == first["detections"] and again["detections"].stat().st_mtime_ns == stamp
-    other = world.ensure_split({**data, "seed": 2})
+    other = world.ensure_split(dataclasses.replace(data, seed=2))
     assert other["dir"] != first["dir"]
-    changed = world.ensure_split({**data, "world": {"detector": {"r_scale": 0.5}}})
+    changed = world.ensure_split(dataclasses.replace(data, world={"detector": {"r_scale": 0.5}}))
     assert changed["dir"] not in (first["dir"], other["dir"])
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
 
