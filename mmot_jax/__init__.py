@@ -13,7 +13,7 @@ from mmot_jax.errors import InputError  # isort: split
 from mmot_jax.covariance import Covariances, estimate, preset
 from mmot_jax.distances import mahalanobis_matrix_table
 from mmot_jax.geometry import giou_3d_matrix, iou_3d_matrix, iou_bev_matrix
-from mmot_jax.kalman import innovation, predict, update
+from mmot_jax.kalman import innovation_table, inverse_cholesky_table, predict_table, update_table
 from mmot_jax.lifecycle import TrackState
 from mmot_jax.matching import greedy_match, hungarian_match
 from mmot_jax.tracker import Hooks, init_state, step, track_batch, track_scene
@@ -46,16 +46,17 @@ __all__ = [
     "greedy_match",
     "hungarian_match",
     "init_state",
-    "innovation",
+    "innovation_table",
+    "inverse_cholesky_table",
     "iou_3d_matrix",
     "iou_bev_matrix",
     "mahalanobis_matrix_table",
-    "predict",
+    "predict_table",
     "preset",
     "step",
     "track_batch",
     "track_scene",
     "tracker_config",
     "tracker_params",
-    "update",
+    "update_table",
 ]
