@@ -297,19 +297,18 @@ def _scene_samples(
       dict with "err" [k, 7], "vel_err" [k', 2], "err_change" [k'', 4], "accel" [a, 4], "motion" [m, 4].
     """
     table, ids = _gt_tables(gt, num_frames, cls)
+    det_index, _ = associated_detections(dets, s, gt, num_frames, cls, match_distance_m)
     num_obj = len(ids)
     err_table = np.full((num_frames, num_obj, BOX_OBS), np.nan)
     vel_err = []
     disp = _displacement(table) if has_velocity else None
     box, vel = np.asarray(dets.box[s]), np.asarray(dets.vel[s])
-    det_ok = np.asarray(dets.valid[s]) & (np.asarray(dets.label[s]) == cls)
     for t in range(num_frames):
-        k_present = np.nonzero(~np.isnan(table[t, :, 0]))[0]
-        d_idx = np.nonzero(det_ok[t])[0]
-        if len(k_present) == 0 or len(d_idx) == 0:
+        k_sel = np.nonzero(det_index[t] >= 0)[0]
+        if len(k_sel) == 0:
             continue
-        rows, cols = _match_frame(box[t, d_idx, :2], table[t, k_present, :2], match_distance_m)
-        d_sel, k_sel = d_idx[rows], k_present[cols]
+        k_sel = k_sel[np.argsort(det_index[t, k_sel])]  # detection order, as the Hungarian rows come
+        d_sel = det_index[t, k_sel]
         err = box[t, d_sel, :BOX_OBS].astype(np.float64) - table[t, k_sel]
         err[:, YAW] = _yaw_residual(err[:, YAW], yaw_residual)
         err_table[t, k_sel] = err

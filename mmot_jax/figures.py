@@ -277,6 +277,19 @@ def _tick_label(value: Any) -> str:
     return str(value)
 
 
+def _grid_image(grid: np.ndarray, values_x: Sequence[Any], values_y: Sequence[Any], xlabel: str, ylabel: str,
+                label: str, style: FigureStyle, rotation: float = 0, **imshow: Any) -> tuple[Any, Any]:
+    """A new figure with ``grid`` [ny, nx] as an image, its colour bar and the axis values as ticks."""
+    fig, ax = _new_figure(style)
+    image = ax.imshow(grid, origin="lower", aspect="auto", **imshow)
+    fig.colorbar(image, ax=ax, label=label)
+    ax.set_xticks(np.arange(len(values_x)), [_tick_label(v) for v in values_x], rotation=rotation)
+    ax.set_yticks(np.arange(len(values_y)), [_tick_label(v) for v in values_y])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    return fig, ax
+
+
 def sweep_heatmap(
     values_x: Sequence[Any],
     values_y: Sequence[Any],
@@ -304,13 +317,8 @@ def sweep_heatmap(
     if grid.shape != (len(values_y), len(values_x)):
         raise ValueError(f"sweep_heatmap: grid shape {grid.shape} != (len(values_y), len(values_x)) = "
                          f"({len(values_y)}, {len(values_x)})")
-    fig, ax = _new_figure(style)
-    image = ax.imshow(grid, origin="lower", aspect="auto", cmap=style.heatmap_colormap)
-    fig.colorbar(image, ax=ax, label=title or "value")
-    ax.set_xticks(np.arange(len(values_x)), [_tick_label(v) for v in values_x], rotation=45)
-    ax.set_yticks(np.arange(len(values_y)), [_tick_label(v) for v in values_y])
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
+    fig, ax = _grid_image(grid, values_x, values_y, xlabel, ylabel, title or "value", style,
+                          cmap=style.heatmap_colormap, rotation=45)
     if grid.size <= style.annotate_max_cells:
         for (iy, ix), v in np.ndenumerate(grid):
             if math.isfinite(v):
@@ -347,14 +355,9 @@ def gap_heatmap(
     if gap.shape != (len(values_y), len(values_x)) or spread.shape != gap.shape:
         raise ValueError(f"gap_heatmap: grids {gap.shape} / {spread.shape} != "
                          f"({len(values_y)}, {len(values_x)})")
-    fig, ax = _new_figure(style)
     limit = float(np.nanmax(np.abs(gap))) if np.isfinite(gap).any() else 1.0
-    image = ax.imshow(gap, origin="lower", aspect="auto", cmap="RdBu", vmin=-limit, vmax=limit)
-    fig.colorbar(image, ax=ax, label=title or "difference")
-    ax.set_xticks(np.arange(len(values_x)), [_tick_label(v) for v in values_x])
-    ax.set_yticks(np.arange(len(values_y)), [_tick_label(v) for v in values_y])
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
+    fig, ax = _grid_image(gap, values_x, values_y, xlabel, ylabel, title or "difference", style,
+                          cmap="RdBu", vmin=-limit, vmax=limit)
     for (iy, ix), v in np.ndenumerate(gap):
         if math.isfinite(v):
             sd = spread[iy, ix]
