@@ -21,9 +21,8 @@ from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from mmot_jax import compile_cache
 from mmot_jax.config import Settings, to_settings  # (importing it registers the schemas)
-from mmot_jax.console import quiet_library_logs
+from mmot_jax.console import start_command
 from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib.ablation import run_ablation
 from mmot_jax.settings import AblationJob, AblationOutput
@@ -34,8 +33,7 @@ CONFIG_NAME = "ablation"
 @hydra.main(version_base="1.3", config_path="../conf", config_name=CONFIG_NAME)
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    quiet_library_logs()
-    compile_cache.enable(cfg.jax_cache)
+    start_command(cfg)
     hydra_cfg = HydraConfig.get()
     task_overrides = list(hydra_cfg.overrides.task)
 

@@ -10,9 +10,8 @@ import hydra
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
-from mmot_jax import compile_cache
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
-from mmot_jax.console import quiet_library_logs
+from mmot_jax.console import start_command
 from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib.track_command import run_estimate
 
@@ -20,8 +19,7 @@ from mmot_jax.experiments_lib.track_command import run_estimate
 @hydra.main(version_base="1.3", config_path="../conf", config_name="estimate_covariance")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    quiet_library_logs()
-    compile_cache.enable(cfg.jax_cache)
+    start_command(cfg)
     run_estimate(to_settings(cfg), to_absolute_path(str(cfg.out)))
 
 

@@ -21,8 +21,7 @@ from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
 import mmot_jax.config  # noqa: F401  (registers the Hydra schemas before composing)
-from mmot_jax import compile_cache
-from mmot_jax.console import quiet_library_logs
+from mmot_jax.console import start_command
 from mmot_jax.errors import InputError, clean_exit, run
 from mmot_jax.io import atomic_write_json
 from mmot_jax.metrics import kitti, kitti_hota, nuscenes
@@ -100,8 +99,7 @@ EVALUATORS = {"kitti": _evaluate_kitti, "nuscenes_json": _evaluate_nuscenes}
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    quiet_library_logs()
-    compile_cache.enable(cfg.jax_cache)
+    start_command(cfg)
     name = str(cfg.data.name)
     if name not in EVALUATORS:
         raise InputError(f"data={name}: no evaluator; expected one of {sorted(EVALUATORS)}")

@@ -14,8 +14,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from mmot_jax import compile_cache
-from mmot_jax.console import quiet_library_logs
+from mmot_jax.console import start_command
 from mmot_jax.data.world import SPLITS, preset_config, write_split
 from mmot_jax.errors import InputError, clean_exit, run
 from mmot_jax.io import atomic_write_json
@@ -24,8 +23,7 @@ from mmot_jax.io import atomic_write_json
 @hydra.main(config_path="../conf", config_name="make_world", version_base="1.3")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    quiet_library_logs()
-    compile_cache.enable(cfg.jax_cache)
+    start_command(cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
     preset, world = preset_config(str(cfg.preset), OmegaConf.to_container(cfg.world, resolve=True))
     scenes = {**preset.scenes, **OmegaConf.to_container(cfg.scenes, resolve=True)}

@@ -19,9 +19,8 @@ from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from mmot_jax import compile_cache
 from mmot_jax.config import Settings, to_settings  # (importing it registers the schemas)
-from mmot_jax.console import quiet_library_logs
+from mmot_jax.console import start_command
 from mmot_jax.errors import clean_exit
 from mmot_jax.experiments_lib.ablation import run_ablation
 from mmot_jax.experiments_lib.sensitivity import run_sensitivity
@@ -43,8 +42,7 @@ def run_cell(overrides: Sequence[str], folder: Path) -> dict:
 @hydra.main(version_base="1.3", config_path="../conf", config_name="sensitivity")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    quiet_library_logs()
-    compile_cache.enable(cfg.jax_cache)
+    start_command(cfg)
     s = to_settings(cfg, output=SensitivityOutput, job=SensitivityJob)
     out_dir = s.output.dir or HydraConfig.get().runtime.output_dir
     content = run_sensitivity(s.job, run_cell, out_dir, s.output)

@@ -16,9 +16,8 @@ import yaml
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from mmot_jax import compile_cache
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
-from mmot_jax.console import quiet_library_logs
+from mmot_jax.console import start_command
 from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib import sweep as sweep_lib
 from mmot_jax.settings import SweepJob, SweepOutput
@@ -36,8 +35,7 @@ def _job_overrides() -> dict:
 @hydra.main(version_base="1.3", config_path="../conf", config_name="sweep")
 @clean_exit
 def main(cfg: DictConfig) -> float | None:
-    quiet_library_logs()
-    compile_cache.enable(cfg.jax_cache)
+    start_command(cfg)
     s = to_settings(cfg, output=SweepOutput, job=SweepJob)
     out_dir = s.output.dir or HydraConfig.get().runtime.output_dir
     if s.sweep.mode == "summarize":

@@ -14,9 +14,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from mmot_jax import compile_cache
 from mmot_jax.config import to_settings  # (importing it registers the schemas before composing)
-from mmot_jax.console import quiet_library_logs
+from mmot_jax.console import start_command
 from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib.learned import run_train
 from mmot_jax.settings import TrainOutput
@@ -25,8 +24,7 @@ from mmot_jax.settings import TrainOutput
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    quiet_library_logs()
-    compile_cache.enable(cfg.jax_cache)
+    start_command(cfg)
     s = to_settings(cfg, output=TrainOutput)
     run_train(s, s.output.dir or HydraConfig.get().runtime.output_dir)
 

@@ -14,9 +14,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from mmot_jax import compile_cache
 from mmot_jax.config import data_settings  # (importing it registers the schemas before composing)
-from mmot_jax.console import quiet_library_logs
+from mmot_jax.console import start_command
 from mmot_jax.data import world
 from mmot_jax.data.synthetic_stats import markdown_report, world_statistics
 from mmot_jax.errors import InputError, clean_exit, run
@@ -26,8 +25,7 @@ from mmot_jax.io import atomic_write_json, atomic_write_text
 @hydra.main(config_path="../conf", config_name="world_stats", version_base="1.3")
 @clean_exit
 def main(cfg: DictConfig) -> None:
-    quiet_library_logs()
-    compile_cache.enable(cfg.jax_cache)
+    start_command(cfg)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     out = Path(HydraConfig.get().runtime.output_dir)
     data = data_settings(cfg.data)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import logging
+from typing import Any
+
+from mmot_jax import compile_cache
 
 # Loggers whose INFO lines carry nothing for a user of the commands: jax's backend probe ("Unable to
 # initialize backend 'tpu'" on every CPU machine, logged at INFO, which Hydra's job logging prints),
@@ -27,3 +30,10 @@ def quiet_library_logs(level: int = logging.WARNING) -> None:
         logger.setLevel(level)
         if not any(isinstance(f, _DropExpected) for f in logger.filters):
             logger.addFilter(_DropExpected())
+
+
+def start_command(cfg: Any) -> None:
+    """What every command does first: quiet the libraries' logs and turn on JAX's persistent
+    compilation cache at ``cfg.jax_cache`` (null: off)."""
+    quiet_library_logs()
+    compile_cache.enable(cfg.get("jax_cache"))
