@@ -368,7 +368,7 @@ def evaluate(
 def read_json(path: str | os.PathLike, what: str) -> dict:
     """A JSON object file (a submission or the GT), with errors that name ``what`` and the path."""
     if not os.path.isfile(path):
-        raise InputError(f"{what} {path}: file not found")
+        raise FileNotFoundError(f"{what} {path}: file not found")
     try:
         with open(path) as f:
             data = json.load(f)
