@@ -319,3 +319,17 @@ def compose_preset():
     import yaml
 
     return yaml.safe_load((REPO / "conf" / "covariance" / "pt2020.yaml").read_text())
+
+
+def test_capacity_overflow_warns_on_the_console(tmp_path):
+    """Births that did not fit the track table are counted in summary.json AND said on the console."""
+    out = tmp_path / "out"
+    proc = _run(TRACK, "data=tiny", f"data.cache_dir={tmp_path / 'worlds'}", "tracker.capacity=2",
+                f"hydra.run.dir={out}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    total = summary["overflow"]["total"]
+    assert total > 0
+    console = proc.stdout + proc.stderr
+    assert f"capacity: {total} new tracks did not fit tracker.capacity=2" in console
+    assert "Traceback" not in console
