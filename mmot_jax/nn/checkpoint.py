@@ -142,6 +142,17 @@ def _check_tree(restored: Any, abstract: Any, where: str) -> None:
             raise InputError(f"{where}: array {name} has shape {np.shape(r)}, the config expects {a.shape}")
 
 
+@contextlib.contextmanager
+def _no_compilation_cache():
+    """JAX's persistent compilation cache switched off inside the block (restored afterwards)."""
+    before = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before)
+
+
 def restore(
     directory: str | Path, abstract_from_meta: Callable[[dict], Any], step: int | None = None
 ) -> tuple[Any, dict, int]:
@@ -179,7 +190,9 @@ def restore(
             )
         abstract = abstract_from_meta(meta)
         try:
-            with _quiet_orbax():
+            # With JAX's persistent compilation cache on, a truncated array file restored without an
+            # error (measured: tests/test_faults.py truncated_array); the cache is off for the restore.
+            with _quiet_orbax(), _no_compilation_cache():
                 restored = mgr.restore(
                     step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
                 )["state"]
