@@ -197,9 +197,12 @@ def row_model(s: Settings, spec: RowSpec, session: Session, progress: bool) -> t
     return model, info
 
 
-def tune(s: Settings, spec: RowSpec | None, session: Session, progress: bool, row_dir: Path, params: Any,
-         config: Any, ds: datasets.Dataset) -> tune_lib.Choice:
-    """The row's knobs from its tuning data (``spec`` None: the baseline's rules, no modules)."""
+def tune(s: Settings, spec: RowSpec | None, model: Any, session: Session, progress: bool, row_dir: Path,
+         params: Any, config: Any, ds: datasets.Dataset) -> tune_lib.Choice:
+    """The row's knobs from its tuning data (``spec`` / ``model`` None: the baseline's rules, no modules).
+
+    ``model`` is the row's loaded model (trained on the whole train split: what the world's tuning split
+    tracks with); KITTI's folds fit their own from ``spec``."""
     def fitted_model(data: Any) -> Any:
         if spec is None:
             return None
@@ -215,7 +218,6 @@ def tune(s: Settings, spec: RowSpec | None, session: Session, progress: bool, ro
 
         scratch = row_dir / ("tuning" if spec is not None else "tuning_baseline")
         return tune_lib.tune_kitti(s, setup, s.run, s.job.kitti.iou_threshold, scratch)
-    model = fitted_model(s.data)
     return tune_lib.tune_world(s, params, config, lambda d, split_ds: learned.tracker_inputs(
         model, d, split_ds, config), s.run, ds.classes)
 
@@ -240,11 +242,11 @@ def track_row(
     else:
         # the baseline's rules on this data, covariance and tracker are tuned once (shared by the
         # baseline row and the learned rows' module switch)
-        base_choice = session.tuned_baseline(s, lambda: tune(s, None, session, progress, row_dir, params,
-                                                             config, ds))
+        base_choice = session.tuned_baseline(
+            s, lambda: tune(s, None, None, session, progress, row_dir, params, config, ds))
         choice = base_choice
         if model is not None:
-            choice = tune(s, spec, session, progress, row_dir, params, config, ds)
+            choice = tune(s, spec, model, session, progress, row_dir, params, config, ds)
         if model is not None and s.job.tuning.module_switch:
             # the held-out form of the data guard: the modules only where they beat the baseline's rules
             if base_choice.score > choice.score:
