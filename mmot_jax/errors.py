@@ -17,6 +17,7 @@ Every entry point in ``experiments/`` reads::
 from __future__ import annotations
 
 import functools
+import gc
 import logging
 import os
 import signal
@@ -126,13 +127,14 @@ class _DeferredInterrupt:
         }
         _active = self
 
-    def uninstall(self) -> None:
+    def uninstall(self, sigint: Any = None) -> None:
+        """Restore the previous handlers (``sigint`` given: install that for SIGINT instead)."""
         global _active
         if not self.previous:
             return
         signal.setitimer(signal.ITIMER_REAL, 0)
         for sig, handler in self.previous.items():
-            signal.signal(sig, handler)
+            signal.signal(sig, sigint if sig == signal.SIGINT and sigint is not None else handler)
         _active = None
 
     def acknowledge(self) -> None:
@@ -158,9 +160,12 @@ class _DeferredInterrupt:
         if mio.in_uninterruptible():
             return True
         dirs, files = self._deferring_code()
+        # A KeyboardInterrupt raised inside a garbage-collector callback (JAX registers one) is printed
+        # as "Exception ignored in: ... Traceback" and lost: wait until the callback has returned.
+        gc_callbacks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
         while frame is not None:
             name = frame.f_code.co_filename
-            if name in files or (dirs and name.startswith(dirs)):
+            if name in files or (dirs and name.startswith(dirs)) or frame.f_code in gc_callbacks:
                 return True
             frame = frame.f_back
         return False
@@ -252,7 +257,13 @@ def run(main: Callable[[], Any]) -> None:
         print(interrupt_message(mio.written_since(handler.written_start)), file=sys.stderr)
         code = INTERRUPT_EXIT
     finally:
-        handler.uninstall()
+        # The command is over (every result is written) and the process only exits from here on.
+        # Interpreter finalisation, which tears down XLA, still takes a moment; a Python-level handler
+        # cannot cover it (finalisation resets every Python SIGINT handler to the default action, so
+        # a Ctrl-C there ended the process by the signal: exit -2, no line). An ignored signal stays
+        # ignored: the process ends with the command's own outcome. (Hence run() must be the last
+        # thing a process does; it always exits.)
+        handler.uninstall(sigint=signal.SIG_IGN)
     if code == HYDRA_ERROR_EXIT and not _task_started:
         code = INPUT_ERROR_EXIT
     if code == INTERRUPT_EXIT:

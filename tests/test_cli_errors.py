@@ -481,8 +481,6 @@ def test_sigint_during_track_is_one_line_exit_130(tmp_path, after_s):
         assert not (run_dir / "summary.json").exists()
 
 
-@pytest.mark.xfail(reason="open: with a warm persistent compilation cache, a Ctrl-C 3 s into track.py "
-                          "ended the process by the signal (exit -2, no line)", strict=False)
 def test_sigint_during_track_with_the_compilation_cache(tmp_path):
     run_dir = tmp_path / "run"
     proc = interrupt([str(EXP / "track.py"), "data=tiny"], run_dir, 3.0)
@@ -513,3 +511,42 @@ def test_interrupt_message_names_the_last_complete_file(tmp_path):
     mio.atomic_write_json(tmp_path / "summary.json", {})
     want = f"interrupted; partial results in {tmp_path} are complete up to summary.json (3 written)"
     assert interrupt_message(mio.written_since(mark)) == want
+
+
+SLOW_SHUTDOWN_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    from pathlib import Path
+    from mmot_jax.errors import run
+
+    class SlowTeardown:
+        # a slow interpreter shutdown, late in finalisation (as XLA's teardown after a warm-cache run)
+        def __del__(self, sleep=time.sleep):  # module globals may be gone by then
+            sleep(3.0)
+
+    def main():
+        global keep
+        keep = SlowTeardown()  # released when __main__'s globals are cleared, after the signal fini
+        Path(sys.argv[1]).write_text("done")
+
+    if __name__ == "__main__":
+        run(main)
+    """
+)
+
+
+def test_sigint_during_shutdown_keeps_the_commands_exit_code(tmp_path):
+    # The command finished; a Ctrl-C during interpreter finalisation (which resets Python-level
+    # SIGINT handlers to the default action) used to end the process by the signal: exit -2, no line.
+    marker = tmp_path / "done"
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_SHUTDOWN_CHILD, str(marker)], cwd=REPO, env=env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not marker.exists():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    time.sleep(1.0)  # inside the slow teardown
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, (proc.returncode, err[-2000:])
+    assert "Traceback" not in err, err[-2000:]
