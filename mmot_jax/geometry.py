@@ -13,6 +13,7 @@ Letters: N, M boxes of the two sets; P pairs; K vertex-buffer slots.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -28,6 +29,8 @@ MAX_CLIP_VERTICES = 12
 _CORNER_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
 # Tolerance of the convex-hull tests, in units of machine epsilon times the squared coordinate scale.
 _HULL_TOL_ULPS = 64.0
+# Relative slack of the IoU pre-gate's circle test: far above float32 rounding, far below any box size.
+_GATE_MARGIN = 1e-3
 
 
 def wrap_angle(a: jax.Array) -> jax.Array:
@@ -300,17 +303,86 @@ def iou_bev_matrix(a: jax.Array, b: jax.Array) -> jax.Array:
     return iou_bev_pairs(a[:, None, :], b[None, :, :])
 
 
-@jax.jit
-def iou_3d_matrix(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Rotated 3D IoU between two box sets.
+def may_overlap_3d(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Conservative [N, M] mask of box pairs whose 3D intersection can be non-zero.
+
+    A pair is kept when the BEV circumscribed circles meet (with a relative margin far above float
+    rounding) and the vertical intervals overlap; every other pair has an intersection of exactly 0.
+    Zero-size (padding) boxes have zero area, so they are never kept.
 
     Args:
       a: [N, 7] boxes; b: [M, 7] boxes.
     Returns:
+      [N, M] bool.
+    """
+    radius_a = 0.5 * jnp.hypot(a[:, 4], a[:, 5])  # [N]
+    radius_b = 0.5 * jnp.hypot(b[:, 4], b[:, 5])  # [M]
+    d2 = jnp.sum((a[:, None, 0:2] - b[None, :, 0:2]) ** 2, axis=-1)  # [N, M]
+    reach = (radius_a[:, None] + radius_b[None, :]) * (1.0 + _GATE_MARGIN)
+    overlap, _ = _height_overlap(a[:, None, :], b[None, :, :])
+    area = (a[:, 4] * a[:, 5])[:, None] * (b[:, 4] * b[:, 5])[None, :]
+    return (d2 <= reach * reach) & (overlap > 0) & (area > 0)
+
+
+def _pairs_on_mask(fn, a: jax.Array, b: jax.Array, keep: jax.Array, chunk: int) -> jax.Array:
+    """fn(a_i, b_j) on the pairs where ``keep`` holds, 0 elsewhere, in chunks of ``chunk`` pairs.
+
+    The kept pairs are gathered to the front (a fixed-size nonzero), then evaluated ``chunk`` at a
+    time in a while loop that runs ceil(count / chunk) rounds: exact for any count, and under vmap
+    the rounds follow the largest count in the batch.
+
+    Args:
+      fn: broadcasting pair function ([P, 7], [P, 7]) -> [P].
+      a: [N, 7]; b: [M, 7]; keep: [N, M] bool; chunk: static pairs per round.
+    Returns:
+      [N, M] values.
+    """
+    n, m = keep.shape
+    total = n * m
+    rounds_max = -(-total // chunk)
+    flat = keep.reshape(total)
+    count = jnp.sum(flat, dtype=jnp.int32)
+    # Index of every kept pair first; the tail (fill) is masked out by ``count``.
+    index = jnp.nonzero(flat, size=rounds_max * chunk, fill_value=0)[0].astype(jnp.int32)
+    slot = jnp.arange(chunk, dtype=jnp.int32)
+    dtype = jnp.result_type(a.dtype, b.dtype)
+
+    def body(state):
+        k, out = state
+        pair = jax.lax.dynamic_slice(index, (k * chunk,), (chunk,))
+        live = k * chunk + slot < count
+        value = fn(a[pair // m], b[pair % m]).astype(dtype)
+        # Dead slots are routed to an out-of-range index, which ``mode="drop"`` discards.
+        return k + 1, out.at[jnp.where(live, pair, total)].set(value, mode="drop")
+
+    def more(state):
+        return state[0] * chunk < count
+
+    _, out = jax.lax.while_loop(more, body, (jnp.int32(0), jnp.zeros((total,), dtype)))
+    return out.reshape(n, m)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def iou_3d_matrix(a: jax.Array, b: jax.Array, chunk: int | None = None) -> jax.Array:
+    """Rotated 3D IoU between two box sets.
+
+    Only the pairs :func:`may_overlap_3d` keeps are clipped (every other pair's IoU is exactly 0):
+    a tracker's track-detection matrix is mostly far-apart pairs, so this skips most of the polygon
+    work (9.3 ms dense for 64 x 128 boxes on one CPU core, benchmarks/RESULTS.md).
+
+    Args:
+      a: [N, 7] boxes; b: [M, 7] boxes.
+      chunk: static pairs clipped per round (default max(N, M)); any number of overlapping pairs is
+        handled, in more rounds.
+    Returns:
       [N, M] IoU.
     """
     a, b = jnp.asarray(a), jnp.asarray(b)
-    return iou_3d_pairs(a[:, None, :], b[None, :, :])
+    n, m = a.shape[0], b.shape[0]
+    if n == 0 or m == 0:
+        return jnp.zeros((n, m), jnp.result_type(a.dtype, b.dtype))
+    chunk = max(n, m) if chunk is None else chunk
+    return _pairs_on_mask(iou_3d_pairs, a, b, may_overlap_3d(a, b), min(chunk, n * m))
 
 
 @jax.jit

@@ -240,3 +240,32 @@ def test_wrap_angle_np_mod_rounding_up_stays_half_open():
 def test_wrap_angle_np_equals_the_jax_form_float32():
     a = np.linspace(-50.0, 50.0, 10001, dtype=np.float32)
     np.testing.assert_array_equal(geometry.wrap_angle_np(a), np.asarray(geometry.wrap_angle(jnp.asarray(a))))
+
+
+@pytest.mark.parametrize("chunk", [None, 1, 7])
+def test_gated_iou_matrix_equals_dense_pairs_in_a_crowd(chunk):
+    # A crowd with many overlapping pairs (more than one round of every chunk size), far-apart
+    # pairs, zero-size padding and vertically disjoint pairs: the gated matrix equals the dense
+    # pairwise evaluation, and under vmap too (the rounds follow the largest count in the batch).
+    rng = np.random.default_rng(7)
+
+    def boxes(n: int, spread: float) -> np.ndarray:
+        parts = [rng.uniform(-spread, spread, (n, 2)), rng.uniform(-1, 1, (n, 1)),
+                 rng.uniform(-4, 4, (n, 1)), rng.uniform(0.5, 5, (n, 3))]
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+    a = np.stack([boxes(9, 3.0), boxes(9, 40.0)])  # [2, 9, 7]: crowded scene, sparse scene
+    b = np.stack([boxes(13, 3.0), boxes(13, 40.0)])
+    a[:, -2:] = 0.0  # padding rows
+    b[1, 0, 2] = 50.0  # vertically far from everything
+    for s in range(2):
+        dense = np.asarray(geometry.iou_3d_pairs(jnp.asarray(a[s])[:, None], jnp.asarray(b[s])[None]))
+        got = np.asarray(geometry.iou_3d_matrix(jnp.asarray(a[s]), jnp.asarray(b[s]), chunk=chunk))
+        np.testing.assert_allclose(got, dense, atol=1e-6)
+        # Every pair the gate drops has IoU 0 (the gate is conservative).
+        dropped = ~np.asarray(geometry.may_overlap_3d(jnp.asarray(a[s]), jnp.asarray(b[s])))
+        assert np.all(dense[dropped] == 0.0)
+    assert int(np.asarray(geometry.may_overlap_3d(jnp.asarray(a[0]), jnp.asarray(b[0]))).sum()) > 13
+    batched = jax.vmap(lambda x, y: geometry.iou_3d_matrix(x, y, chunk=chunk))(jnp.asarray(a), jnp.asarray(b))
+    for s in range(2):
+        np.testing.assert_allclose(batched[s], geometry.iou_3d_matrix(jnp.asarray(a[s]), jnp.asarray(b[s])), atol=1e-6)
