@@ -72,6 +72,11 @@ pairs:
   # decision G4 makes; a duplicate of a tracked object is 0); near_gt = 1 iff near any same-class GT box
   init_target: free_gt
 
+# Every row starts at 256 track slots (the tuned knobs keep many tentative tracks alive: 128 overflowed
+# on small/val) and is tracked again at twice the capacity while a new track does not fit (summary.json
+# rows.<row>.capacity): no row is scored with part of its output dropped.
+tracker:
+  capacity: 256
 run:
   batch_mode: map  # as conf/track.yaml: lax.map over scenes in the one compiled call (vmap: track_batch)
 format:

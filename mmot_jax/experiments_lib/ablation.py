@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -55,6 +56,7 @@ from mmot_jax.types import tracker_config, tracker_params
 
 # compose_row(row name, extra overrides) -> the row's settings (ablation.yaml + the row's file).
 ComposeRow = Callable[[str, Sequence[str]], Settings]
+log = logging.getLogger(__name__)
 
 TABLE_TITLES = {
     "table1": "Table I: AMOTA on the {split} split (overall and per class)",
@@ -261,6 +263,40 @@ def track_row(
     return ds, outputs, info
 
 
+MAX_CAPACITY = 4096  # track slots: past this an overflow is reported, not grown
+
+
+def _overflow(info: dict) -> int:
+    """Tracks that did not fit, on the reported split and (when tuned) on the tuning data."""
+    return int(info["overflow"]) + int(info.get("tuned", {}).get("overflow", 0))
+
+
+def track_row_without_overflow(
+    s: Settings, spec: RowSpec, session: Session, progress: bool, row_dir: Path
+) -> tuple[datasets.Dataset, Any, dict]:
+    """:func:`track_row`, again at twice ``tracker.capacity`` while any new track did not fit.
+
+    A track that does not fit is a lost detection stream: a row whose tuned knobs keep many tentative
+    tracks alive (min_hits = 1, a long max_age, no score floor) would otherwise be scored with part
+    of its output dropped, which is not the row's own result. The capacity used (and the ones
+    outgrown) go into the row's summary; past :data:`MAX_CAPACITY` the overflow is reported.
+    """
+    grown: list[int] = []
+    while True:
+        ds, outputs, info = track_row(s, spec, session, progress, row_dir)
+        if _overflow(info) == 0 or s.tracker.capacity * 2 > MAX_CAPACITY:
+            break
+        grown.append(s.tracker.capacity)
+        log.warning("row %s: %d new tracks did not fit tracker.capacity=%d: tracking it again at %d",
+                    spec.name, _overflow(info), s.tracker.capacity, 2 * s.tracker.capacity)
+        s = s.replace(tracker=dataclasses.replace(s.tracker, capacity=2 * s.tracker.capacity))
+    info["capacity"] = {"used": s.tracker.capacity, "outgrown": grown}
+    if _overflow(info):
+        log.warning("row %s: %d new tracks did not fit even tracker.capacity=%d (summary.json 'overflow')",
+                    spec.name, _overflow(info), s.tracker.capacity)
+    return ds, outputs, info
+
+
 @dataclasses.dataclass
 class RowResult:
     spec: RowSpec
@@ -276,7 +312,7 @@ def run_row(s: Settings, spec: RowSpec, session: Session, row_dir: Path, progres
     t0 = time.perf_counter()
     if spec.learned and s.tracker.distance != "mahalanobis":
         raise InputError(f"row {spec.name}: the learned rows track with tracker=mahalanobis")
-    ds, outputs, info = track_row(s, spec, session, progress, row_dir)
+    ds, outputs, info = track_row_without_overflow(s, spec, session, progress, row_dir)
     info["written"] = datasets.write_outputs(ds, outputs, row_dir)
     entry, metrics = evaluate_row(s, ds, row_dir, session)
     if "tuned" in info:
