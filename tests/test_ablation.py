@@ -267,3 +267,24 @@ def test_guarded_row_tracks_with_the_baseline(tmp_path):
     assert "| Ours 3D (TI only) [1] |" in md
     assert "positive births < train.min_positive_births=1000000000" in md
     assert "tracked with the baseline tracker's rules." in md
+
+
+def test_a_row_that_overflows_is_tracked_again_at_twice_the_capacity(monkeypatch):
+    # Every row starts at 256 slots (ablation.yaml) whatever its tracker group says; a fake tracking
+    # in which n new tracks need n slots shows the growth: 256 -> 512 -> 1024 for 700 tracks, the
+    # tuning's overflow counting too, and the outgrown capacities are reported.
+    s = _settings(["+experiment=ab3dmot"])
+    assert s.tracker.capacity == 256
+    seen = []
+
+    def fake_track_row(s, spec, session, progress, row_dir):
+        seen.append(s.tracker.capacity)
+        info = {"overflow": max(0, 600 - s.tracker.capacity), "tuned": {"overflow": max(0, 700 - s.tracker.capacity)}}
+        return None, None, info
+
+    monkeypatch.setattr(ablation, "track_row", fake_track_row)
+    spec = ablation.row_spec("ab3dmot", s)
+    _, _, info = ablation.track_row_without_overflow(s, spec, None, False, Path("unused"))
+    assert seen == [256, 512, 1024]
+    assert info["capacity"] == {"used": 1024, "outgrown": [256, 512]}
+    assert info["overflow"] == 0
