@@ -266,6 +266,7 @@ def test_gated_iou_matrix_equals_dense_pairs_in_a_crowd(chunk):
         dropped = ~np.asarray(geometry.may_overlap_3d(jnp.asarray(a[s]), jnp.asarray(b[s])))
         assert np.all(dense[dropped] == 0.0)
     assert int(np.asarray(geometry.may_overlap_3d(jnp.asarray(a[0]), jnp.asarray(b[0]))).sum()) > 13
-    batched = jax.vmap(lambda x, y: geometry.iou_3d_matrix(x, y, chunk=chunk))(jnp.asarray(a), jnp.asarray(b))
+    gated = jax.vmap(lambda x, y: geometry.iou_3d_matrix(x, y, chunk=chunk))
+    batched = gated(jnp.asarray(a), jnp.asarray(b))
     for s in range(2):
         np.testing.assert_allclose(batched[s], geometry.iou_3d_matrix(jnp.asarray(a[s]), jnp.asarray(b[s])), atol=1e-6)
