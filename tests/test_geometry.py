@@ -269,4 +269,5 @@ def test_gated_iou_matrix_equals_dense_pairs_in_a_crowd(chunk):
     gated = jax.vmap(lambda x, y: geometry.iou_3d_matrix(x, y, chunk=chunk))
     batched = gated(jnp.asarray(a), jnp.asarray(b))
     for s in range(2):
-        np.testing.assert_allclose(batched[s], geometry.iou_3d_matrix(jnp.asarray(a[s]), jnp.asarray(b[s])), atol=1e-6)
+        single = geometry.iou_3d_matrix(jnp.asarray(a[s]), jnp.asarray(b[s]))
+        np.testing.assert_allclose(batched[s], single, atol=1e-6)

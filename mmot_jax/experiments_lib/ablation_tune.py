@@ -9,8 +9,9 @@ metric, and the row is then tracked once on the reported split at the chosen kno
 - Synthetic world / nuScenes layout: the preset's ``tune`` split; with ``tuning.per_class`` each class
   takes its own best point (nuScenes AMOTA averages per-class AMOTA). Classes never interact in the
   tracker (a pair of different classes is never admissible; the slots they share never run out, as
-  the ablation tracks a row again at twice the capacity while a new track does not fit), so tracking the reported split at the chosen points and keeping each class's tracks from its own
-  point (:func:`compose_by_class`) is the tracker with per-class knobs.
+  the ablation tracks a row again at twice the capacity while a new track does not fit), so tracking
+  the reported split at the chosen points and keeping each class's tracks from its own point
+  (:func:`compose_by_class`) is the tracker with per-class knobs.
 - KITTI (one category per run, no third split): k-fold cross-validation over the train sequences
   (:func:`tune_kitti`): for each fold the covariances and modules are fitted on the other folds.
 """
