@@ -285,3 +285,45 @@ def test_checkpoint_meta_without_g4_score_is_the_papers_g4():
     assert train.configs_from_meta(meta, "ckpt")[0].g4_score is False
     meta["model"] = dataclasses.asdict(mod.ModelConfig())
     assert train.configs_from_meta(meta, "ckpt")[0].g4_score is True
+
+
+def test_compacted_track_axis_keeps_every_pair_and_both_losses():
+    # compact_tracks cuts the track axis to the slots that hold a recorded pair: every example keeps
+    # the same multiset of (detection, track source, label, D_mah) pairs, and both stages' losses on
+    # the compacted batch equal those on the full one (up to float summation order).
+    from mmot_jax.nn.pairs import TRACK_SLOT_MULTIPLE, compact_tracks
+
+    ds, latents = random_data(3)
+    wide = 3 * TRACK_SLOT_MULTIPLE
+    pad = ((0, 0), (0, 0), (0, wide - M))
+    rng = np.random.default_rng(4)
+    spread = lambda x: np.concatenate([x, np.zeros((E, wide - M), x.dtype)], axis=1)  # noqa: E731
+    full = dataclasses.replace(
+        ds, pair_mask=np.pad(ds.pair_mask, pad), positive=np.pad(ds.positive, pad),
+        d_mah=np.pad(ds.d_mah, pad), trk_frame=spread(ds.trk_frame), trk_det=spread(ds.trk_det))
+    perm = np.stack([rng.permutation(wide) for _ in range(E)])  # used slots scattered over the axis
+    rows = np.arange(E)[:, None]
+    full = dataclasses.replace(
+        full, trk_frame=full.trk_frame[rows, perm], trk_det=full.trk_det[rows, perm],
+        **{k: np.take_along_axis(getattr(full, k), perm[:, None, :], axis=2)
+           for k in ("pair_mask", "positive", "d_mah")})
+    small = compact_tracks(full)
+    assert small.trk_det.shape[1] == TRACK_SLOT_MULTIPLE < wide
+
+    def pairs_of(d, e):
+        n, m = np.nonzero(d.pair_mask[e])
+        return sorted(zip(n.tolist(), d.trk_frame[e, m].tolist(), d.trk_det[e, m].tolist(),
+                          d.positive[e, n, m].tolist(), d.d_mah[e, n, m].tolist(), strict=True))
+
+    for e in range(E):
+        assert pairs_of(small, e) == pairs_of(full, e)
+    lat = (None, jax.tree.map(jnp.asarray, latents))
+    params = mod.init_params(jax.random.key(1), CFG)
+    weights = jax.tree.map(jnp.float32, train.class_weights(full, TCFG))
+    margins = losses.CoefficientMargins.create(11.0, 6.0, 3.0, 3.0)
+    got = {}
+    for name, d_set in (("full", full), ("small", small)):
+        batch = take(d_set, np.arange(E), pair_list_size(d_set, E))
+        got[name] = (float(train.stage1_loss(params, batch, lat, weights, CFG, train.RawFeatures())[0]),
+                     float(train.stage2_loss(params, batch, lat, margins, CFG, train.RawFeatures())[0]))
+    assert got["small"] == pytest.approx(got["full"], rel=1e-5)

@@ -342,7 +342,7 @@ def record_pairs(
     )
     flat = {k: v.reshape(num_s * num_t, *v.shape[2:]) for k, v in rec.items()}
     useful = flat["pair_mask"].any(axis=(1, 2)) | flat["init_mask"].any(axis=1)
-    return PairDataset(
+    return compact_tracks(PairDataset(
         scene=scene.reshape(-1)[useful],
         frame=frame.reshape(-1)[useful],
         trk_frame=np.maximum(flat["trk_frame"][useful], 0).astype(np.int32),
@@ -353,4 +353,36 @@ def record_pairs(
         init_target=flat["init_target"][useful],
         init_mask=flat["init_mask"][useful],
         det_score=flat["det_score"][useful],
+    ))
+
+
+TRACK_SLOT_MULTIPLE = 8  # the compacted track axis is rounded up to this
+
+
+def compact_tracks(ds: PairDataset) -> PairDataset:
+    """The same examples with the track axis cut to the slots that hold a recorded pair.
+
+    The recording tracker has ``capacity`` slots, but a frame's pairs use only its live same-class
+    tracks; training computes every slot's fused feature, so the unused ones are pure cost. Each
+    example's used slots move to the front (stable order) and the axis is cut to the largest count
+    of any example, rounded up to :data:`TRACK_SLOT_MULTIPLE`. The losses sum over the recorded
+    pairs only, so they are unchanged (up to float summation order).
+
+    Args:
+      ds: examples with M track slots.
+    Returns:
+      examples with M' <= M track slots.
+    """
+    used = ds.pair_mask.any(axis=1)  # [E, M]
+    count = int(used.sum(axis=1).max(initial=0))
+    keep = min(ds.trk_det.shape[1], max(TRACK_SLOT_MULTIPLE, -(-count // TRACK_SLOT_MULTIPLE) * TRACK_SLOT_MULTIPLE))
+    order = np.argsort(~used, axis=1, kind="stable")[:, :keep]  # [E, M'] used slots first
+    rows = np.arange(len(ds))[:, None]
+    return dataclasses.replace(
+        ds,
+        trk_frame=ds.trk_frame[rows, order],
+        trk_det=ds.trk_det[rows, order],
+        positive=np.take_along_axis(ds.positive, order[:, None, :], axis=2),
+        pair_mask=np.take_along_axis(ds.pair_mask, order[:, None, :], axis=2),
+        d_mah=np.take_along_axis(ds.d_mah, order[:, None, :], axis=2),
     )
