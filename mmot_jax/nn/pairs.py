@@ -375,7 +375,8 @@ def compact_tracks(ds: PairDataset) -> PairDataset:
     """
     used = ds.pair_mask.any(axis=1)  # [E, M]
     count = int(used.sum(axis=1).max(initial=0))
-    keep = min(ds.trk_det.shape[1], max(TRACK_SLOT_MULTIPLE, -(-count // TRACK_SLOT_MULTIPLE) * TRACK_SLOT_MULTIPLE))
+    rounded = max(TRACK_SLOT_MULTIPLE, -(-count // TRACK_SLOT_MULTIPLE) * TRACK_SLOT_MULTIPLE)
+    keep = min(ds.trk_det.shape[1], rounded)
     order = np.argsort(~used, axis=1, kind="stable")[:, :keep]  # [E, M'] used slots first
     rows = np.arange(len(ds))[:, None]
     return dataclasses.replace(
