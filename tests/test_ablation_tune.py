@@ -133,3 +133,32 @@ def test_cell_gap_picks_the_learned_row_by_tuning_score():
     got = sensitivity.cell_gap(table, "pt_baseline", ["a", "b"])
     assert got["best_row"] == "b"  # chosen on the tuning split, not by the reported 0.75
     assert got["gap"] == pytest.approx(0.01) and got["spread"] == pytest.approx(0.02)
+
+
+def test_sensitivity_study_goes_on_from_finished_cells(tmp_path):
+    # A cell finished in its folder (tables.json + cell.json with the same overrides) is read back,
+    # not run again; a cell whose overrides changed runs again. The gaps are the hand-computed ones.
+    from mmot_jax.io import atomic_write_json
+    from mmot_jax.settings import SensitivityJob, SensitivityOutput
+
+    job = SensitivityJob(base=["data=tiny"], informativeness=[1.0, 2.0], covariance=["estimate"],
+                         learned_rows=["a"], progress=False)
+    ran = []
+
+    def run_cell(overrides, folder):
+        k = float(overrides[-1].split("=")[1]) / LatentConfig().objectness_shift2d  # the cell's k
+        table = {"pt_baseline": {"overall": 0.70, "tuned": {"score": 0.7}},
+                 "a": {"overall": 0.70 + 0.01 * round(k), "tuned": {"score": 0.8}}}
+        ran.append(round(k))
+        atomic_write_json(folder / "tables.json", {"table4": table})
+        return {"tables": {"table4": table}}
+
+    files = SensitivityOutput()
+    first = sensitivity.run_sensitivity(job, run_cell, tmp_path, files)
+    assert ran == [1, 2]
+    np.testing.assert_allclose(first["gap"], [[0.01, 0.02]], atol=1e-12)
+    again = sensitivity.run_sensitivity(job, run_cell, tmp_path, files)
+    assert ran == [1, 2] and again["gap"] == first["gap"]
+    changed = SensitivityJob(**{**job.__dict__, "base": ["data=tiny", "train=quick"]})
+    sensitivity.run_sensitivity(changed, run_cell, tmp_path, files)
+    assert ran == [1, 2, 1, 2]

@@ -17,6 +17,7 @@ chosen by the rows' tuning-split scores (never by the reported split), with that
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -73,8 +74,28 @@ def cell_gap(table: dict, baseline: str, learned_rows: Sequence[str]) -> dict:
     }
 
 
+CELL_FILE = "cell.json"  # a finished cell's overrides, written after its tables.json
+
+
+def finished_cell(folder: Path, overrides: Sequence[str]) -> dict | None:
+    """A cell finished earlier in ``folder`` with the same overrides (an interrupted or split study
+    goes on from there), as run_ablation's result ({"tables": ...}); else None."""
+    try:
+        done = json.loads((folder / CELL_FILE).read_text())
+        tables = json.loads((folder / "tables.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if done.get("overrides") != list(overrides):
+        return None
+    return {"tables": tables}
+
+
 def run_sensitivity(job: SensitivityJob, run_cell: RunCell, out_dir: str | Path, files: Any) -> dict:
     """Run every cell and write ``sensitivity.json`` and the heatmap.
+
+    A cell already finished in its folder with the same overrides is read back, not run again: an
+    interrupted study goes on where it stopped, and a study split over processes (e.g. one
+    ``covariance=[...]`` value each, into the same folder) is joined by running it once more whole.
 
     Args:
       job: the study's settings.
@@ -92,7 +113,10 @@ def run_sensitivity(job: SensitivityJob, run_cell: RunCell, out_dir: str | Path,
     for i, j in tqdm(cells, desc="sensitivity cells", disable=not job.progress, unit="cell"):
         overrides = [*job.base, f"covariance={covs[i]}", *informativeness_overrides(ks[j])]
         folder = out_dir / files.cells / f"{covs[i]}_k{ks[j]:g}"
-        result = run_cell(overrides, folder)
+        result = finished_cell(folder, overrides)
+        if result is None:
+            result = run_cell(overrides, folder)
+            atomic_write_json(folder / CELL_FILE, {"overrides": overrides})
         record = cell_gap(result["tables"]["table4"], job.baseline, job.learned_rows)
         gap[i, j] = record["gap"]
         spread[i, j] = math.nan if record["spread"] is None else record["spread"]
