@@ -289,3 +289,28 @@ def test_a_row_that_overflows_is_tracked_again_at_twice_the_capacity(monkeypatch
     assert seen == [256, 512, 1024]
     assert info["capacity"] == {"used": 1024, "outgrown": [256, 512]}
     assert info["overflow"] == 0
+
+
+def test_background_training_trains_each_model_once_off_the_main_thread(monkeypatch, tmp_path):
+    # Two rows of one mode share a model; a second mode's training fails: the rows get the first
+    # model (trained for the first that asks, cached for the next), the failure is raised in the row
+    # that waits for it, and every training ran on the background thread.
+    import threading
+
+    rows = [_settings(["+experiment=ours_3d"]), _settings(["+experiment=ours_3d_dc"]),
+            _settings(["+experiment=ours_2d3d"])]
+    calls = []
+
+    def fake_ensure_trained(row, cache_dir, progress):
+        calls.append((row.model.mode, threading.current_thread().name))
+        if row.model.mode == "2d3d":
+            raise RuntimeError("training failed")
+        return tmp_path / row.model.mode, False
+
+    monkeypatch.setattr(ablation_cache, "ensure_trained", fake_ensure_trained)
+    bg = ablation_cache.BackgroundTraining(tmp_path / "cache", rows)
+    assert bg.result(rows[0], False) == (tmp_path / "3d", False)
+    assert bg.result(rows[1], False) == (tmp_path / "3d", True)
+    with pytest.raises(RuntimeError, match="training failed"):
+        bg.result(rows[2], False)
+    assert calls == [("3d", "ablation-training"), ("2d3d", "ablation-training")]

@@ -115,6 +115,7 @@ class Session:
         self._gt: dict[str, Any] = {}
         self._models: dict[str, Any] = {}
         self._tuned: dict[str, Any] = {}
+        self._training: cache.BackgroundTraining | None = None
 
     def dataset(self, data: Any) -> datasets.Dataset:
         key = _key(data)
@@ -143,6 +144,16 @@ class Session:
         if key not in self._tuned:
             self._tuned[key] = make()
         return self._tuned[key]
+
+    def trained(self, s: Settings, progress: bool) -> tuple[Path, bool]:
+        """The cache entry of the modules of ``s`` (:func:`.ablation_cache.ensure_trained`), from the
+        background trainings when they were started (:meth:`train_in_background`)."""
+        if self._training is None:
+            return cache.ensure_trained(s, s.job.cache_dir, progress)
+        return self._training.result(s, progress)
+
+    def train_in_background(self, cache_dir: str, rows: Sequence[Settings]) -> None:
+        self._training = cache.BackgroundTraining(cache_dir, rows)
 
     def model(self, checkpoint_dir: Path) -> Any:
         key = str(checkpoint_dir)
@@ -176,7 +187,7 @@ def evaluate_row(s: Settings, ds: datasets.Dataset, row_dir: Path, session: Sess
 def row_model(s: Settings, spec: RowSpec, session: Session, progress: bool) -> tuple[Any, dict]:
     """The trained modules of a learned row (trained on a cache miss), with the row's switches less
     those the data guard turns off: (model, info for the row's summary)."""
-    entry, hit = cache.ensure_trained(s, s.job.cache_dir, progress)
+    entry, hit = session.trained(s, progress)
     model = session.model(entry / cache.CHECKPOINTS)
     model = model.with_switches(spec.use_dc, spec.use_ti, s.model.ti_mode)
     category = getattr(s.data, "category", None)
@@ -398,6 +409,12 @@ def run_ablation(s: Settings, compose_row: ComposeRow, out_dir: str | Path) -> d
     # every row composed up front: the run follows the config files as they were when it started
     row_cfgs = {(n, c): compose_row(n, [] if c is None else [f"data.category={c}"]) for n, c in units}
     session = Session()
+    # every (learned row, seed) model trains on a background thread while the rows before it track
+    seeded = [
+        row_cfgs[u].replace(train=dataclasses.replace(row_cfgs[u].train, seed=row_cfgs[u].train.seed + k))
+        for u in units if row_spec(u[0], row_cfgs[u]).learned for k in range(job.ablation.seeds)
+    ]
+    session.train_in_background(job.cache_dir, seeded)
     results: dict[tuple[str, str | None], RowResult] = {}
     bar = tqdm(units, desc="ablation rows", disable=not job.progress, unit="row")
     for name, category in bar:

@@ -9,10 +9,13 @@ never leaves a directory that looks complete; an interrupted one resumes from it
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import os
 import shutil
+import threading
+from collections.abc import Iterable
 from pathlib import Path
 
 from mmot_jax import settings as st
@@ -109,3 +112,49 @@ def ensure_trained(row: Settings, cache_dir: str | os.PathLike, progress: bool) 
             raise
         shutil.rmtree(partial, ignore_errors=True)
     return final, False
+
+
+class BackgroundTraining:
+    """The learned rows' trainings, run one after another on a background thread.
+
+    The ablation starts every training its rows will need before tracking the first row, so the
+    baseline rows (and their tuning) run while the modules train: JAX releases the GIL while it
+    computes, and the two overlap on a multi-core CPU. A row that needs its modules waits for them
+    (:meth:`result`); a training that is not prefetched (a KITTI fold's) runs in the caller.
+
+    The thread is a daemon: a failed or interrupted run does not wait for a training to finish
+    (a killed training leaves a ``.partial`` entry that the next run resumes).
+    """
+
+    def __init__(self, cache_dir: str | os.PathLike, rows: Iterable[Settings]) -> None:
+        self.cache_dir = cache_dir
+        self.pending: dict[str, tuple[Settings, concurrent.futures.Future]] = {}
+        self.handed_out: set[str] = set()
+        for row in rows:
+            key = checkpoint_key(training_settings(row, False))
+            if key not in self.pending and cached_dir(cache_dir, key) is None:
+                self.pending[key] = (row, concurrent.futures.Future())
+        self.thread = threading.Thread(target=self._work, name="ablation-training", daemon=True)
+        if self.pending:
+            self.thread.start()
+
+    def _work(self) -> None:
+        for row, future in self.pending.values():
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(ensure_trained(row, self.cache_dir, False))
+            except BaseException as err:  # handed to the row that waits for it
+                future.set_exception(err)
+
+    def result(self, row: Settings, progress: bool) -> tuple[Path, bool]:
+        """:func:`ensure_trained` of ``row``: the background training's result, or trained here."""
+        key = checkpoint_key(training_settings(row, False))
+        entry = self.pending.get(key)
+        if entry is None:
+            return ensure_trained(row, self.cache_dir, progress)
+        folder, hit = entry[1].result()
+        # as ensure_trained says it: trained for the first row that asks, cached for the others
+        hit = hit or key in self.handed_out
+        self.handed_out.add(key)
+        return folder, hit
