@@ -368,7 +368,8 @@ def iou_3d_matrix(a: jax.Array, b: jax.Array, chunk: int | None = None) -> jax.A
 
     Only the pairs :func:`may_overlap_3d` keeps are clipped (every other pair's IoU is exactly 0):
     a tracker's track-detection matrix is mostly far-apart pairs, so this skips most of the polygon
-    work (9.3 ms dense for 64 x 128 boxes on one CPU core, benchmarks/RESULTS.md).
+    work (64 x 128 boxes spread over 100 m on one CPU core: 9.3 ms dense, 1.0 ms gated; the AB3DMOT-style
+    row's small/val tracking 16.5 -> 5.0 s with identical results).
 
     Args:
       a: [N, 7] boxes; b: [M, 7] boxes.
