@@ -6,13 +6,13 @@
 # the 2 + 2 epoch schedule, 2 seeds, the Table IV rows without the TI-only ones, no figures.
 base:
   - data=small
-  - data.scenes={train:20,val:10,tune:10}
+  - ++data.scenes={train:20,val:10,tune:10}
   - train=quick
   - ablation.seeds=2
   - tables={table4:[pt_baseline,ours_3d_dc,ours_3d,ours_2d3d_dc,ours_2d3d]}
   - figures.enabled=false
 informativeness: [0.5, 1.0, 2.0, 4.0]  # k: latent nuisance / k, objectness shift * k (1: the preset)
-covariance: [estimate, pt2020]  # the covariance group of every row
+covariances: [estimate, pt2020]  # the covariance group of every row (one axis value each)
 baseline: pt_baseline
 learned_rows: [ours_3d_dc, ours_3d, ours_2d3d_dc, ours_2d3d]  # "best learned row" candidates
 progress: true

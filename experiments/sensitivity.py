@@ -6,7 +6,7 @@
            cell's ablation run: tables.json, rows/...)
 
 Each cell is ``experiments/ablation.py`` with ``base`` + the cell's overrides (conf/sensitivity.yaml);
-``informativeness=[...]`` / ``covariance=[...]`` / ``base=[...]`` change the study.
+``informativeness=[...]`` / ``covariances=[...]`` / ``base=[...]`` change the study.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 
 from mmot_jax.config import Settings, to_settings  # (importing it registers the schemas)
 from mmot_jax.console import start_command
-from mmot_jax.errors import clean_exit
+from mmot_jax.errors import clean_exit, run
 from mmot_jax.experiments_lib.ablation import run_ablation
 from mmot_jax.experiments_lib.sensitivity import run_sensitivity
 from mmot_jax.settings import AblationJob, AblationOutput, SensitivityJob, SensitivityOutput
@@ -54,4 +54,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)

@@ -141,7 +141,7 @@ def test_sensitivity_study_goes_on_from_finished_cells(tmp_path):
     from mmot_jax.io import atomic_write_json
     from mmot_jax.settings import SensitivityJob, SensitivityOutput
 
-    job = SensitivityJob(base=["data=tiny"], informativeness=[1.0, 2.0], covariance=["estimate"],
+    job = SensitivityJob(base=["data=tiny"], informativeness=[1.0, 2.0], covariances=["estimate"],
                          learned_rows=["a"], progress=False)
     ran = []
 
@@ -162,3 +162,31 @@ def test_sensitivity_study_goes_on_from_finished_cells(tmp_path):
     changed = SensitivityJob(**{**job.__dict__, "base": ["data=tiny", "train=quick"]})
     sensitivity.run_sensitivity(changed, run_cell, tmp_path, files)
     assert ran == [1, 2, 1, 2]
+
+
+def test_every_cell_of_the_default_sensitivity_study_composes():
+    # The study's own config and each cell's ablation rows compose into typed settings, as
+    # experiments/sensitivity.py builds them (base + covariance + informativeness + the row).
+    import os
+
+    from hydra import compose, initialize_config_dir
+
+    from mmot_jax.config import to_settings
+    from mmot_jax.settings import AblationJob, AblationOutput, SensitivityJob, SensitivityOutput
+
+    conf = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "conf")
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        study = to_settings(compose(config_name="sensitivity", overrides=["covariances=[pt2020]"]),
+                            output=SensitivityOutput, job=SensitivityJob).job
+        assert study.covariances == ["pt2020"]
+        study = to_settings(compose(config_name="sensitivity"), output=SensitivityOutput,
+                            job=SensitivityJob).job
+        for cov in study.covariances:
+            for k in study.informativeness:
+                cell = [*study.base, f"covariance={cov}", *sensitivity.informativeness_overrides(k)]
+                s = to_settings(compose(config_name="ablation", overrides=cell), output=AblationOutput,
+                                job=AblationJob)
+                assert s.data.scenes and s.job.ablation.seeds >= 1
+                for row in [study.baseline, *study.learned_rows]:
+                    to_settings(compose(config_name="ablation", overrides=[*cell, f"+experiment={row}"]),
+                                output=AblationOutput, job=AblationJob)

@@ -95,7 +95,7 @@ def run_sensitivity(job: SensitivityJob, run_cell: RunCell, out_dir: str | Path,
 
     A cell already finished in its folder with the same overrides is read back, not run again: an
     interrupted study goes on where it stopped, and a study split over processes (e.g. one
-    ``covariance=[...]`` value each, into the same folder) is joined by running it once more whole.
+    ``covariances=[...]`` value each, into the same folder) is joined by running it once more whole.
 
     Args:
       job: the study's settings.
@@ -105,7 +105,7 @@ def run_sensitivity(job: SensitivityJob, run_cell: RunCell, out_dir: str | Path,
       The JSON content.
     """
     out_dir = Path(out_dir)
-    ks, covs = list(job.informativeness), list(job.covariance)
+    ks, covs = list(job.informativeness), list(job.covariances)
     cells = [(i, j) for i in range(len(covs)) for j in range(len(ks))]
     gap = np.full((len(covs), len(ks)), math.nan)
     spread = np.full_like(gap, math.nan)
