@@ -38,9 +38,11 @@ ENTRY_POINT_DIR = Path(__file__).resolve().parents[1] / "experiments"
 # Ctrl-C is held back while the main thread traces, lowers or compiles (a KeyboardInterrupt raised
 # inside an XLA compilation crashed the process with a segfault in 2 of 5 tries), runs jaxlib's own
 # Python, or reads / writes a checkpoint (one raised inside orbax leaves its asyncio loops
-# half-closed): frames of these packages and of these JAX modules. The rest of JAX (dispatching a
-# compiled call, waiting for its result) is interrupted as usual, so Ctrl-C stays prompt.
-DEFERRING_PACKAGES = ("jaxlib", "orbax", "tensorstore")
+# half-closed), or composes a config (a KeyboardInterrupt inside OmegaConf can leave a node half
+# built: the ablation then failed with an AttributeError from Hydra, exit 1, in 2 of 6 tries): frames
+# of these packages and of these JAX modules. The rest of JAX (dispatching a compiled call, waiting
+# for its result) is interrupted as usual, so Ctrl-C stays prompt.
+DEFERRING_PACKAGES = ("jaxlib", "orbax", "tensorstore", "omegaconf")
 DEFERRING_MODULES = (
     "jax._src.pjit",  # jit's trace -> lower -> compile on a cache miss
     "jax._src.stages",  # .lower() / .compile()
