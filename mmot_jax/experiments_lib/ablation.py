@@ -338,6 +338,11 @@ def run_row(s: Settings, spec: RowSpec, session: Session, row_dir: Path, progres
     return RowResult(spec, category, entry, info, ds, outputs)
 
 
+def with_seed(s: Settings, k: int) -> Settings:
+    """The settings of a learned row's k-th training seed (``train.seed + k``)."""
+    return s.replace(train=dataclasses.replace(s.train, seed=s.train.seed + k))
+
+
 def run_seeds(s: Settings, spec: RowSpec, session: Session, row_dir: Path, progress: bool,
               seeds: int) -> RowResult:
     """A row once, or a learned row once per training seed (``train.seed``, ``train.seed + 1``, ...,
@@ -345,10 +350,7 @@ def run_seeds(s: Settings, spec: RowSpec, session: Session, row_dir: Path, progr
     ``"seeds"`` (:func:`.ablation_tables.mean_std`); every seed is tuned on its own."""
     if not spec.learned or seeds == 1:
         return run_row(s, spec, session, row_dir, progress)
-    runs = []
-    for k in range(seeds):
-        train = dataclasses.replace(s.train, seed=s.train.seed + k)
-        runs.append(run_row(s.replace(train=train), spec, session, row_dir / f"seed{k}", progress))
+    runs = [run_row(with_seed(s, k), spec, session, row_dir / f"seed{k}", progress) for k in range(seeds)]
     entry = tables_lib.mean_std([{k: v for k, v in r.entry.items() if k != "tuned"} for r in runs])
     if "tuned" in runs[0].entry:
         entry["tuned"] = {**runs[0].entry["tuned"], "seeds": [r.entry["tuned"] for r in runs]}
@@ -410,10 +412,8 @@ def run_ablation(s: Settings, compose_row: ComposeRow, out_dir: str | Path) -> d
     row_cfgs = {(n, c): compose_row(n, [] if c is None else [f"data.category={c}"]) for n, c in units}
     session = Session()
     # every (learned row, seed) model trains on a background thread while the rows before it track
-    seeded = [
-        row_cfgs[u].replace(train=dataclasses.replace(row_cfgs[u].train, seed=row_cfgs[u].train.seed + k))
-        for u in units if row_spec(u[0], row_cfgs[u]).learned for k in range(job.ablation.seeds)
-    ]
+    seeded = [with_seed(row_cfgs[u], k) for u in units if row_spec(u[0], row_cfgs[u]).learned
+              for k in range(job.ablation.seeds)]
     session.train_in_background(job.cache_dir, seeded)
     results: dict[tuple[str, str | None], RowResult] = {}
     bar = tqdm(units, desc="ablation rows", disable=not job.progress, unit="row")
