@@ -297,7 +297,7 @@ def _scene_samples(
       dict with "err" [k, 7], "vel_err" [k', 2], "err_change" [k'', 4], "accel" [a, 4], "motion" [m, 4].
     """
     table, ids = _gt_tables(gt, num_frames, cls)
-    det_index, _ = associated_detections(dets, s, gt, num_frames, cls, match_distance_m)
+    det_index = _associate(dets, s, table, cls, match_distance_m)
     num_obj = len(ids)
     err_table = np.full((num_frames, num_obj, BOX_OBS), np.nan)
     vel_err = []
@@ -467,7 +467,13 @@ def associated_detections(
       (det_index [T, K] int64, the detection of frame t matched to GT object k or -1; ids [K] GT ids).
     """
     table, ids = _gt_tables(gt, num_frames, cls)
-    det_index = np.full((num_frames, len(ids)), -1, np.int64)
+    return _associate(dets, s, table, cls, match_distance_m), ids
+
+
+def _associate(dets: Detections, s: int, table: np.ndarray, cls: int, match_distance_m: float) -> np.ndarray:
+    """:func:`associated_detections` on the scene's GT table [T, K, 7] (NaN: absent) -> det_index [T, K]."""
+    num_frames = table.shape[0]
+    det_index = np.full(table.shape[:2], -1, np.int64)
     box = np.asarray(dets.box[s])
     det_ok = np.asarray(dets.valid[s]) & (np.asarray(dets.label[s]) == cls)
     for t in range(num_frames):
@@ -477,4 +483,4 @@ def associated_detections(
             continue
         rows, cols = _match_frame(box[t, d_idx, :2], table[t, k_present, :2], match_distance_m)
         det_index[t, k_present[cols]] = d_idx[rows]
-    return det_index, ids
+    return det_index
