@@ -368,8 +368,9 @@ def iou_3d_matrix(a: jax.Array, b: jax.Array, chunk: int | None = None) -> jax.A
 
     Only the pairs :func:`may_overlap_3d` keeps are clipped (every other pair's IoU is exactly 0):
     a tracker's track-detection matrix is mostly far-apart pairs, so this skips most of the polygon
-    work (64 x 128 boxes spread over 100 m on one CPU core: 9.3 ms dense, 1.0 ms gated; the AB3DMOT-style
-    row's small/val tracking 16.5 -> 5.0 s with identical results).
+    work (64 x 128 boxes spread over 100 m: 21x faster than the dense clipping, 64 x 256: 14.5x,
+    ``benchmarks/bench_iou.py`` in benchmarks/RESULTS.md; the AB3DMOT-style row's small/val tracking
+    16.5 -> 5.0 s with identical results).
 
     Args:
       a: [N, 7] boxes; b: [M, 7] boxes.
