@@ -166,6 +166,45 @@ def trained_dir(full_run) -> Path:
     return full_run[1]
 
 
+def data_files(checkpoint_dir: Path) -> list[Path]:
+    """The OCDBT data files of the latest step's ``state`` (relative to ``checkpoint_dir``), largest first.
+
+    OCDBT keeps a per-process B-tree beside the merged root one; a restore reads the root's nodes and the
+    data, never the per-process nodes, so not every file here is read (which one is largest varies
+    between runs: the CI failure of stop 20)."""
+    state = checkpoint_dir / str(checkpoint.latest_step(checkpoint_dir)) / "state"
+    files = [f for f in state.rglob("*") if f.is_file() and f.parent.name == "d"]
+    return [f.relative_to(checkpoint_dir) for f in sorted(files, key=lambda f: -f.stat().st_size)]
+
+
+def cut_in_half(f: Path) -> None:
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+
+def restore_with_one_file_cut(src: Path, dst: Path, rel: Path):
+    """Copy ``src``, cut ``rel`` in half, load for tracking: the model, or the InputError raised."""
+    shutil.copytree(src, dst)
+    cut_in_half(dst / rel)
+    try:
+        return lt.load_for_tracking(dst)
+    except InputError as err:
+        return err
+
+
+@functools.cache
+def _needed_data_file(src: str) -> Path:
+    for i, rel in enumerate(data_files(Path(src))):
+        out = restore_with_one_file_cut(Path(src), Path(src).parent / f"probe_{i}", rel)
+        if isinstance(out, InputError):
+            return rel
+    raise AssertionError(f"{src}: no data file whose truncation fails the restore")
+
+
+def needed_data_file(src: Path) -> Path:
+    """The largest data file that the restore reads (its truncation is detected)."""
+    return _needed_data_file(str(src))
+
+
 def damage(src: Path, dst: Path, how: str) -> Path:
     shutil.copytree(src, dst)
     step = dst / str(checkpoint.latest_step(src))
@@ -178,9 +217,7 @@ def damage(src: Path, dst: Path, how: str) -> Path:
             if f.is_file() and f.stat().st_size > 8 and f.suffix != ".json" and "metadata" not in f.name:
                 f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
     elif how == "truncated_array":  # one array's data file cut in half, every metadata file intact
-        data = [f for f in (step / "state").rglob("*") if f.is_file() and f.parent.name == "d"]
-        big = max(data, key=lambda f: f.stat().st_size)
-        big.write_bytes(big.read_bytes()[: big.stat().st_size // 2])
+        cut_in_half(dst / needed_data_file(src))
     elif how == "partial":
         shutil.rmtree(step / "state")
     elif how == "meta_garbage":
@@ -206,6 +243,22 @@ def test_damaged_checkpoint_clear_error_on_tracking_load(trained_dir, tmp_path, 
     bad = damage(trained_dir, tmp_path / f"bad_{how}", how)
     with pytest.raises(InputError, match=str(bad)):
         lt.load_for_tracking(bad)
+
+
+def test_a_cut_data_file_fails_the_restore_or_was_never_read(trained_dir, tmp_path):
+    """Each data file cut in half, one at a time: the restore names the folder, or returns arrays
+    bit-identical to the undamaged checkpoint's (the file is a per-process B-tree node it does not read).
+    Never different weights without an error; and the array data itself is always checked."""
+    ref = lt.load_for_tracking(trained_dir)
+    errors = 0
+    for i, rel in enumerate(data_files(trained_dir)):
+        out = restore_with_one_file_cut(trained_dir, tmp_path / f"cut_{i}", rel)
+        if isinstance(out, InputError):
+            assert str(tmp_path / f"cut_{i}") in str(out)
+            errors += 1
+        else:
+            assert_trees_equal(out.params, ref.params)
+    assert errors >= 1
 
 
 @pytest.mark.parametrize("how", ["corrupt", "truncated_array", "partial", "meta_garbage", "shape_mismatch"])
