@@ -28,6 +28,16 @@ kitti:
     table3: [pt_baseline, ab3dmot, ours_2d3d]
   categories: [Car, Pedestrian, Cyclist]
   iou_threshold: "0.25"  # metrics/kitti.py key: 3D IoU of a true positive (AB3DMOT's sAMOTA/MOTA setting)
+  # {row: {category: [overrides]}} after the row's config. AB3DMOT's code picks its association per
+  # category (AB3DMOT_libs/model.py get_param, PointRCNN detections): GIoU_3D > -0.2, Hungarian for Car;
+  # GIoU_3D > -0.4, greedy, min_hits 1, max_age 4 for Pedestrian; 3D centre distance < 6 m, Hungarian,
+  # max_age 4 for Cyclist (small boxes seldom overlap after a frame of motion).
+  category_overrides:
+    ab3dmot:
+      Car: [tracker=giou, "row.label='AB3DMOT-style (its per-category association)'"]
+      Pedestrian: [tracker=giou, tracker.matcher=greedy, tracker.threshold=0.4, tracker.min_hits=1,
+                   tracker.max_age=4, "row.label='AB3DMOT-style (its per-category association)'"]
+      Cyclist: [tracker=dist3d, "row.label='AB3DMOT-style (its per-category association)'"]
 
 ablation:
   tune: true  # every row's free knobs tuned on held-out data (`tuning`); false: the configs' fixed knobs
@@ -44,6 +54,7 @@ tuning:
     centre: {centre_gate_scale: [0.75, 1.0, 1.5], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
     iou: {threshold: [-0.3, -0.1, -0.01], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
     giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
+    dist3d: {threshold: [2.0, 4.0, 6.0], min_hits: [1, 3], max_age: [2, 3], min_score: [0.0, 0.1]}
   # KITTI has no third split: kitti_folds-fold cross-validation over the train sequences (covariances and
   # modules fitted on the other folds, each grid point scored by sAMOTA on the held-out fold, averaged).
   # PointRCNN scores are logits: -1e9 keeps every detection.
@@ -52,7 +63,9 @@ tuning:
     mahalanobis: {threshold: [8.0, 11.0, 14.0], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
     iou: {threshold: [-0.25, -0.1, -0.01], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
     centre: {centre_gate_scale: [0.75, 1.0, 1.5], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
-    giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
+    # AB3DMOT's own Pedestrian / Cyclist settings keep tracks 4 frames
+    giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 3], max_age: [2, 4], min_score: [-1.0e9, 0.0]}
+    dist3d: {threshold: [4.0, 6.0, 8.0], min_hits: [1, 3], max_age: [2, 4], min_score: [-1.0e9, 0.0]}
 
 # What a row may set (conf/experiment/<row>.yaml): a label, whether it tracks with the learned modules
 # of model.mode, and the tracking-time switches of those modules.

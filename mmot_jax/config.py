@@ -52,7 +52,7 @@ SCHEMAS: tuple[tuple[str, str, type], ...] = (
 
 # group -> {group file (conf/<group>/<file>.yaml) -> schema option}: which schema each file opts into.
 FILE_SCHEMAS: dict[str, dict[str, str]] = {
-    "tracker": {name: "tracker" for name in ("mahalanobis", "centerpoint", "iou", "giou")},
+    "tracker": {name: "tracker" for name in ("mahalanobis", "centerpoint", "iou", "giou", "dist3d")},
     "covariance": {"estimate": "estimate", "file": "file", "pt2020": "preset", "learned": "learned"},
     "data": {**{name: "world" for name in ("tiny", "small", "medium", "nuscenes")},
              "kitti": "kitti", "nuscenes_json": "nuscenes_json"},

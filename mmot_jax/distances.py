@@ -1,7 +1,8 @@
-"""Detection-to-track cost matrices and gating: Mahalanobis (PT-2020), centre-L2 (CenterPoint), 3D IoU/GIoU.
+"""Detection-to-track cost matrices and gating: Mahalanobis (PT-2020), centre-L2 (CenterPoint), 3D IoU/GIoU
+and the 3D centre distance (AB3DMOT's ``dist_3d``).
 
 Every cost is "smaller is better" and a pair is admissible iff ``cost < gate`` (Mahalanobis / IoU /
-GIoU: ``TrackerParams.threshold``; centre: ``TrackerParams.centre_gate[label]``), both sides are valid
+GIoU / dist3d: ``TrackerParams.threshold``; centre: ``TrackerParams.centre_gate[label]``), both sides are valid
 and the detection's class equals the track's. Non-admissible entries carry :data:`INF_COST`.
 
 Functions are written for ONE scene: N detections, M track slots.
@@ -16,7 +17,7 @@ from mmot_jax import geometry
 from mmot_jax.kalman import YAW
 
 INF_COST = 1.0e10  # cost of a non-admissible pair: above any real cost, exact in float32
-DISTANCES = ("mahalanobis", "centre", "iou", "giou")
+DISTANCES = ("mahalanobis", "centre", "iou", "giou", "dist3d")
 PI = jnp.pi
 XY = slice(0, 2)
 BOX = slice(0, 7)
@@ -96,18 +97,37 @@ def centre_matrix(det_obs: jax.Array, prev_xy: jax.Array, obs_mask: jax.Array) -
     return jnp.sqrt(jnp.sum(diff * diff, axis=-1))
 
 
-def iou_cost_matrix(det_box: jax.Array, trk_box: jax.Array, generalised: bool) -> jax.Array:
+def centre_3d_matrix(det_xyz: jax.Array, trk_xyz: jax.Array) -> jax.Array:
+    """AB3DMOT's ``dist_3d``: Euclidean distance between detection and predicted track centres.
+
+    AB3DMOT's code associates KITTI cyclists with it (``get_param``: Hungarian, admissible iff < 6 m):
+    small boxes rarely overlap after a frame of motion, so IoU misses them.
+
+    Args:
+      det_xyz: [N, 3] detection centres.
+      trk_xyz: [M, 3] predicted track centres.
+    Returns:
+      [N, M] metres.
+    """
+    diff = det_xyz[:, None, :] - trk_xyz[None, :, :]
+    return jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+
+
+def iou_cost_matrix(det_box: jax.Array, trk_box: jax.Array, generalised: bool,
+                    keep: jax.Array | None = None) -> jax.Array:
     """AB3DMOT-style cost -IoU_3D (or -GIoU_3D) between detections and predicted track boxes.
 
     Args:
       det_box: [N, 7] detection boxes.
       trk_box: [M, 7] predicted track boxes.
       generalised: static; True for GIoU.
+      keep: optional [N, M] bool: the pairs wanted (the others cost 0: the caller masks them).
     Returns:
       [N, M] costs in [-1, 0] (IoU) or [-1, 1] (GIoU): smaller is better.
     """
-    fn = geometry.giou_3d_matrix if generalised else geometry.iou_3d_matrix
-    return -fn(det_box, trk_box)
+    if generalised:
+        return -geometry.giou_3d_matrix(det_box, trk_box, keep=keep)
+    return -geometry.iou_3d_matrix(det_box, trk_box, keep=keep)
 
 
 def raw_cost_matrix(
@@ -117,6 +137,7 @@ def raw_cost_matrix(
     linv: jax.Array,
     prev_xy: jax.Array,
     obs_mask: jax.Array,
+    candidates: jax.Array | None = None,
 ) -> jax.Array:
     """The chosen cost between every detection and every track slot, before gating and masking.
 
@@ -129,6 +150,8 @@ def raw_cost_matrix(
       linv: [9, 9, M] L^-1 of the innovation covariances (used by "mahalanobis" only).
       prev_xy: [2, M] track centres at the previous frame (used by "centre" only).
       obs_mask: [9] observation mask.
+      candidates: optional [N, M] bool, the pairs that can be admissible (same class, both live): the
+        IoU / GIoU costs skip the polygon work of the others, which then cost 0 (the caller masks them).
     Returns:
       [N, M] costs, smaller is better.
     """
@@ -136,8 +159,10 @@ def raw_cost_matrix(
         return mahalanobis_matrix_table(det_obs, o_hat, linv, obs_mask)
     if distance == "centre":
         return centre_matrix(det_obs, prev_xy.T, obs_mask)
+    if distance == "dist3d":
+        return centre_3d_matrix(det_obs[:, :3], o_hat[:3].T)
     if distance in ("iou", "giou"):
-        return iou_cost_matrix(det_obs[:, BOX], o_hat[BOX].T, generalised=distance == "giou")
+        return iou_cost_matrix(det_obs[:, BOX], o_hat[BOX].T, generalised=distance == "giou", keep=candidates)
     raise ValueError(f"TrackerConfig.distance must be one of {DISTANCES}, got {distance!r}")
 
 

@@ -363,7 +363,7 @@ def _pairs_on_mask(fn, a: jax.Array, b: jax.Array, keep: jax.Array, chunk: int) 
 
 
 @functools.partial(jax.jit, static_argnames=("chunk",))
-def iou_3d_matrix(a: jax.Array, b: jax.Array, chunk: int | None = None) -> jax.Array:
+def iou_3d_matrix(a: jax.Array, b: jax.Array, chunk: int | None = None, keep: jax.Array | None = None) -> jax.Array:
     """Rotated 3D IoU between two box sets.
 
     Only the pairs :func:`may_overlap_3d` keeps are clipped (every other pair's IoU is exactly 0):
@@ -376,6 +376,8 @@ def iou_3d_matrix(a: jax.Array, b: jax.Array, chunk: int | None = None) -> jax.A
       a: [N, 7] boxes; b: [M, 7] boxes.
       chunk: static pairs clipped per round (default max(N, M)); any number of overlapping pairs is
         handled, in more rounds.
+      keep: optional [N, M] bool: only these pairs are wanted (a tracker passes its same-class pairs of
+        valid tracks and active detections); the others come back 0.
     Returns:
       [N, M] IoU.
     """
@@ -384,17 +386,25 @@ def iou_3d_matrix(a: jax.Array, b: jax.Array, chunk: int | None = None) -> jax.A
     if n == 0 or m == 0:
         return jnp.zeros((n, m), jnp.result_type(a.dtype, b.dtype))
     chunk = max(n, m) if chunk is None else chunk
-    return _pairs_on_mask(iou_3d_pairs, a, b, may_overlap_3d(a, b), min(chunk, n * m))
+    gate = may_overlap_3d(a, b) if keep is None else may_overlap_3d(a, b) & keep
+    return _pairs_on_mask(iou_3d_pairs, a, b, gate, min(chunk, n * m))
 
 
 @jax.jit
-def giou_3d_matrix(a: jax.Array, b: jax.Array) -> jax.Array:
+def giou_3d_matrix(a: jax.Array, b: jax.Array, keep: jax.Array | None = None) -> jax.Array:
     """AB3DMOT 3D GIoU between two box sets (see ``giou_3d_pairs``).
+
+    GIoU is non-zero for far-apart boxes too, so there is no overlap gate; with ``keep`` only the wanted
+    pairs are computed (a tracker's same-class pairs of live tracks: most of its slots are empty).
 
     Args:
       a: [N, 7] boxes; b: [M, 7] boxes.
+      keep: optional [N, M] bool: only these pairs are computed; the others come back 0.
     Returns:
       [N, M] GIoU in [-1, 1].
     """
     a, b = jnp.asarray(a), jnp.asarray(b)
-    return giou_3d_pairs(a[:, None, :], b[None, :, :])
+    n, m = a.shape[0], b.shape[0]
+    if keep is None or n == 0 or m == 0:
+        return giou_3d_pairs(a[:, None, :], b[None, :, :])
+    return _pairs_on_mask(giou_3d_pairs, a, b, keep, min(max(n, m), n * m))

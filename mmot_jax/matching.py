@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 UNMATCHED = -1  # index of the partner of an unmatched detection or track
 MATCHERS = ("greedy", "hungarian")
@@ -147,12 +148,18 @@ def _matrix_round(cost, admissible, d2t, t2d):
 
 
 def hungarian_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Optimal assignment over admissible pairs (optax Hungarian), non-admissible pairs dropped.
+    """Optimal assignment over admissible pairs, non-admissible pairs dropped.
 
     Non-admissible entries get a big cost B larger than any difference of admissible totals, so the
     solver first maximises the number of admissible pairs, then minimises their total cost (as scipy's
     linear_sum_assignment does on the same matrix). Costs are shifted to start at zero first to keep B
     small, which keeps float32 rounding of the solver's potentials small too.
+
+    The solver: on the CPU backend scipy's ``linear_sum_assignment`` through a host callback
+    (:func:`_scipy_assignment`: the exact optimum in float64, and 8x faster end to end than optax's
+    in-graph solver on the AB3DMOT-style small/val run, 8.7 -> 1.1 s: the in-graph solver's
+    augmenting-path while loops dominate); on an accelerator optax's ``hungarian_algorithm``, which stays
+    on the device.
 
     Args:
       cost: [N, M] costs, smaller is better.
@@ -160,9 +167,6 @@ def hungarian_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, 
     Returns:
       (det_to_trk [N] int32, trk_to_det [M] int32), UNMATCHED where unmatched.
     """
-    # optax (with its contrib optimisers) costs ~0.4 s of import: only the Hungarian matcher needs it
-    from optax.assignment import hungarian_algorithm
-
     n, m = cost.shape
     if n == 0 or m == 0:
         return _empty(n, m)
@@ -172,13 +176,43 @@ def hungarian_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, 
     lo, hi = jnp.where(any_adm, lo, 0.0), jnp.where(any_adm, hi, 0.0)
     big = (hi - lo + 1.0) * (min(n, m) + 1)
     shifted = jnp.where(admissible, cost - lo, big).astype(cost.dtype)
-    rows, cols = hungarian_algorithm(shifted)
+    if jax.default_backend() == "cpu":
+        rows, cols = _scipy_assignment(shifted)
+    else:
+        # optax (with its contrib optimisers) costs ~0.4 s of import: only this path needs it
+        from optax.assignment import hungarian_algorithm
+
+        rows, cols = hungarian_algorithm(shifted)
     keep = admissible[rows, cols]
     d2t, t2d = _empty(n, m)
     # Dropped pairs are routed to an out-of-range index, which ``mode="drop"`` discards.
     d2t = d2t.at[jnp.where(keep, rows, n)].set(cols.astype(jnp.int32), mode="drop")
     t2d = t2d.at[jnp.where(keep, cols, m)].set(rows.astype(jnp.int32), mode="drop")
     return d2t, t2d
+
+
+def _lsa_host(mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """scipy's assignment of every [N, M] matrix of a [..., N, M] batch -> rows, cols [..., min(N, M)]."""
+    from scipy.optimize import linear_sum_assignment
+
+    mat = np.asarray(mat)
+    lead, (n, m) = mat.shape[:-2], mat.shape[-2:]
+    flat = mat.reshape(-1, n, m)
+    rows = np.empty((flat.shape[0], min(n, m)), np.int32)
+    cols = np.empty_like(rows)
+    for i, one in enumerate(flat):
+        rows[i], cols[i] = linear_sum_assignment(one)
+    return rows.reshape(*lead, -1), cols.reshape(*lead, -1)
+
+
+def _scipy_assignment(mat: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """[N, M] -> (rows, cols) [min(N, M)] int32 of scipy's linear_sum_assignment, callable under jit.
+
+    Under vmap the callback receives the whole batch at once (``vmap_method="expand_dims"``) and loops
+    over it on the host: one callback per frame of a batched scan, not one per scene."""
+    k = min(mat.shape)
+    out = (jax.ShapeDtypeStruct((k,), jnp.int32), jax.ShapeDtypeStruct((k,), jnp.int32))
+    return jax.pure_callback(_lsa_host, out, mat, vmap_method="expand_dims")
 
 
 def match(matcher: str, cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax.Array]:

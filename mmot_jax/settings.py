@@ -25,7 +25,7 @@ from mmot_jax.errors import InputError
 # strings, which OmegaConf 2.3 cannot always evaluate under ``from __future__ import annotations``).
 # ruff: noqa: UP006, UP007, UP045
 
-DISTANCES = ("mahalanobis", "centre", "iou", "giou")
+DISTANCES = ("mahalanobis", "centre", "iou", "giou", "dist3d")
 MATCHERS = ("greedy", "hungarian")
 # (low, high, words) of tracker.threshold per distance: low < T <= high
 THRESHOLD_RANGES = {
@@ -33,6 +33,7 @@ THRESHOLD_RANGES = {
     "iou": (-1.0, 0.0, "in (-1, 0] (cost -IoU)"),
     "giou": (-1.0, 1.0, "in (-1, 1] (cost -GIoU)"),
     "centre": (-math.inf, math.inf, "finite"),
+    "dist3d": (0.0, math.inf, "> 0 (metres)"),
 }
 BATCH_MODES = ("chunk", "vmap", "map")  # scenes of one compiled tracking call: see mmot_jax.runner
 GRID_LAYOUTS = ("items", "points")  # grid points x scenes of one compiled sweep call
@@ -53,7 +54,7 @@ class TrackerSettings:
     """conf/tracker/*.yaml: the static TrackerConfig (capacity, distance, matcher) and the traced
     thresholds of :class:`mmot_jax.types.TrackerParams` (:meth:`TrackerParams.build`)."""
 
-    distance: str = "mahalanobis"  # mahalanobis | centre | iou | giou
+    distance: str = "mahalanobis"  # mahalanobis | centre | iou | giou | dist3d
     matcher: str = "greedy"  # greedy | hungarian
     threshold: float = 11.0
     centre_gate: Optional[Dict[str, float]] = None  # {class: metres} (+ optional "default")
@@ -421,6 +422,8 @@ class KittiTables:
     tables: Dict[str, List[str]] = dataclasses.field(default_factory=dict)
     categories: List[str] = dataclasses.field(default_factory=lambda: ["Car", "Pedestrian", "Cyclist"])
     iou_threshold: str = "0.25"  # metrics/kitti.py key: 3D IoU of a true positive
+    # {row: {category: [Hydra overrides]}} composed after the row's own config for that category
+    category_overrides: Dict[str, Dict[str, List[str]]] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass

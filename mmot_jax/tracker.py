@@ -186,8 +186,11 @@ def step(
     prev_xy = state.mean[:2]
     state = lifecycle.predict_tracks(state, params.Q, keep)
     o_hat, s, linv = lifecycle.innovation_factors(state, params.R, obs_mask)
+    # Pairs that can be admissible: the IoU costs clip only these (most slots are empty or of another
+    # class), and every other pair is masked below whatever its cost.
+    candidates = (frame.label[:, None] == state.label[None, :]) & det_active[:, None] & state.valid[None, :]
     cost = jax.lax.optimization_barrier(
-        distances.raw_cost_matrix(config.distance, det_obs, o_hat, linv, prev_xy, obs_mask))
+        distances.raw_cost_matrix(config.distance, det_obs, o_hat, linv, prev_xy, obs_mask, candidates))
     ctx = CostContext(
         det_obs=det_obs,
         det_score=frame.score,

@@ -161,6 +161,21 @@ def test_default_layouts_and_every_row_composes():
     assert (ti.learned, ti.use_dc, ti.use_ti) == (True, False, True)
 
 
+def test_kitti_ab3dmot_cells_take_its_codes_association_per_category():
+    # AB3DMOT_libs/model.py get_param (PointRCNN): Car giou_3d -0.2 hungar 3/2; Pedestrian giou_3d -0.4
+    # greedy 1/4; Cyclist dist_3d 6 hungar 3/4 (min_hits / max_age). Our GIoU threshold is on -GIoU.
+    job = _settings(["data=kitti"])
+    expected = {"Car": ("giou", "hungarian", 0.2, 3, 2), "Pedestrian": ("giou", "greedy", 0.4, 1, 4),
+                "Cyclist": ("dist3d", "hungarian", 6.0, 3, 4)}
+    for category, want in expected.items():
+        extra = ablation.category_overrides(job.job, "ab3dmot", category)
+        c = _settings(["data=kitti", "+experiment=ab3dmot", f"data.category={category}", *extra])
+        t = c.tracker
+        assert (t.distance, t.matcher, t.threshold, t.min_hits, t.max_age) == want, category
+        assert c.data.category == category and "per-category" in ablation.row_spec("ab3dmot", c).label
+    assert ablation.category_overrides(job.job, "pt_baseline", "Cyclist") == []
+
+
 def test_model_and_train_groups_chosen_on_the_command_line_apply():
     # ablation.yaml picks its groups in the defaults list (model=learned_small, train=paper) and sets
     # none of their keys in its body, so a group chosen on the command line replaces them — in the

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.distance import cdist
 from scipy.spatial.distance import mahalanobis as scipy_mahalanobis
 
 from mmot_jax import distances
@@ -138,3 +139,13 @@ def test_iou_costs_hand_cases():
         assert half == pytest.approx(-1.0 / 3.0, abs=1e-5)
     far = float(distances.iou_cost_matrix(jnp.asarray(box[:1]), jnp.asarray(box[1:]), False)[0, 0])
     assert far == pytest.approx(0.0, abs=1e-6)
+
+
+def test_dist3d_is_the_centre_distance_of_scipy():
+    rng = np.random.default_rng(5)
+    det = rng.normal(0, 10, (7, 9))
+    o_hat = rng.normal(0, 10, (9, 4))
+    got = distances.raw_cost_matrix("dist3d", jnp.asarray(det), jnp.asarray(o_hat), None, None, jnp.ones(9))
+    np.testing.assert_allclose(np.asarray(got), cdist(det[:, :3], o_hat[:3].T), rtol=1e-5)
+    gate = distances.gate_for("dist3d", jnp.float32(6.0), jnp.array([0.5, 2.0]), jnp.zeros(4, jnp.int32))
+    assert float(gate) == 6.0

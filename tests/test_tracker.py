@@ -199,6 +199,9 @@ def run_scenes(params, scenes, config, dtype, hooks=tracker.NO_HOOKS):
 def run_case(seed: int, n_scenes: int, masked: bool, distance="mahalanobis", matcher="greedy", jit=True):
     rng = np.random.default_rng(seed)
     host, params = make_params(rng, masked)
+    if distance == "dist3d":  # metres: a gate the random scenes' pairs fall on both sides of
+        host = dataclasses.replace(host, threshold=2.5)
+        params = params.replace(threshold=jnp.asarray(2.5, params.threshold.dtype))
     scenes = [make_scene(rng) for _ in range(n_scenes)]
     config = TrackerConfig(capacity=M, num_classes=C, distance=distance, matcher=matcher)
     if jit:
@@ -236,7 +239,8 @@ def test_oracle_agreement_without_jit():
     assert not bad, bad
 
 
-@pytest.mark.parametrize("distance,matcher", [("centre", "greedy"), ("mahalanobis", "hungarian")])
+@pytest.mark.parametrize("distance,matcher", [("centre", "greedy"), ("mahalanobis", "hungarian"),
+                                             ("dist3d", "hungarian")])
 def test_oracle_agreement_other_distance_and_matcher(distance, matcher):
     with jax.enable_x64(True):
         bad, *_ = run_case(11, 30, masked=False, distance=distance, matcher=matcher)

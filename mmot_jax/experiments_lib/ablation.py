@@ -390,6 +390,11 @@ def _title(table: str, s: Settings) -> str:
     return template.format(split=getattr(s.data, "split", ""), iou=s.job.kitti.iou_threshold)
 
 
+def category_overrides(job: Any, row: str, category: str) -> list[str]:
+    """``kitti.category_overrides[row][category]``: the Hydra overrides of one KITTI (row, category) cell."""
+    return list(job.kitti.category_overrides.get(row, {}).get(category, []))
+
+
 def run_ablation(s: Settings, compose_row: ComposeRow, out_dir: str | Path) -> dict:
     """The ablation job (see the module docstring).
 
@@ -409,7 +414,8 @@ def run_ablation(s: Settings, compose_row: ComposeRow, out_dir: str | Path) -> d
     rows = distinct_rows(layout)
     units = [(r, c) for r in rows for c in job.kitti.categories] if kitti else [(r, None) for r in rows]
     # every row composed up front: the run follows the config files as they were when it started
-    row_cfgs = {(n, c): compose_row(n, [] if c is None else [f"data.category={c}"]) for n, c in units}
+    row_cfgs = {(n, c): compose_row(n, [] if c is None else [f"data.category={c}", *category_overrides(job, n, c)])
+                for n, c in units}
     session = Session()
     # every (learned row, seed) model trains on a background thread while the rows before it track
     seeded = [with_seed(row_cfgs[u], k) for u in units if row_spec(u[0], row_cfgs[u]).learned

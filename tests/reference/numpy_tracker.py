@@ -178,6 +178,8 @@ class NumpyTracker:
             dx = obs[0] - vel[0] - prev_xy[0]
             dy = obs[1] - vel[1] - prev_xy[1]
             return math.hypot(dx, dy)
+        if self.distance == "dist3d":  # AB3DMOT's dist_3d: the predicted centre against the detection's
+            return math.dist(obs[:3], trk.x[:3])
         raise ValueError(self.distance)
 
     def _gate(self, trk: Track):
