@@ -176,7 +176,7 @@ def hungarian_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, 
     lo, hi = jnp.where(any_adm, lo, 0.0), jnp.where(any_adm, hi, 0.0)
     big = (hi - lo + 1.0) * (min(n, m) + 1)
     shifted = jnp.where(admissible, cost - lo, big).astype(cost.dtype)
-    if jax.default_backend() == "cpu":
+    if assignment_solver() == "scipy":
         rows, cols = _scipy_assignment(shifted)
     else:
         # optax (with its contrib optimisers) costs ~0.4 s of import: only this path needs it
@@ -189,6 +189,11 @@ def hungarian_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, 
     d2t = d2t.at[jnp.where(keep, rows, n)].set(cols.astype(jnp.int32), mode="drop")
     t2d = t2d.at[jnp.where(keep, cols, m)].set(rows.astype(jnp.int32), mode="drop")
     return d2t, t2d
+
+
+def assignment_solver() -> str:
+    """The Hungarian matcher's solver at trace time: "scipy" on the CPU backend, else "optax"."""
+    return "scipy" if jax.default_backend() == "cpu" else "optax"
 
 
 def _lsa_host(mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

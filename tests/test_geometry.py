@@ -271,3 +271,21 @@ def test_gated_iou_matrix_equals_dense_pairs_in_a_crowd(chunk):
     for s in range(2):
         single = geometry.iou_3d_matrix(jnp.asarray(a[s]), jnp.asarray(b[s]))
         np.testing.assert_allclose(batched[s], single, atol=1e-6)
+
+
+def test_iou_and_giou_matrices_with_a_keep_mask_compute_only_the_kept_pairs():
+    # A tracker passes its same-class pairs of live tracks: the kept pairs equal the dense pairwise
+    # values (checked against shapely above), every other pair is 0.
+    rng = np.random.default_rng(11)
+    a = np.concatenate([rng.uniform(-3, 3, (8, 2)), rng.uniform(-1, 1, (8, 1)), rng.uniform(-4, 4, (8, 1)),
+                        rng.uniform(0.5, 5, (8, 3))], axis=1).astype(np.float32)
+    b = np.concatenate([rng.uniform(-3, 3, (11, 2)), rng.uniform(-1, 1, (11, 1)), rng.uniform(-4, 4, (11, 1)),
+                        rng.uniform(0.5, 5, (11, 3))], axis=1).astype(np.float32)
+    keep = rng.random((8, 11)) < 0.4
+    for matrix, pairs in ((geometry.iou_3d_matrix, geometry.iou_3d_pairs),
+                          (geometry.giou_3d_matrix, geometry.giou_3d_pairs)):
+        dense = np.asarray(pairs(jnp.asarray(a)[:, None], jnp.asarray(b)[None]))
+        got = np.asarray(matrix(jnp.asarray(a), jnp.asarray(b), keep=jnp.asarray(keep)))
+        np.testing.assert_allclose(got[keep], dense[keep], atol=1e-6)
+        assert np.all(got[~keep] == 0.0)
+        assert np.abs(dense[keep]).max() > 0.05  # the kept pairs include real overlaps / GIoU values

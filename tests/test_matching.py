@@ -105,6 +105,24 @@ def linear_sum_assignment_maxcard(cost_inf):
     return rows[keep], cols[keep]
 
 
+@pytest.mark.parametrize("solver", ["scipy", "optax"])
+def test_hungarian_batched_equals_one_matrix_at_a_time_and_both_solvers_agree(solver, monkeypatch):
+    # The CPU solver is scipy through a host callback that receives a whole vmapped batch (two nested
+    # vmaps here: grid points x scenes); the accelerator solver is optax's, in the graph.
+    monkeypatch.setattr(matching, "assignment_solver", lambda: solver)
+    rng = np.random.default_rng(19)
+    cost = rng.random((2, 3, 6, 9)) * 10
+    adm = rng.random((2, 3, 6, 9)) < 0.4
+    with jax.enable_x64(True):
+        batched = jax.jit(jax.vmap(jax.vmap(matching.hungarian_match)))(jnp.asarray(cost), jnp.asarray(adm))
+        for i in range(2):
+            for j in range(3):
+                rows, cols = linear_sum_assignment_maxcard(np.where(adm[i, j], cost[i, j], np.inf))
+                want = -np.ones(6, int)
+                want[rows] = cols
+                np.testing.assert_array_equal(np.asarray(batched[0][i, j]), want)
+
+
 def test_hungarian_float32_close_to_scipy():
     rng = np.random.default_rng(3)
     cost = rng.random((64, 64)).astype(np.float32) * 11
