@@ -12,7 +12,7 @@ base:
   - ~tables.table1  # Table I's baselines (IoU, centre) are not part of the study
   - tables={table4:[pt_baseline,ours_3d_dc,ours_3d,ours_2d3d_dc,ours_2d3d]}
   - figures.enabled=false
-informativeness: [0.5, 1.0, 2.0, 4.0]  # k: latent nuisance / k, objectness shift * k (1: the preset)
+informativeness: [0.5, 1.0, 2.0]  # k: latent nuisance / k, objectness shift * k (1: the preset); e.g. [0.5,1.0,2.0,4.0] for a wider axis
 covariances: [estimate, pt2020]  # the covariance group of every row (one axis value each)
 baseline: pt_baseline
 learned_rows: [ours_3d_dc, ours_3d, ours_2d3d_dc, ours_2d3d]  # "best learned row" candidates

@@ -518,7 +518,7 @@ class SensitivityJob:
     base: List[str] = dataclasses.field(default_factory=list)
     # feature informativeness k: the latent nuisance terms divided by k and the objectness shifts
     # multiplied by k (k = 1: the preset's world)
-    informativeness: List[float] = dataclasses.field(default_factory=lambda: [1.0, 2.0, 4.0])
+    informativeness: List[float] = dataclasses.field(default_factory=lambda: [0.5, 1.0, 2.0])
     covariances: List[str] = dataclasses.field(default_factory=lambda: ["estimate", "pt2020"])  # groups
     baseline: str = "pt_baseline"
     learned_rows: List[str] = dataclasses.field(default_factory=list)  # candidates for "best learned"
