@@ -59,6 +59,11 @@ tuning:
   # modules fitted on the other folds, each grid point scored by sAMOTA on the held-out fold, averaged).
   # PointRCNN scores are logits: -1e9 keeps every detection.
   kitti_folds: 2
+  # the offline tracklet filter (mmot_jax/tracklet_filter.py: a track whose mean score is under the
+  # threshold is deleted from every frame: AB3DMOT's KITTI post-step trk_conf_threshold.py), tuned
+  # jointly with each grid point for every row when given, e.g. [-0.5,0.0,0.5,1.0,2.0,3.0] (PointRCNN
+  # scores are logits: the train split's Cyclist / Pedestrian median is 0.2-0.25); [] (default): off
+  kitti_tracklet_min_score: []
   kitti_grids:
     mahalanobis: {threshold: [8.0, 11.0, 14.0], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
     iou: {threshold: [-0.25, -0.1, -0.01], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}

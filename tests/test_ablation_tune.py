@@ -190,3 +190,38 @@ def test_every_cell_of_the_default_sensitivity_study_composes():
                 for row in [study.baseline, *study.learned_rows]:
                     to_settings(compose(config_name="ablation", overrides=[*cell, f"+experiment={row}"]),
                                 output=AblationOutput, job=AblationJob)
+
+
+def test_tracklet_filter_drops_tracks_by_their_mean_reported_score():
+    # Hand-made [S=2, T=3, M=2] outputs; the means are counted by hand over the reported frames only.
+    import numpy as np
+
+    from mmot_jax import tracklet_filter
+    from mmot_jax.types import TrackOutputs
+
+    track_id = np.array([[[1, 2], [1, 2], [3, 2]], [[7, -1], [7, -1], [7, -1]]], np.int32)
+    score = np.array([[[1.0, 5.0], [3.0, 0.0], [9.0, 4.0]], [[0.5, 0.0], [0.5, 0.0], [2.5, 0.0]]])
+    reported = np.array([[[True, True], [True, False], [True, True]], [[True, False], [True, False], [True, False]]])
+    out = TrackOutputs(box=np.zeros((2, 3, 2, 7)), vel=np.zeros((2, 3, 2, 2)), track_id=track_id, score=score,
+                       label=np.zeros_like(track_id), reported=reported, det_index=np.zeros_like(track_id),
+                       overflow=np.zeros((2, 3), np.int32))
+    # means: scene 0: id 1 -> (1 + 3) / 2 = 2, id 2 -> (5 + 4) / 2 = 4.5 (frame 1 not reported), id 3 -> 9;
+    # scene 1: id 7 -> (0.5 + 0.5 + 2.5) / 3 = 7/6
+    assert tracklet_filter.tracklet_means(track_id[0], score[0], reported[0]) == {1: 2.0, 2: 4.5, 3: 9.0}
+    kept, dropped = tracklet_filter.filter_tracklets(out, 2.5)
+    assert dropped == 2  # id 1 (2.0) and id 7 (1.1667)
+    want = reported.copy()
+    want[0][track_id[0] == 1] = False
+    want[1][track_id[1] == 7] = False
+    np.testing.assert_array_equal(kept.reported, want)
+    np.testing.assert_array_equal(out.reported, reported)  # the input is left as it was
+    same, none = tracklet_filter.filter_tracklets(out, None)
+    assert none == 0 and same is out
+    single, n1 = tracklet_filter.filter_tracklets(jax_free_scene(out, 1), 1.0)
+    assert n1 == 0 and single.reported.shape == (3, 2)
+
+
+def jax_free_scene(out, s):
+    import dataclasses
+
+    return dataclasses.replace(out, **{f.name: getattr(out, f.name)[s] for f in dataclasses.fields(out)})

@@ -39,7 +39,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from mmot_jax import covariance_source, datasets, runner
+from mmot_jax import covariance_source, datasets, runner, tracklet_filter
 from mmot_jax.config import Settings, as_dict
 from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import ablation_cache as cache
@@ -268,6 +268,7 @@ def track_row(
                 inputs = runner.baseline_inputs(config)
                 info.update(use_dc=False, use_ti=False)
         outputs, timing = tune_lib.track_choice(choice, params, ds.dets, config, inputs, s.run)
+        outputs, info["tracklets_filtered"] = tracklet_filter.filter_tracklets(outputs, choice.tracklet_min_score)
         info["tuned"] = choice.record
     info.update(timing)
     info["overflow"] = int(np.asarray(outputs.overflow).sum())

@@ -27,7 +27,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from mmot_jax import datasets, runner, tracker
+from mmot_jax import datasets, runner, tracker, tracklet_filter
 from mmot_jax import settings as st
 from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import sweep_grid, sweep_report
@@ -47,12 +47,14 @@ class Choice:
       class_point: [C] index into ``points`` of each class's point.
       score: the tuning split's score at the choice (overall AMOTA: the mean of the classes' AMOTA).
       record: JSON record for tables.json ("split", "params", "score", grid size).
+      tracklet_min_score: KITTI: the offline tracklet filter's threshold (None: no filter).
     """
 
     points: list[dict]
     class_point: list[int]
     score: float
     record: dict
+    tracklet_min_score: float | None = None
 
 
 def grid_for(grids: Mapping[str, Mapping[str, Sequence[float]]], distance: str) -> sweep_grid.Grid:
@@ -196,9 +198,18 @@ def tune_kitti(
     tuning = s.job.tuning
     grid = grid_for(tuning.kitti_grids, s.tracker.distance)
     points = grid.points()
-    scores = np.zeros((tuning.kitti_folds, grid.size))
+    # filter axis: None (every tracklet kept) first, then the thresholds of the offline tracklet filter
+    filters: list[float | None] = [None, *tuning.kitti_tracklet_min_score]
+    scores = np.zeros((tuning.kitti_folds, grid.size, len(filters)))
     timing: dict[str, float] = {"compile_s": 0.0, "run_s": 0.0}
     folds = kitti_folds(s.data, tuning.kitti_folds)
+
+    def score(ds: Any, outputs: TrackOutputs, folder: Path, held: list[str]) -> float:
+        datasets.write_outputs(ds, outputs, folder)
+        metrics = kitti_metrics.evaluate(folder / "results", root=s.data.root, seqs=held,
+                                         category=s.data.category, iou_thresholds=(float(iou_threshold),))
+        return metrics[next(iter(metrics))]["sAMOTA"]
+
     for i, held in enumerate(folds):
         fit = [q for j, f in enumerate(folds) if j != i for q in f]
         data = dataclasses.replace(s.data, split=s.data.train_split, sequences=held, train_sequences=fit)
@@ -207,15 +218,19 @@ def tune_kitti(
         outputs, t = sweep_grid.run_grid(inputs, sweep_grid.stack_params(base, grid), ds.dets, run)
         timing = {k: timing[k] + t[k] for k in timing}
         for g in range(grid.size):
-            folder = scratch / f"fold{i}" / f"point{g}"
-            datasets.write_outputs(ds, sweep_grid.take_point(outputs, g), folder)
-            metrics = kitti_metrics.evaluate(folder / "results", root=s.data.root, seqs=held,
-                                             category=s.data.category, iou_thresholds=(float(iou_threshold),))
-            scores[i, g] = metrics[next(iter(metrics))]["sAMOTA"]
+            point = sweep_grid.take_point(outputs, g)
+            for k, threshold in enumerate(filters):
+                kept, _ = tracklet_filter.filter_tracklets(point, threshold)
+                scores[i, g, k] = score(ds, kept, scratch / f"fold{i}" / f"point{g}_{k}", held)
     shutil.rmtree(scratch, ignore_errors=True)
-    mean = scores.mean(axis=0)
-    best = int(np.argmax(mean))
-    record = {"split": f"train, {tuning.kitti_folds}-fold CV over sequences", "params": points[best],
-              "score": float(mean[best]), "fold_scores": scores[:, best].tolist(), "folds": folds,
-              "grid": {"names": list(grid.names), "size": grid.size}, "timing_s": timing}
-    return Choice([points[best]], [0], float(mean[best]), record)
+    mean = scores.mean(axis=0)  # [G, F]
+    best, k_best = (int(v) for v in np.unravel_index(np.argmax(mean), mean.shape))  # ties: the first
+    params = dict(points[best])
+    if len(filters) > 1:
+        params["tracklet_min_score"] = "off" if filters[k_best] is None else filters[k_best]
+    record = {"split": f"train, {tuning.kitti_folds}-fold CV over sequences", "params": params,
+              "score": float(mean[best, k_best]), "fold_scores": scores[:, best, k_best].tolist(),
+              "folds": folds, "grid": {"names": list(grid.names), "size": grid.size,
+                                       "tracklet_min_score": [("off" if f is None else f) for f in filters]},
+              "timing_s": timing}
+    return Choice([points[best]], [0], float(mean[best, k_best]), record, filters[k_best])
