@@ -76,6 +76,7 @@ TEST_INDEX: dict[str, tuple[str, ...]] = {
     "mmot_jax.runner": ("test_track_cli.py", "test_sweep.py", "test_nn_learned_tracker.py"),
     "mmot_jax.settings": ("test_config.py",),
     "mmot_jax.tracker": ("test_tracker.py", "test_properties.py"),
+    "mmot_jax.tracklet_filter": ("test_ablation_tune.py",),
     "mmot_jax.types": ("test_tracker.py", "test_covariance.py"),
 }
 
