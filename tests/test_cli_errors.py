@@ -394,7 +394,10 @@ def test_track_empty_detection_file_is_reported(kitti_dir, tmp_path):
 
 DEFER_CHILD = textwrap.dedent(
     """
-    import os, signal, sys, threading, time, traceback
+    import faulthandler, os, signal, sys, threading, time, traceback
+    # A stuck child prints every thread's stack and exits instead of running into the parent's timeout
+    # (seen twice in full local runs beside a long study, never alone; this shows where it stops).
+    faulthandler.dump_traceback_later(150, exit=True)
     import jax, jax.numpy as jnp
     from mmot_jax import errors
 
@@ -417,7 +420,8 @@ DEFER_CHILD = textwrap.dedent(
     except KeyboardInterrupt:
         handler.acknowledge()
         last = traceback.extract_tb(sys.exc_info()[2])[-2]  # the frame the handler interrupted
-        print("compiled" if compiled_at else "not compiled", last.filename.startswith(jax_dir))
+        print("compiled" if compiled_at else "not compiled", last.filename.startswith(jax_dir), flush=True)
+        faulthandler.cancel_dump_traceback_later()
     """
 )
 
