@@ -68,9 +68,9 @@ tuning:
     mahalanobis: {threshold: [8.0, 11.0, 14.0], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
     iou: {threshold: [-0.25, -0.1, -0.01], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
     centre: {centre_gate_scale: [0.75, 1.0, 1.5], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
-    # AB3DMOT's own Pedestrian / Cyclist settings keep tracks 4 frames
-    giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 3], max_age: [2, 4], min_score: [-1.0e9, 0.0]}
-    dist3d: {threshold: [4.0, 6.0, 8.0], min_hits: [1, 3], max_age: [2, 4], min_score: [-1.0e9, 0.0]}
+    # the life-cycle axes are the same for every distance: each row gets the same chance
+    giou: {threshold: [-0.2, 0.2, 0.6], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
+    dist3d: {threshold: [4.0, 6.0, 8.0], min_hits: [1, 3], max_age: [2, 3], min_score: [-1.0e9, 0.0]}
 
 # What a row may set (conf/experiment/<row>.yaml): a label, whether it tracks with the learned modules
 # of model.mode, and the tracking-time switches of those modules.
