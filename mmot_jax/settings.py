@@ -478,14 +478,12 @@ class TuneSettings:
     # modules fitted on the other folds, knobs scored on the held-out fold, scores averaged)
     kitti_folds: int = 2
     kitti_grids: Dict[str, Dict[str, List[Any]]] = dataclasses.field(default_factory=dict)
-    # KITTI: the offline tracklet filter (mmot_jax.tracklet_filter, AB3DMOT's post-step) tuned too, at
-    # the kitti_filter_top best grid points; [] keeps every tracklet (no filter)
+    # KITTI: thresholds of the offline tracklet filter (mmot_jax.tracklet_filter, AB3DMOT's post-step),
+    # tuned jointly with every grid point; [] keeps every tracklet (no filter)
     kitti_tracklet_min_score: List[float] = dataclasses.field(default_factory=list)
-    kitti_filter_top: int = 4
 
     def __post_init__(self) -> None:
         _require(self.kitti_folds >= 2, "tuning.kitti_folds", f"must be >= 2, got {self.kitti_folds}")
-        _require(self.kitti_filter_top >= 1, "tuning.kitti_filter_top", f"must be >= 1, got {self.kitti_filter_top}")
 
 
 @dataclasses.dataclass
