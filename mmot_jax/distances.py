@@ -93,7 +93,12 @@ def centre_matrix(det_obs: jax.Array, prev_xy: jax.Array, obs_mask: jax.Array) -
       [N, M] BEV distances in metres.
     """
     back = det_obs[:, XY] - det_obs[:, VEL_OBS] * obs_mask[VEL_OBS].astype(det_obs.dtype)
-    diff = back[:, None, :] - prev_xy[None, :, :]
+    return pairwise_l2(back, prev_xy)
+
+
+def pairwise_l2(a: jax.Array, b: jax.Array) -> jax.Array:
+    """[N, K], [M, K] -> [N, M] Euclidean distances."""
+    diff = a[:, None, :] - b[None, :, :]
     return jnp.sqrt(jnp.sum(diff * diff, axis=-1))
 
 
@@ -109,8 +114,7 @@ def centre_3d_matrix(det_xyz: jax.Array, trk_xyz: jax.Array) -> jax.Array:
     Returns:
       [N, M] metres.
     """
-    diff = det_xyz[:, None, :] - trk_xyz[None, :, :]
-    return jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+    return pairwise_l2(det_xyz, trk_xyz)
 
 
 def iou_cost_matrix(det_box: jax.Array, trk_box: jax.Array, generalised: bool,
@@ -186,9 +190,19 @@ def admissible_pairs(
     Returns:
       [N, M] bool.
     """
-    same = det_label[:, None] == trk_label[None, :]
+    return below_gate(cost, gate, candidate_pairs(det_label, det_valid, trk_label, trk_valid))
+
+
+def candidate_pairs(det_label: jax.Array, det_valid: jax.Array, trk_label: jax.Array,
+                    trk_valid: jax.Array) -> jax.Array:
+    """[N], [N], [M], [M] -> [N, M] bool: the pairs that can be admissible (both valid, same class)."""
+    return (det_label[:, None] == trk_label[None, :]) & det_valid[:, None] & trk_valid[None, :]
+
+
+def below_gate(cost: jax.Array, gate: jax.Array, candidates: jax.Array) -> jax.Array:
+    """Admissibility from the candidate pairs (:func:`candidate_pairs`): [N, M] bool."""
     # NaN costs (degenerate boxes) compare False: never admissible.
-    return (cost < gate) & same & det_valid[:, None] & trk_valid[None, :]
+    return (cost < gate) & candidates
 
 
 def gate_for(distance: str, threshold: jax.Array, centre_gate: jax.Array, trk_label: jax.Array) -> jax.Array:

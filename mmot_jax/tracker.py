@@ -188,7 +188,7 @@ def step(
     o_hat, s, linv = lifecycle.innovation_factors(state, params.R, obs_mask)
     # Pairs that can be admissible: the IoU costs clip only these (most slots are empty or of another
     # class), and every other pair is masked below whatever its cost.
-    candidates = (frame.label[:, None] == state.label[None, :]) & det_active[:, None] & state.valid[None, :]
+    candidates = distances.candidate_pairs(frame.label, det_active, state.label, state.valid)
     cost = jax.lax.optimization_barrier(
         distances.raw_cost_matrix(config.distance, det_obs, o_hat, linv, prev_xy, obs_mask, candidates))
     ctx = CostContext(
@@ -208,7 +208,7 @@ def step(
     if hooks.combine_cost is not None:
         cost = hooks.combine_cost(cost, det_feat, state.feature, ctx)
     gate = distances.gate_for(config.distance, params.threshold, params.centre_gate, state.label)
-    admissible = distances.admissible_pairs(cost, gate, frame.label, det_active, state.label, state.valid)
+    admissible = distances.below_gate(cost, gate, candidates)
     masked = distances.mask_costs(cost, admissible)
     masked, admissible = jax.lax.optimization_barrier((masked, admissible))
     det_to_trk, trk_to_det = matching.match(config.matcher, masked, admissible)
