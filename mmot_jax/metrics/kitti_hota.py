@@ -46,6 +46,7 @@ from mmot_jax.metrics.kitti_rows import (
     EMPTY_ROWS,
     RESULT_COLUMNS,
     KittiRows,
+    is_class,
     num_frames,
     read_labels,
     read_rows,
@@ -184,7 +185,7 @@ def _flatten_2d(labels: list[KittiRows], tracks: list[KittiRows], frames: list[i
     for s, (lab, res) in enumerate(zip(labels, tracks, strict=True)):
         off, span = bounds[s], s * _SEQ_ID_SPAN
         is_dc = lab.class_id == DONTCARE_ID
-        g = lab.take(~is_dc & (lab.track_id >= 0) & np.isin(lab.class_id, (cls_id, distractor_id)))
+        g = lab.take(~is_dc & (lab.track_id >= 0) & is_class(lab.class_id, (cls_id, distractor_id)))
         d = lab.take(is_dc & (lab.frame < frames[s]))
         t = res.take((res.track_id >= 0) & (res.class_id == cls_id))
         _check_frames(g.frame, frames[s], f"{where[s]} (labels)")
