@@ -17,6 +17,9 @@ run:
   # vmap: the whole batch vectorised at once; map: one scene at a time (lax.map). Same outputs.
   batch_mode: chunk
   scene_chunk: 16
+  # scenes of unequal length (KITTI) laid end to end in lanes, each from a fresh table (mmot_jax.lanes):
+  # the same outputs, 2.7x fewer scanned frames on KITTI val; false: every scene padded to the longest
+  pack_lanes: true
 
 # JAX persistent compilation cache (mmot_jax.compile_cache); null: off (or MMOT_JAX_CACHE=off)
 jax_cache: ${oc.env:MMOT_CACHE,.cache}/jax

@@ -43,7 +43,6 @@ from typing import Any
 
 import numpy as np
 import yaml
-from scipy.optimize import linear_sum_assignment
 
 from mmot_jax.errors import InputError
 from mmot_jax.geometry import wrap_angle_np
@@ -237,7 +236,8 @@ def _match_frame(det_xy: np.ndarray, gt_xy: np.ndarray, max_dist: float) -> tupl
     Returns:
       (det_idx [k], gt_idx [k]) accepted pairs.
     """
-    # scipy.optimize costs ~0.9 s of import: only the estimation from a train split needs it
+    # scipy.optimize costs ~1 s of import: only the estimation from a train split needs it
+    from scipy.optimize import linear_sum_assignment
 
     dist = np.linalg.norm(det_xy[:, None, :] - gt_xy[None, :, :], axis=-1)
     rows, cols = linear_sum_assignment(dist)

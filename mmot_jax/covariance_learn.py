@@ -47,7 +47,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from mmot_jax import covariance as cov_lib
 from mmot_jax import kalman
@@ -343,6 +342,8 @@ def fit_class(
     data = {k: jnp.asarray(v) for k, v in dataclasses.asdict(lanes).items() if isinstance(v, np.ndarray)}
     data["obs"] = data["obs"].astype(jnp.float32)
     mask = jnp.asarray(obs_mask, jnp.float32)
+    import optax  # ~0.4 s of import: only this fit needs it
+
     tx = optax.adam(settings.learning_rate)
     loss_fn = lambda th: negative_loglik(th, mask, data, floor, lanes.num_observations)
 

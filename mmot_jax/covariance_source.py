@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 
-from mmot_jax import covariance, covariance_learn, datasets
+from mmot_jax import covariance, covariance_learn, datasets, derived_cache
 from mmot_jax import settings as st
 from mmot_jax.errors import InputError
 
@@ -59,12 +59,29 @@ def resolve(
     if isinstance(settings, st.FileCovariance):
         cov = covariance.load_file(settings.path, classes)
         return cov, {"source": cov.source}
+    if isinstance(settings, st.EstimateCovariance):
+        inputs = datasets.train_inputs(data)
+        name = None if inputs is None else derived_cache.key(("estimate", settings, data, classes), inputs)
+        cached = None if name is None else derived_cache.load("covariance", name)
+        if cached is not None:
+            cov, info = cached
+            return cov, {**info, "cached": True}
+        cov, info = _estimate(settings, data, classes)
+        if name is not None:
+            derived_cache.save("covariance", name, (cov, info))
+        return cov, info
     train = training_split(data, classes, f"covariance={settings.source}")
     if isinstance(settings, st.LearnedCovariance):
         if train is None:
             raise InputError("covariance=learned needs a training split "
                              "(data.train_detections / data.train_gt)")
         return covariance_learn.fit_on(train, settings, data.has_velocity)
+    raise InputError(f"covariance: unknown source {settings!r}")
+
+
+def _estimate(settings: st.EstimateCovariance, data: st.DataSettings, classes: tuple[str, ...]):
+    """The PT-2020 estimate on the training split, or the fallback preset without one."""
+    train = training_split(data, classes, f"covariance={settings.source}")
     if train is None:
         if settings.fallback is None:
             raise InputError("covariance=estimate: the dataset has no training split and no fallback preset")

@@ -101,6 +101,20 @@ def load_data(data: st.DataSettings, train: bool = False) -> Dataset | None:
     return ds
 
 
+def train_inputs(data: st.DataSettings) -> list[Path] | None:
+    """The files (or folders) ``load_data(data, train=True)`` reads, for keying results derived from
+    them (:mod:`mmot_jax.derived_cache`); None when they cannot be told (then nothing is cached)."""
+    if isinstance(data, st.KittiData):
+        root = kitti.default_root() if data.root is None else Path(data.root)
+        return [root / "labels", root / "detections", root / "calib", root / "splits"]
+    if isinstance(data, st.NuscenesJsonData):
+        if not data.train_detections or not data.train_gt:
+            return None
+        return [Path(data.train_detections), Path(data.train_gt)]
+    paths = world.ensure_split(data, data.train_split)
+    return [paths["detections"], paths["gt"]]
+
+
 def gt_path(data: st.DataSettings) -> Path:
     """The GT JSON of the tracked split of a nuScenes-format dataset (world: its cached split)."""
     if isinstance(data, st.WorldData):

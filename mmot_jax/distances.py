@@ -2,8 +2,8 @@
 and the 3D centre distance (AB3DMOT's ``dist_3d``).
 
 Every cost is "smaller is better" and a pair is admissible iff ``cost < gate`` (Mahalanobis / IoU /
-GIoU / dist3d: ``TrackerParams.threshold``; centre: ``TrackerParams.centre_gate[label]``), both sides are valid
-and the detection's class equals the track's. Non-admissible entries carry :data:`INF_COST`.
+GIoU / dist3d: ``TrackerParams.threshold``; centre: ``TrackerParams.centre_gate[label]``), both sides
+are valid and the detection's class equals the track's. Non-admissible entries carry :data:`INF_COST`.
 
 Functions are written for ONE scene: N detections, M track slots.
 """

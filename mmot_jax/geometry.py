@@ -363,7 +363,9 @@ def _pairs_on_mask(fn, a: jax.Array, b: jax.Array, keep: jax.Array, chunk: int) 
 
 
 @functools.partial(jax.jit, static_argnames=("chunk",))
-def iou_3d_matrix(a: jax.Array, b: jax.Array, chunk: int | None = None, keep: jax.Array | None = None) -> jax.Array:
+def iou_3d_matrix(
+    a: jax.Array, b: jax.Array, chunk: int | None = None, keep: jax.Array | None = None
+) -> jax.Array:
     """Rotated 3D IoU between two box sets.
 
     Only the pairs :func:`may_overlap_3d` keeps are clipped (every other pair's IoU is exactly 0):

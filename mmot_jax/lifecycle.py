@@ -23,9 +23,8 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from flax import struct
 
-from mmot_jax import kalman
+from mmot_jax import kalman, pytree
 from mmot_jax.geometry import wrap_angle
 from mmot_jax.matching import UNMATCHED
 from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, OBS_DIM, STATE_DIM
@@ -33,7 +32,7 @@ from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, OBS_DIM, STATE_DIM
 VEL_OBS = slice(BOX_DIM, OBS_DIM)  # dx, dy in the observation vector
 
 
-@struct.dataclass
+@pytree.dataclass
 class TrackState:
     """The track table of one scene (static capacity M; ``valid`` marks live slots).
 

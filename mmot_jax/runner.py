@@ -18,16 +18,19 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from mmot_jax import tracker
+from mmot_jax import lanes, program_cache, tracker
 from mmot_jax.errors import InputError
-from mmot_jax.nn import learned_tracker as lt
 from mmot_jax.settings import RunSettings
 from mmot_jax.types import Detections, TrackerConfig, TrackerParams, TrackOutputs
+
+if TYPE_CHECKING:
+    from mmot_jax.nn.learned_tracker import LearnedModel
 
 # (params, scene dets [T, ...], scene aux [T, ...] or None, shared aux) -> TrackOutputs [T, ...]
 SceneFn = Callable[[TrackerParams, Detections, Any, Any], TrackOutputs]
@@ -43,20 +46,33 @@ class TrackerInputs:
       shared_aux: traced inputs shared by all scenes (learned: model and feature params), or None.
       max_chunk: the most scenes vectorised together (the learned working set is ~40x a baseline
         scene's: two [N, M, K] pairwise tensors and the G1 hidden layer per frame).
+      key: a complete description of ``scene_fn``'s static behaviour, for the traced-program cache
+        (:mod:`mmot_jax.program_cache`); None: never cached.
+      lanes: ``reset [K, T_lane] -> TrackerInputs`` of the same tracker over packed lanes
+        (:mod:`mmot_jax.lanes`; the resets are its scene aux); None: not packable.
     """
 
     scene_fn: SceneFn
     scene_aux: Any = None
     shared_aux: Any = None
     max_chunk: int | None = None
+    key: str | None = None
+    lanes: Callable[[Any], TrackerInputs] | None = None
 
 
 def baseline_inputs(config: TrackerConfig) -> TrackerInputs:
     """The baseline tracker (no learned modules, no extra inputs)."""
-    return TrackerInputs(lambda params, dets, scene_aux, shared: tracker.track_scene(params, dets, config))
+    key = f"tracker.track_scene {config!r}"
+
+    def lanes(reset):
+        return TrackerInputs(lambda params, dets, restart, shared: tracker.track_scene(
+            params, dets, config, reset=restart), reset, key=f"{key} lanes")
+
+    return TrackerInputs(lambda params, dets, scene_aux, shared: tracker.track_scene(params, dets, config),
+                         key=key, lanes=lanes)
 
 
-def learned_inputs(model: lt.LearnedModel, feats: Any, config: TrackerConfig) -> TrackerInputs:
+def learned_inputs(model: LearnedModel, feats: Any, config: TrackerConfig) -> TrackerInputs:
     """The tracker with the learned modules of ``model`` on the features ``feats``
     (:class:`mmot_jax.nn.inputs.FeatureInputs` of the tracked split).
 
@@ -71,6 +87,9 @@ def learned_inputs(model: lt.LearnedModel, feats: Any, config: TrackerConfig) ->
         raise InputError(
             f"tracker.distance={config.distance!r}: the learned distance combination needs mahalanobis"
         )
+    # flax, optax and orbax come with the learned modules: imported when a learned run needs them
+    from mmot_jax.nn import learned_tracker as lt
+
     cfg, feature_fn = model.cfg, feats.feature_fn
 
     def scene_fn(params, dets, latents, shared):
@@ -131,11 +150,24 @@ def track(
       inputs: the per-scene tracker (:func:`baseline_inputs` / :func:`learned_inputs`).
       run: the scene layout.
     Returns:
-      (TrackOutputs with NumPy leaves [S, T, M, ...], {"compile_s", "run_s"}).
+      (TrackOutputs with NumPy leaves [S, T, M, ...], {"compile_s", "run_s", "program_cache"}, and
+      "lanes": K when the scenes ran packed into K lanes (``run.pack_lanes``, :mod:`mmot_jax.lanes`)).
     """
     tracker.validate_detections(dets, config)
+    layout = lanes.plan(np.asarray(dets.frame_valid)) if run.pack_lanes and inputs.lanes else None
+    if layout is not None and layout.saves_frames:
+        lane_dets, reset = lanes.pack(dets, layout)
+        out, timing = track(params, lane_dets, config, inputs.lanes(jnp.asarray(reset)),
+                            dataclasses.replace(run, pack_lanes=False))
+        return lanes.unpack(out, layout), {**timing, "lanes": layout.num_lanes}
     dets = jax.tree.map(jnp.asarray, dets)
-    return timed_call(batched(inputs, run), params, dets, inputs.scene_aux, inputs.shared_aux)
+    args = (params, dets, inputs.scene_aux, inputs.shared_aux)
+    key = None if inputs.key is None else f"runner.batched {inputs.key} chunk={scene_chunk(inputs, run)}"
+    compiled, timing = program_cache.compile_program(batched(inputs, run), key, *args)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    timing["run_s"] = time.perf_counter() - t0
+    return jax.device_get(out), timing
 
 
 def device_name() -> str:

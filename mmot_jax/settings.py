@@ -278,6 +278,7 @@ class RunSettings:
     scene_chunk: int = 16  # scenes vectorised together by "chunk"
     grid_layout: str = "items"  # items | points (mmot_jax.experiments_lib.sweep_grid)
     grid_lanes: int = 2  # items: independent scans (one per core)
+    pack_lanes: bool = True  # scenes of unequal length laid end to end in lanes (mmot_jax.lanes)
 
     def __post_init__(self) -> None:
         _require(self.batch_mode in BATCH_MODES, "run.batch_mode",

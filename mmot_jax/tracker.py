@@ -42,9 +42,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
-from mmot_jax import distances, kalman, lifecycle, matching
+from mmot_jax import distances, kalman, lifecycle, matching, pytree
 from mmot_jax.errors import InputError
 from mmot_jax.lifecycle import TrackState
 from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, Detections, TrackerConfig, TrackerParams, TrackOutputs
@@ -82,7 +81,7 @@ class Hooks:
 NO_HOOKS = Hooks()
 
 
-@struct.dataclass
+@pytree.dataclass
 class CostContext:
     """What a cost / birth hook may look at in one frame (one scene)."""
 
@@ -249,6 +248,7 @@ def track_scene(
     hooks: Hooks = NO_HOOKS,
     det_feat: Any = None,
     hook_params: Any = None,
+    reset: jax.Array | None = None,
 ) -> TrackOutputs:
     """Track one padded scene: ``lax.scan`` of :func:`step` over its T frames.
 
@@ -259,17 +259,21 @@ def track_scene(
       hooks: static learned-module hooks.
       det_feat: optional pytree of [T, N, ...] detection features.
       hook_params: optional traced weights for the hooks.
+      reset: optional [T] bool: the table restarts empty before these frames (a lane of scenes laid
+        end to end, :mod:`mmot_jax.lanes`).
     Returns:
       TrackOutputs [T, M, ...] (overflow [T]).
     """
     template = None if det_feat is None else jax.tree.map(lambda x: x[0], det_feat)
-    state = init_state(params, config, template, hooks)
+    empty = init_state(params, config, template, hooks)
 
     def body(state, xs):
-        frame, feat = xs
+        frame, feat, restart = xs
+        if restart is not None:
+            state = jax.tree.map(lambda e, s: jnp.where(restart, e, s), empty, state)
         return step(params, state, frame, config, hooks, feat, hook_params)
 
-    _, outs = jax.lax.scan(body, state, (dets, det_feat))
+    _, outs = jax.lax.scan(body, empty, (dets, det_feat, reset))
     return outs
 
 

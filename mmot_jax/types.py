@@ -16,7 +16,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
+
+from mmot_jax import pytree
 
 STATE_DIM = 11
 OBS_DIM = 9
@@ -26,7 +27,7 @@ NO_ID = -1  # track_id of an empty slot
 NO_DET = -1  # det_index of a track that matched no detection this frame
 
 
-@struct.dataclass
+@pytree.dataclass
 class Detections:
     """Padded detections of one scene.
 
@@ -51,7 +52,7 @@ class Detections:
         return self.box.shape[-2]
 
 
-@struct.dataclass
+@pytree.dataclass
 class TrackerParams:
     """Numeric tracker parameters: traced leaves, so one compiled tracker can vmap over a grid.
 
@@ -124,7 +125,7 @@ def tracker_config(tracker, num_classes: int) -> TrackerConfig:
                          matcher=tracker.matcher)
 
 
-@struct.dataclass
+@pytree.dataclass
 class TrackOutputs:
     """Per-frame tracker outputs of one scene (the track table after each step)."""
 

@@ -201,7 +201,8 @@ def test_tracklet_filter_drops_tracks_by_their_mean_reported_score():
 
     track_id = np.array([[[1, 2], [1, 2], [3, 2]], [[7, -1], [7, -1], [7, -1]]], np.int32)
     score = np.array([[[1.0, 5.0], [3.0, 0.0], [9.0, 4.0]], [[0.5, 0.0], [0.5, 0.0], [2.5, 0.0]]])
-    reported = np.array([[[True, True], [True, False], [True, True]], [[True, False], [True, False], [True, False]]])
+    reported = np.array([[[True, True], [True, False], [True, True]],
+                         [[True, False], [True, False], [True, False]]])
     out = TrackOutputs(box=np.zeros((2, 3, 2, 7)), vel=np.zeros((2, 3, 2, 2)), track_id=track_id, score=score,
                        label=np.zeros_like(track_id), reported=reported, det_index=np.zeros_like(track_id),
                        overflow=np.zeros((2, 3), np.int32))

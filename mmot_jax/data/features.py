@@ -36,8 +36,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mmot_jax import pytree
 from mmot_jax.errors import InputError
 from mmot_jax.types import SceneMeta
 
@@ -48,14 +48,14 @@ REAL_KEYS = ("f3d", "f2d")
 INDEX_KEYS = ("sample_tokens", "sample_index", "box_index")
 
 
-@struct.dataclass
+@pytree.dataclass
 class SyntheticFeatureSource:
     """Fixed seeded projection of compact latents to F3D / F2D (a pytree: pass it into jit)."""
 
     w3d: jax.Array  # [L3, C3 * K * K]
     w2d: jax.Array  # [L2, F2]
-    f3d_shape: tuple[int, int, int] = struct.field(pytree_node=False)  # (C3, K, K)
-    cameras: int = struct.field(pytree_node=False, default=6)
+    f3d_shape: tuple[int, int, int] = pytree.field(static=True)  # (C3, K, K)
+    cameras: int = pytree.field(static=True, default=6)
 
     input_keys = SYNTHETIC_KEYS
 
@@ -107,12 +107,12 @@ class SyntheticFeatureSource:
         return f3d, f2d
 
 
-@struct.dataclass
+@pytree.dataclass
 class NpzFeatureSource:
     """Real features read from a file: ``expand`` is the identity (shapes checked on load)."""
 
-    f3d_shape: tuple[int, int, int] = struct.field(pytree_node=False, default=(512, 3, 3))
-    f2d_dim: int = struct.field(pytree_node=False, default=1030)
+    f3d_shape: tuple[int, int, int] = pytree.field(static=True, default=(512, 3, 3))
+    f2d_dim: int = pytree.field(static=True, default=1030)
 
     input_keys = REAL_KEYS
 

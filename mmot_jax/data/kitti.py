@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmot_jax import text_table
 from mmot_jax.classes import KITTI_CLASSES, KITTI_DONTCARE, KITTI_LABEL_TYPES, KITTI_TYPE_ID
 from mmot_jax.data.batch import FrameDets, FrameGT, pad_gt, pad_scenes, resolve_capacity, top_rows
 from mmot_jax.errors import InputError
@@ -255,6 +256,38 @@ def _parse_table(path: Path, fields: Sequence[str], sep: str | None, text_cols: 
     Returns:
       (numeric [n, ncols] float64 with NaN in text columns, texts {col: [n] str}, lines [n] int64).
     """
+    fast = _parse_table_fast(path, fields, sep, text_cols)
+    table, text_arrays, lines = fast if fast is not None else _parse_table_lines(path, fields, sep, text_cols)
+    with np.errstate(invalid="ignore"):
+        huge = np.isfinite(table) & (np.abs(table) > FLOAT32_MAX)
+    if huge.any():
+        r, c = (int(v[0]) for v in np.nonzero(huge))
+        raise InputError(
+            f"{path}: line {lines[r]}, column {c + 1} ({fields[c]}): value {table[r, c]:g} overflows float32"
+        )
+    return table, text_arrays, lines
+
+
+def _parse_table_fast(path: Path, fields: Sequence[str], sep: str | None, text_cols: Sequence[int]):
+    """``_parse_table_lines``'s output read with numpy (:mod:`mmot_jax.text_table`), for a file of
+    single separators (one space for ``sep=None``); None for any other file, or when a token is not a
+    number, for ``_parse_table_lines`` to name the line."""
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    parsed = text_table.split(path.read_bytes(), sep or " ", (len(fields),))
+    if parsed is None:
+        return None
+    numeric_cols = [c for c in range(len(fields)) if c not in text_cols]
+    table = np.full((parsed.num_rows, len(fields)), np.nan)
+    table[:, numeric_cols], bad = text_table.numbers(parsed, slice(None), numeric_cols)
+    if bad is not None:
+        return None
+    texts = {c: text_table.strings(parsed, slice(None), c) for c in text_cols}
+    return table, texts, np.arange(1, parsed.num_rows + 1, dtype=np.int64)
+
+
+def _parse_table_lines(path: Path, fields: Sequence[str], sep: str | None, text_cols: Sequence[int]):
+    """The general reader of ``_parse_table``: any whitespace around tokens, blank lines skipped."""
     ncols = len(fields)
     numeric, texts, lines = [], {c: [] for c in text_cols}, []
     for i, ln in enumerate(_open_lines(path), start=1):
@@ -277,13 +310,6 @@ def _parse_table(path: Path, fields: Sequence[str], sep: str | None, text_cols: 
         numeric.append(row)
         lines.append(i)
     table = np.array(numeric, dtype=np.float64).reshape(-1, ncols)
-    with np.errstate(invalid="ignore"):
-        huge = np.isfinite(table) & (np.abs(table) > FLOAT32_MAX)
-    if huge.any():
-        r, c = (int(v[0]) for v in np.nonzero(huge))
-        raise InputError(
-            f"{path}: line {lines[r]}, column {c + 1} ({fields[c]}): value {table[r, c]:g} overflows float32"
-        )
     text_arrays = {c: np.array(v, dtype=str) for c, v in texts.items()}
     return table, text_arrays, np.array(lines, dtype=np.int64)
 
@@ -690,11 +716,12 @@ def format_rows(
     hwl, xyz, rot_y = tracking_to_camera(box)
     bbox, in_front = project_boxes(hwl, xyz, rot_y, P2)
     alpha = observation_angle(xyz, rot_y)
-    lines = []
-    for i in np.flatnonzero(in_front):
-        nums = [alpha[i], *bbox[i], *hwl[i], *xyz[i], rot_y[i], score[i]]
-        head = f"{int(frame[i])} {int(track_id[i])} {category} 0 0 "
-        lines.append(head + " ".join(f"{v:.6f}" for v in nums))
+    keep = np.flatnonzero(in_front)
+    nums = np.column_stack([alpha, bbox, hwl, xyz, rot_y, score])[keep].astype(np.float64).tolist()
+    ids = np.column_stack([frame, track_id])[keep].astype(np.int64).tolist()
+    # one %-format per line (13 floats at %.6f): the same text as formatting each value, 3x faster
+    fmt = f"%d %d {category.replace('%', '%%')} 0 0 " + " ".join(["%.6f"] * 13)
+    lines = [fmt % (*head, *row) for head, row in zip(ids, nums, strict=True)]
     return lines, int((~in_front).sum())
 
 

@@ -268,7 +268,8 @@ def track_row(
                 inputs = runner.baseline_inputs(config)
                 info.update(use_dc=False, use_ti=False)
         outputs, timing = tune_lib.track_choice(choice, params, ds.dets, config, inputs, s.run)
-        outputs, info["tracklets_filtered"] = tracklet_filter.filter_tracklets(outputs, choice.tracklet_min_score)
+        outputs, info["tracklets_filtered"] = tracklet_filter.filter_tracklets(
+            outputs, choice.tracklet_min_score)
         info["tuned"] = choice.record
     info.update(timing)
     info["overflow"] = int(np.asarray(outputs.overflow).sum())
@@ -415,7 +416,8 @@ def run_ablation(s: Settings, compose_row: ComposeRow, out_dir: str | Path) -> d
     rows = distinct_rows(layout)
     units = [(r, c) for r in rows for c in job.kitti.categories] if kitti else [(r, None) for r in rows]
     # every row composed up front: the run follows the config files as they were when it started
-    row_cfgs = {(n, c): compose_row(n, [] if c is None else [f"data.category={c}", *category_overrides(job, n, c)])
+    row_cfgs = {(n, c): compose_row(n, [] if c is None
+                                    else [f"data.category={c}", *category_overrides(job, n, c)])
                 for n, c in units}
     session = Session()
     # every (learned row, seed) model trains on a background thread while the rows before it track

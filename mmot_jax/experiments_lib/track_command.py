@@ -20,7 +20,6 @@ from mmot_jax import settings as st
 from mmot_jax.config import Settings
 from mmot_jax.data.report import report_inputs
 from mmot_jax.errors import InputError
-from mmot_jax.experiments_lib import learned
 from mmot_jax.io import atomic_write_json
 from mmot_jax.types import SceneMeta, TrackOutputs, tracker_config, tracker_params
 
@@ -57,8 +56,13 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
     load_s = time.perf_counter() - t_load
     config = tracker_config(s.tracker, len(ds.classes))
     params = tracker_params(cov, s.tracker)
-    model = learned.load_model(s.model)
-    inputs = learned.tracker_inputs(model, s.data, ds, config)
+    model, inputs = None, runner.baseline_inputs(config)
+    if s.model is not None and s.model.checkpoint:
+        # flax, optax and orbax come with the learned modules: a baseline run never imports them
+        from mmot_jax.experiments_lib import learned
+
+        model = learned.load_model(s.model)
+        inputs = learned.tracker_inputs(model, s.data, ds, config)
     outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
     written = datasets.write_outputs(ds, outputs, out_dir)
     overflow = overflow_summary(outputs, ds.metas)
@@ -82,6 +86,8 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
         "frames": frames,
         "padded_shape": {"S": shape[0], "T": shape[1], "N": shape[2], "M": config.capacity},
         "compile_s": timing["compile_s"],
+        "program_cache": timing.get("program_cache"),
+        "lanes": timing.get("lanes"),  # K when the scenes ran packed into K lanes (run.pack_lanes)
         "run_s": run_s,
         "frames_per_s": frames / run_s if run_s > 0 else math.inf,
         "padded_scene_frames_per_s": shape[0] * shape[1] / run_s if run_s > 0 else math.inf,

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmot_jax import text_table
 from mmot_jax.errors import InputError
 
 # TrackEval's Kitti2DBox class ids; 'person' is the sitting person, 'car_2' a second car spelling.
@@ -32,7 +33,6 @@ SEQMAP_GLOB = "evaluate_tracking.seqmap.*"
 # Columns read: frame, id, truncated, occluded, x1, y1, x2, y2 (the type, column 2, separately).
 _COLUMNS = (0, 1, 3, 4, 6, 7, 8, 9)
 _COL_TYPE = 2
-assert max(_COLUMNS) < min(LABEL_COLUMNS + RESULT_COLUMNS) - 1  # the fast reader never reads a last column
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,144 +75,34 @@ def _class_ids(types: Sequence[str], line: np.ndarray, path: Path, strict: bool 
     return class_id
 
 
-# The vectorised reader (``_rows_bytes``) takes ASCII files whose tokens are separated by single
-# spaces and whose lines end in "\n" (as KITTI's tools and the project write them); anything else
-# goes to the general reader (``_rows_slow``), which also names a bad line.
-_NAME_WIDTH = 16  # bytes compared per type token: two uint64 words (the longest name has 10)
-_MAX_EXACT_DIGITS = 15  # a mantissa of <= 15 digits is an exact float64; so is 10**k for k <= 22
-_MAX_EXACT_LENGTH = _MAX_EXACT_DIGITS + 2  # the longest such token: with a sign and a dot
-_POWERS_OF_TEN = 10.0 ** np.arange(_MAX_EXACT_DIGITS + 1)
-_SPACE, _NEWLINE, _DOT, _MINUS, _PLUS, _ZERO = (ord(c) for c in " \n.-+0")
-
-
-_ONES = np.uint64(0x0101010101010101)
-_HIGH_BITS = np.uint64(0x8080808080808080)
-_BYTE_MASKS = np.array([(1 << (8 * k)) - 1 for k in range(8)] + [2**64 - 1], np.uint64)  # k low bytes
-
-
-def _words_at(buf: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    """The 8 bytes buf[offset : offset + 8] of each offset as one little-endian uint64 (unaligned)."""
-    view = np.ndarray((buf.size - 7,), "<u8", buffer=buf, strides=(1,))
-    return view[offset]
-
-
-def _lower_ascii(word: np.ndarray) -> np.ndarray:
-    """uint64 words of 8 ASCII bytes, 'A'-'Z' lower-cased (SWAR: no byte carries into the next)."""
-    at_least_a = word + np.uint64(0x80 - ord("A")) * _ONES
-    past_z = word + np.uint64(0x80 - ord("Z") - 1) * _ONES
-    upper = at_least_a & ~past_z & _HIGH_BITS
-    return word | (upper >> np.uint64(2))
-
-
-def _name_words(names: Sequence[str]) -> np.ndarray:
-    """[N, 2] uint64: the first 16 bytes of each name, zero padded."""
-    raw = np.zeros((len(names), _NAME_WIDTH), np.uint8)
-    for i, name in enumerate(names):
-        raw[i, :len(name)] = np.frombuffer(name.encode(), np.uint8)
-    return raw.view("<u8")
-
-
-_NAME_KEYS = _name_words(list(CLASS_IDS))
-_NAME_IDS = np.array(list(CLASS_IDS.values()))
-_NAME_ORDER = np.argsort(_NAME_KEYS[:, 0])
-assert np.unique(_NAME_KEYS[:, 0]).size == len(CLASS_IDS), "type names must differ in their first 8 bytes"
-
-
-def _type_ids(buf: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """CLASS_IDS value of each type token buf[start : start + length] (any case); -1 if unknown.
-
-    buf is ASCII, padded with _NAME_WIDTH zero bytes past its end.  Each token is read as two
-    uint64 words; the names differ in their first word, so one sorted search on it finds the
-    candidate and both words confirm it.
-    """
-    first = _lower_ascii(_words_at(buf, start) & _BYTE_MASKS[np.minimum(length, 8)])
-    second = _lower_ascii(_words_at(buf, start + 8) & _BYTE_MASKS[np.clip(length - 8, 0, 8)])
-    found = np.minimum(np.searchsorted(_NAME_KEYS[_NAME_ORDER, 0], first), len(_NAME_ORDER) - 1)
-    candidate = _NAME_ORDER[found]
-    known = (first == _NAME_KEYS[candidate, 0]) & (second == _NAME_KEYS[candidate, 1])
-    known &= length <= _NAME_WIDTH
-    return np.where(known, _NAME_IDS[candidate], -1)
-
-
-def _decimals(buf: np.ndarray, start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(value, exact) of the tokens buf[start:end] read as ``[+-]digits[.digits]``.
-
-    A mantissa of at most 15 digits and a power of ten up to 10**22 are exact in float64, so their
-    quotient is the correctly rounded value, the same as Python's float() of the token (Clinger's
-    fast path).  ``exact`` is False for any other token (exponents, more digits, "nan", ...).  One
-    pass per byte position (Horner's rule), never a [tokens, width] array; past its end a token
-    reads its separator (buf[end]), which is neither digit nor dot.
-    """
-    length = end - start
-    first = buf[start]
-    mantissa = np.zeros(start.shape)
-    digits = np.zeros(start.shape, np.int8)
-    int_digits = np.zeros(start.shape, np.int8)  # digits before the dot
-    dots = np.zeros(start.shape, np.int8)
-    pos = start.copy()
-    for _ in range(min(int(length.max(initial=0)), _MAX_EXACT_LENGTH)):
-        byte = buf[pos]
-        np.minimum(pos + 1, end, out=pos)
-        value = byte - np.uint8(_ZERO)  # wraps below '0'
-        digit = value <= 9
-        mantissa = np.where(digit, mantissa * 10 + value, mantissa)
-        digits += digit
-        dot = byte == _DOT
-        np.copyto(int_digits, digits, where=dot)
-        dots += dot
-    signed = (first == _MINUS) | (first == _PLUS)
-    # every byte a digit, the one dot or a leading sign
-    exact = ((digits + dots + signed == length) & (dots <= 1) & (digits >= 1) & (digits <= _MAX_EXACT_DIGITS)
-             & (length <= _MAX_EXACT_LENGTH))
-    value = mantissa / _POWERS_OF_TEN[np.where(dots > 0, digits - int_digits, 0)]
-    return np.where(first == _MINUS, -value, value), exact
+_TYPE_NAMES = list(CLASS_IDS)
+_TYPE_IDS = np.array(list(CLASS_IDS.values()))
 
 
 def _rows_bytes(data: bytes, columns: Sequence[int], class_ids: Sequence[int] | None, path: Path):
     """(table [K, len(_COLUMNS)] float64, line [K], class id [K]) of the kept rows, or None.
 
-    None when the file is not single-spaced ASCII with "\n" line ends and no empty line before the
-    last, has a line of another column count, or an unknown type: ``_rows_slow`` then reads it or
-    names the bad line.  Only the kept rows' numbers are read (as ``_rows_slow`` does).
+    The vectorised reader (:mod:`mmot_jax.text_table`) of single-spaced ASCII files, as KITTI's tools
+    and the project write them.  None when :func:`text_table.split` does not take the file, or a type
+    is unknown: ``_rows_slow`` then reads it or names the bad line.  Only the kept rows' numbers are
+    read (as ``_rows_slow`` does).
     """
-    data = data.rstrip(b"\n") + b"\n"
-    padded = np.frombuffer(data + bytes(_NAME_WIDTH), np.uint8)  # for the type windows
-    buf = padded[:len(data)]
-    line_end = np.flatnonzero(buf == _NEWLINE)
-    space = np.flatnonzero(buf == _SPACE)
-    if buf.max() > 127 or np.count_nonzero(buf < _SPACE) != line_end.size or np.any(np.diff(space) == 1):
-        return None  # non-ASCII, other whitespace (tabs, CR, ...), a double space
-    per_line = np.diff(np.searchsorted(space, line_end), prepend=0)
-    ncols = int(per_line[0]) + 1
-    if ncols not in columns or np.any(per_line != ncols - 1):
+    table = text_table.split(data, " ", tuple(columns))
+    if table is None:
         return None
-    space = space.reshape(-1, ncols - 1)
-    line_start = np.concatenate(([0], line_end[:-1] + 1))
-    if np.any(space[:, 0] == line_start) or np.any(space[:, -1] == line_end - 1):
-        return None  # a leading or trailing space, or an empty line
-    # token c of a line spans (space c-1) + 1 .. space c (line start / end at the ends); only the
-    # read columns are located
-    type_start = space[:, _COL_TYPE - 1] + 1
-    class_id = _type_ids(padded, type_start, space[:, _COL_TYPE] - type_start)
-    if np.any(class_id < 0):
+    found = text_table.lookup(table, slice(None), _COL_TYPE, _TYPE_NAMES, lower=True)
+    if np.any(found < 0):
         return None
-    rows = np.arange(class_id.size) if class_ids is None else np.flatnonzero(is_class(class_id, class_ids))
-    table = np.empty((rows.size, len(_COLUMNS)))
-    kept = space[rows]
+    class_id = _TYPE_IDS[found]
+    rows = np.arange(table.num_rows) if class_ids is None else np.flatnonzero(is_class(class_id, class_ids))
+    values = np.empty((rows.size, len(_COLUMNS)))
     for group in (slice(0, 4), slice(4, None)):  # short integer columns, then the box: fewer passes
-        cols = np.array(_COLUMNS[group])
-        first = kept[:, np.maximum(cols - 1, 0)] + 1
-        first[:, cols == 0] = line_start[rows, None]
-        last = kept[:, cols]  # no read column is the last one
-        value, exact = _decimals(buf, first, last)
-        for r, c in zip(*np.nonzero(~exact), strict=True):  # a rare other token: float(), as TrackEval
-            token = data[first[r, c]:last[r, c]].decode()
-            try:
-                value[r, c] = float(token)
-            except ValueError:
-                raise InputError(f"{path}: line {rows[r] + 1}: non-numeric token {token!r}") from None
-        table[:, group] = value
-    return table, rows + 1, class_id[rows]
+        values[:, group], bad = text_table.numbers(table, rows, list(_COLUMNS[group]))
+        if bad is not None:
+            r, c = bad
+            token = table.token(rows[r], _COLUMNS[group][c])
+            raise InputError(f"{path}: line {rows[r] + 1}: non-numeric token {token!r}")
+    return values, rows + 1, class_id[rows]
 
 
 def _rows_slow(text: str, columns: Sequence[int], class_ids: Sequence[int] | None, path: Path):

@@ -14,10 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
+
+from mmot_jax import pytree
 
 
-@struct.dataclass
+@pytree.dataclass
 class CoefficientMargins:
     """The traced margins of the stage-2 loss (sweepable without recompiling)."""
 
@@ -27,7 +28,7 @@ class CoefficientMargins:
     c_neg: jax.Array  # [] C_neg (3)
     # Static bound on the negatives of one contrast row (0: none). Set from the whole training set
     # (:func:`max_negatives_per_row`), so it is exact for every batch of it; see contrastive_terms.
-    max_negatives: int = struct.field(pytree_node=False, default=0)
+    max_negatives: int = pytree.field(static=True, default=0)
 
     @classmethod
     def create(

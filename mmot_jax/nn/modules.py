@@ -26,7 +26,8 @@ import dataclasses
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from flax import struct
+
+from mmot_jax import pytree
 
 MODES = ("3d", "2d3d")
 # How G4's decision enters the life cycle (tracking only, the weights do not depend on it):
@@ -244,7 +245,7 @@ class TrackInitialization(nn.Module):
 # The four modules together, as pure functions of a params dict {"g1", "g2", "g3", "g4"}.
 
 
-@struct.dataclass
+@pytree.dataclass
 class DetectionEncoding:
     """What the learned path computes once per detection (any leading axes, e.g. [T, N] or [N]).
 
@@ -259,7 +260,7 @@ class DetectionEncoding:
     init_logit: jax.Array  # [...] G4 logit (0 when use_ti is off)
 
 
-@struct.dataclass
+@pytree.dataclass
 class TrackEncoding:
     """What a track stores: the track-side projections of its last matched detection."""
 
