@@ -169,20 +169,30 @@ def agreement(a: TrackOutputs, b: TrackOutputs, frame_valid: np.ndarray, box_ato
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``--kitti-car-val``: load KITTI Car val and track it per track (the end-to-end reference command)."""
+    """Load a split and track it per track (the end-to-end reference command): ``--kitti-car-val``, or
+    ``--world PRESET`` (a synthetic world's val split, PT-2020 covariances, capacity ``--capacity``)."""
     parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("--kitti-car-val", action="store_true", required=True)
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--kitti-car-val", action="store_true")
+    which.add_argument("--world", help="world preset of conf/data (small, medium, ...)")
+    parser.add_argument("--capacity", type=int, default=256, help="track slots M (--world)")
     parser.add_argument("--form", choices=FORMS, default="per_track")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import workloads as w
 
-    loaded = w.kitti_car_val()
-    if loaded is None:
-        raise SystemExit("KITTI data not found (set MMOT_KITTI_ROOT)")
-    dets, info = loaded
+    if args.world:
+        dets, info, classes = w.world_val(args.world)
+        params = w.nuscenes_params(classes=classes, dtype=np.float64)
+        config = w.config_for(args.capacity, len(classes))
+    else:
+        loaded = w.kitti_car_val()
+        if loaded is None:
+            raise SystemExit("KITTI data not found (set MMOT_KITTI_ROOT)")
+        dets, info = loaded
+        params, config = w.kitti_params(np.float64), w.config_for(64, num_classes=3)
     t0 = time.perf_counter()
-    track_batch(w.kitti_params(np.float64), dets, w.config_for(64, num_classes=3), args.form)
+    track_batch(params, dets, config, args.form)
     print(f"tracked {info['real_frames']} frames in {time.perf_counter() - t0:.2f} s")
 
 

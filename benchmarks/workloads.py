@@ -252,6 +252,24 @@ def kitti_car_val(root: str | Path | None = None) -> tuple[Detections, dict] | N
     return dets, info
 
 
+def world_val(preset: str) -> tuple[Detections, dict, tuple[str, ...]]:
+    """The val split of a synthetic world preset (conf/data/<preset>.yaml) as ``track.py data=<preset>
+    data.split=val`` loads it: (dets with NumPy leaves [S, T, N, ...], info, class names)."""
+    from omegaconf import OmegaConf
+
+    from mmot_jax import config, datasets
+
+    node = OmegaConf.load(Path(__file__).resolve().parents[1] / "conf" / "data" / f"{preset}.yaml")
+    node.pop("defaults", None)
+    node.split = "val"
+    ds = datasets.load_data(config.data_settings(node))
+    dets = Detections(**{f.name: np.asarray(getattr(ds.dets, f.name)) for f in dataclasses.fields(ds.dets)})
+    counts = dets.valid.sum(-1)[dets.frame_valid]
+    info = {"scenes": len(ds.metas), "real_frames": int(dets.frame_valid.sum()),
+            "dets_per_frame_mean": float(counts.mean()), "dets_per_frame_max": int(counts.max())}
+    return dets, info, tuple(ds.classes)
+
+
 def scene_slice(dets: Detections, start: int, stop: int) -> Detections:
     """Scenes ``start:stop`` of a batch (NumPy or jnp leaves)."""
     import jax
