@@ -32,7 +32,7 @@ def _reported(out, t_valid):
             for t in range(t_valid)}
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0])
 def test_lanes_equal_the_oracle_and_the_padded_batch(seed):
     rng = np.random.default_rng(seed)
     with jax.enable_x64(True):

@@ -57,11 +57,15 @@ def test_every_key_part_changes_the_program(programs):
     params, dets = _batch()
     config = TrackerConfig(capacity=M, num_classes=C)
     _track(params, dets, config)
-    _track(params, dets, TrackerConfig(capacity=M + 1, num_classes=C))  # static config
-    _track(params, jax.tree.map(lambda x: x[:2], dets), config)  # shapes
-    assert len(list(programs.iterdir())) == 3
+    _track(params, dets, TrackerConfig(capacity=M + 1, num_classes=C))  # static config: a second program
+    assert len(list(programs.iterdir())) == 2
     args = (params, dets)
-    assert program_cache.program_key("a", args) != program_cache.program_key("b", args)
+    key = program_cache.program_key("a", args)
+    assert key != program_cache.program_key("b", args)  # the caller's description
+    assert key != program_cache.program_key("a", (params, jax.tree.map(lambda x: x[:2], dets)))  # shapes
+    assert key != program_cache.program_key("a", (params, jax.tree.map(lambda x: x.astype(jnp.float16)
+                                                                       if x.dtype == jnp.float32 else x,
+                                                                       dets)))  # dtypes
 
 
 def test_a_damaged_program_is_traced_again(programs):
