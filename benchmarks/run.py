@@ -97,16 +97,37 @@ def _jax_tracker(cfg):
     return jax.jit(lambda p, d: tracker.track_batch(p, d, cfg))
 
 
-def _time_jax(cfg, params, dets, repeats):
-    """Compile + steady-state timing of the JAX tracker; returns the timing dict (``out`` as NumPy)."""
+def _jax_lanes_tracker(cfg):
+    """jit of the tracker over packed lanes (``track.py``'s layout for scenes of unequal length)."""
+    import jax
+
+    from mmot_jax import tracker
+
+    return jax.jit(lambda p, d, r: jax.vmap(lambda dd, rr: tracker.track_scene(p, dd, cfg, reset=rr))(d, r))
+
+
+def _time_jax(cfg, params, dets, repeats, pack: bool = False):
+    """Compile + steady-state timing of the JAX tracker; returns the timing dict (``out`` as NumPy, in
+    the scene layout). ``pack``: scenes of unequal length run packed into lanes (:mod:`mmot_jax.lanes`,
+    ``run.pack_lanes`` of track.py), ``lanes`` = K in the result."""
     import jax
     import numpy as np
     import workloads as w
 
-    fn = _jax_tracker(cfg)
-    pj, dj = w.to_device(params), w.to_device(dets)
-    t = common.time_jitted(fn, (pj, dj), repeats=repeats)
-    t["out"] = jax.tree.map(np.asarray, t["out"])
+    from mmot_jax import lanes
+
+    pj = w.to_device(params)
+    layout = lanes.plan(np.asarray(dets.frame_valid)) if pack else None
+    if layout is not None and layout.saves_frames:
+        lane_dets, reset = lanes.pack(dets, layout)
+        t = common.time_jitted(_jax_lanes_tracker(cfg), (pj, w.to_device(lane_dets), w.to_device(reset)),
+                               repeats=repeats)
+        t["out"] = lanes.unpack(jax.tree.map(np.asarray, t["out"]), layout)
+        t["lanes"] = layout.num_lanes
+    else:
+        t = common.time_jitted(_jax_tracker(cfg), (pj, w.to_device(dets)), repeats=repeats)
+        t["out"] = jax.tree.map(np.asarray, t["out"])
+        t["lanes"] = None
     t["memory"] = _memory(t["compiled"])
     return t
 
@@ -130,7 +151,7 @@ def _assert_agree(name: str, agree: dict) -> None:
 
 
 def _side_by_side(ctx: Ctx, group: str, params, dets, cfg, info: dict, numpy_scenes: int,
-                  per_track_scenes: int) -> Iterator[dict]:
+                  per_track_scenes: int, pack: bool = False) -> Iterator[dict]:
     """JAX vs the vectorised NumPy tracker vs the per-track oracle on the same detections and params."""
     import numpy as np
     import numpy_vectorised
@@ -138,7 +159,7 @@ def _side_by_side(ctx: Ctx, group: str, params, dets, cfg, info: dict, numpy_sce
     import workloads as w
 
     s = ctx.sizes
-    jx = _time_jax(cfg, params, dets, s.repeats)
+    jx = _time_jax(cfg, params, dets, s.repeats, pack)
     frames = w.valid_frames(dets)
     jax_fps = frames / jx["steady_s"]
     shape = dict(S=int(dets.box.shape[0]), T=int(dets.box.shape[1]), N=int(dets.box.shape[2]), M=cfg.capacity)
@@ -163,7 +184,7 @@ def _side_by_side(ctx: Ctx, group: str, params, dets, cfg, info: dict, numpy_sce
         ratio_vs_numpy_vectorised=jax_fps / np_fps, steady_s=jx["steady_s"], frames=frames, device=dev,
         dtype="float32", **shape, **info, overflow=int(np.asarray(jx["out"].overflow).sum()),
         device_bytes_per_scene=sum(mem.values()) / shape["S"] if mem else None,
-        box_max_abs_vs_per_track=agree_pt["box_max_abs"])
+        box_max_abs_vs_per_track=agree_pt["box_max_abs"], lanes=jx["lanes"])
     yield common.record(
         f"{group}/numpy_vectorised", np_fps, 0.0, reference="jax_f32 (same run)", ratio=np_fps / jax_fps,
         steady_s=t_np["steady_s"], frames=w.valid_frames(sub_np), device="cpu:numpy", dtype="float64",
@@ -204,8 +225,9 @@ def suite_kitti_car(ctx: Ctx) -> Iterator[dict]:
     # Quick mode: the NumPy and per-track trackers see the first two sequences only (their rates do
     # not depend on how many sequences run); the full run sends all 11 through every tracker.
     sub = s_n if ctx.mode == "full" else min(2, s_n)
+    # packed into lanes as track.py runs them (run.pack_lanes: 4 lanes of 1,059 frames for val)
     yield from _side_by_side(ctx, "kitti_car", w.kitti_params(), dets, w.config_for(64, num_classes=3), info,
-                             sub, sub)
+                             sub, sub, pack=True)
 
 
 def _scaling_point(ctx: Ctx, group: str, s_n: int, n: int, m: int, **extra) -> dict:
