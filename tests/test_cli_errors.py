@@ -486,8 +486,10 @@ def test_sigint_during_track_is_one_line_exit_130(tmp_path, after_s):
 
 
 def test_sigint_during_track_with_the_compilation_cache(tmp_path):
+    # with the caches warm (compiled and traced programs, the covariance estimate) the whole task takes
+    # ~1-2 s: 0.5 s after it starts lands in the loading / program loading
     run_dir = tmp_path / "run"
-    proc = interrupt([str(EXP / "track.py"), "data=tiny"], run_dir, 3.0)
+    proc = interrupt([str(EXP / "track.py"), "data=tiny"], run_dir, 0.5)
     if proc.returncode == 0:
         pytest.skip("the run finished before the signal")
     line = check_interrupted(proc, run_dir)
