@@ -29,6 +29,8 @@ from pathlib import Path
 
 import jax
 
+from mmot_jax.errors import InputError
+
 ENV_SWITCH = "MMOT_JAX_CACHE"
 FAST_COMPILE_ENV = "MMOT_XLA_FAST_COMPILE"
 FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
@@ -74,6 +76,8 @@ def enable(path: str | os.PathLike | None = "default") -> Path | None:
         ``MMOT_XLA_FAST_COMPILE=1`` adds the fast-compile XLA flag (module docstring).
     Returns:
       The cache folder in use, or None when the cache stays off.
+    Raises:
+      InputError: the folder cannot be created (e.g. MMOT_CACHE names a file).
     """
     if os.environ.get(FAST_COMPILE_ENV, "").strip().lower() in ("1", "true", "on"):
         flags = os.environ.get("XLA_FLAGS", "")
@@ -88,7 +92,11 @@ def enable(path: str | os.PathLike | None = "default") -> Path | None:
     if path is None or str(path).strip().lower() in OFF_VALUES:
         return None
     folder = Path(path).expanduser().resolve()
-    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # a user's MMOT_CACHE / MMOT_JAX_CACHE / jax_cache: one line, not a traceback
+        raise InputError(f"compilation cache: cannot use {folder} ({err.strerror}); point MMOT_CACHE or "
+                         f"MMOT_JAX_CACHE at a writable folder, or set MMOT_JAX_CACHE=off") from None
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # cache every program, however fast it compiled (the default skips those under 1 s)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import pickle
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -65,5 +66,10 @@ def load(kind: str, name: str) -> Any | None:
 def save(kind: str, name: str, value: Any) -> None:
     """Keep ``value`` (picklable) for :func:`load`; nothing when the caches are off."""
     where = folder(kind)
-    if where is not None:
+    if where is None:
+        return
+    try:
         atomic_write_bytes(where / f"{name}.pkl", pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
+    except OSError as err:  # a read-only or full cache folder: the result is only not kept
+        warnings.warn(f"derived cache: could not write {where / name}.pkl ({err}); computed again next time",
+                      stacklevel=2)

@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -97,7 +98,10 @@ def compile_program(fn: Callable, key: str | None, *args: Any) -> tuple[Any, dic
         except Exception:  # noqa: BLE001 - e.g. a host callback: not exportable, compiled directly
             compiled = jax.jit(fn).lower(*args).compile()
             return compiled, {"compile_s": time.perf_counter() - t0, "program_cache": "unsupported"}
-        folder.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, bytes(exported.serialize()))
+        try:
+            atomic_write_bytes(path, bytes(exported.serialize()))
+        except OSError as err:  # a read-only or full cache folder: this run is not kept, and says so
+            warnings.warn(f"program cache: could not write {path} ({err}); the next run traces again",
+                          stacklevel=2)
     compiled = jax.jit(exported.call).lower(*args).compile()
     return compiled, {"compile_s": time.perf_counter() - t0, "program_cache": status}

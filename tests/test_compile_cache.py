@@ -48,3 +48,17 @@ def test_off_switches(tmp_path):
     assert _run("null")["folder"] is None  # a conf's ``jax_cache: null`` arrives as None / "null"
     moved = _run(str(tmp_path / "a"), MMOT_JAX_CACHE=str(tmp_path / "b"))
     assert moved["folder"] == str((tmp_path / "b").resolve())
+
+
+def test_an_unusable_cache_folder_is_one_line_exit_2(tmp_path):
+    """MMOT_CACHE naming a file: the command says so in one line (no traceback) and exits 2."""
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("")
+    base = {k: v for k, v in os.environ.items() if k != "MMOT_JAX_CACHE"}
+    proc = subprocess.run([sys.executable, str(REPO / "experiments" / "track.py"), "data=tiny",
+                           f"hydra.run.dir={tmp_path / 'run'}"], capture_output=True, text=True, cwd=REPO,
+                          env={**base, "JAX_PLATFORMS": "cpu", "MMOT_CACHE": str(not_a_folder)}, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "compilation cache: cannot use" in lines[0] and str(not_a_folder) in lines[0]

@@ -116,3 +116,23 @@ def covariance_source_settings():
     node = group_node("covariance", "estimate")
     node.fallback = group_node("covariance", "pt2020")
     return config.covariance_settings(node)
+
+
+def test_an_unwritable_cache_folder_warns_and_the_run_goes_on(programs, tmp_path, monkeypatch):
+    def refuse(path, data):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(program_cache, "atomic_write_bytes", refuse)
+    monkeypatch.setattr(derived_cache, "atomic_write_bytes", refuse)
+    monkeypatch.setattr(derived_cache, "folder", lambda kind: tmp_path / kind)
+    params, dets = _batch()
+    config = TrackerConfig(capacity=M, num_classes=C)
+    with pytest.warns(UserWarning, match="program cache: could not write"):
+        out, info = _track(params, dets, config)
+    assert info["program_cache"] == "miss" and not programs.exists()
+    direct = jax.jit(lambda p, d: tracker_batch(p, d, config))(params, dets)
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(direct), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))
+    with pytest.warns(UserWarning, match="derived cache: could not write"):
+        derived_cache.save("covariance", "x", {"a": 1})
+    assert derived_cache.load("covariance", "x") is None
