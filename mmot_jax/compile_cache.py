@@ -111,6 +111,13 @@ def cache_dir() -> Path | None:
     return _STATE["dir"]
 
 
+def sibling_dir(name: str) -> Path | None:
+    """``<cache folder>/../<name>``: where the project's other caches live (traced programs, derived
+    results), on and off with this one; None when it is off."""
+    folder = cache_dir()
+    return None if folder is None else folder.parent / name
+
+
 def counts() -> dict[str, float]:
     """Cache events of this process so far: {"hits", "misses", "requests", "saved_s"}."""
     return {

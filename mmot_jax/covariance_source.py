@@ -70,13 +70,12 @@ def resolve(
         if name is not None:
             derived_cache.save("covariance", name, (cov, info))
         return cov, info
+    if not isinstance(settings, st.LearnedCovariance):
+        raise InputError(f"covariance: unknown source {settings!r}")
     train = training_split(data, classes, f"covariance={settings.source}")
-    if isinstance(settings, st.LearnedCovariance):
-        if train is None:
-            raise InputError("covariance=learned needs a training split "
-                             "(data.train_detections / data.train_gt)")
-        return covariance_learn.fit_on(train, settings, data.has_velocity)
-    raise InputError(f"covariance: unknown source {settings!r}")
+    if train is None:
+        raise InputError("covariance=learned needs a training split (data.train_detections / data.train_gt)")
+    return covariance_learn.fit_on(train, settings, data.has_velocity)
 
 
 def _estimate(settings: st.EstimateCovariance, data: st.DataSettings, classes: tuple[str, ...]):

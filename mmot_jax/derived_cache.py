@@ -26,8 +26,8 @@ from mmot_jax.io import atomic_write_bytes
 
 def folder(kind: str) -> Path | None:
     """``<compilation cache>/../derived/<kind>``, or None when the caches are off."""
-    base = compile_cache.cache_dir()
-    return None if base is None else base.parent / "derived" / kind
+    base = compile_cache.sibling_dir("derived")
+    return None if base is None else base / kind
 
 
 def file_identities(paths: Iterable[str | os.PathLike]) -> list[list]:

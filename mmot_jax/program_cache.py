@@ -49,8 +49,7 @@ def source_fingerprint() -> str:
 
 def program_dir() -> Path | None:
     """``<compilation cache>/../programs``, or None when the compilation cache is off."""
-    folder = compile_cache.cache_dir()
-    return None if folder is None else folder.parent / "programs"
+    return compile_cache.sibling_dir("programs")
 
 
 def program_key(key: str, args: tuple) -> str:

@@ -124,18 +124,19 @@ def batched(inputs: TrackerInputs, run: RunSettings) -> Callable:
 
 def compile_timed(fn: Callable, *args: Any) -> tuple[Any, float]:
     """(the jit-compiled ``fn`` for ``args``, seconds to lower and compile it)."""
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    return compiled, time.perf_counter() - t0
+    compiled, info = program_cache.compile_program(fn, None, *args)
+    return compiled, info["compile_s"]
 
 
-def timed_call(fn: Callable, *args: Any) -> tuple[Any, dict[str, float]]:
-    """Compile ``fn`` for ``args`` and run it once: (outputs as NumPy, {"compile_s", "run_s"})."""
-    compiled, compile_s = compile_timed(fn, *args)
+def timed_call(fn: Callable, *args: Any, key: str | None = None) -> tuple[Any, dict]:
+    """Compile ``fn`` for ``args`` (through the traced-program cache when ``key`` describes ``fn``,
+    :func:`mmot_jax.program_cache.compile_program`) and run it once: (outputs as NumPy,
+    {"compile_s", "run_s", "program_cache"})."""
+    compiled, timing = program_cache.compile_program(fn, key, *args)
     t0 = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
-    run_s = time.perf_counter() - t0
-    return jax.device_get(out), {"compile_s": compile_s, "run_s": run_s}
+    timing["run_s"] = time.perf_counter() - t0
+    return jax.device_get(out), timing
 
 
 def track(
@@ -161,13 +162,8 @@ def track(
                             dataclasses.replace(run, pack_lanes=False))
         return lanes.unpack(out, layout), {**timing, "lanes": layout.num_lanes}
     dets = jax.tree.map(jnp.asarray, dets)
-    args = (params, dets, inputs.scene_aux, inputs.shared_aux)
     key = None if inputs.key is None else f"runner.batched {inputs.key} chunk={scene_chunk(inputs, run)}"
-    compiled, timing = program_cache.compile_program(batched(inputs, run), key, *args)
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(compiled(*args))
-    timing["run_s"] = time.perf_counter() - t0
-    return jax.device_get(out), timing
+    return timed_call(batched(inputs, run), params, dets, inputs.scene_aux, inputs.shared_aux, key=key)
 
 
 def device_name() -> str:

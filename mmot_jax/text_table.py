@@ -157,13 +157,13 @@ def _lower_ascii(word: np.ndarray) -> np.ndarray:
     return word | (upper >> np.uint64(2))
 
 
-def name_words(buf: np.ndarray, start: np.ndarray, end: np.ndarray, lower: bool) -> np.ndarray:
-    """[..., 2] uint64: the first 16 bytes of each token buf[start:end], zero padded (lower-cased when
-    ``lower``); buf is padded with NAME_WIDTH bytes.  Tokens longer than 16 bytes: see :func:`lookup`."""
+def name_words(buf: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """[..., 2] uint64: the first 16 bytes of each token buf[start:end], zero padded and lower-cased;
+    buf is padded with NAME_WIDTH bytes.  Tokens longer than 16 bytes: see :func:`lookup`."""
     length = end - start
     words = np.stack([_words_at(buf, start) & _BYTE_MASKS[np.clip(length, 0, 8)],
                       _words_at(buf, start + 8) & _BYTE_MASKS[np.clip(length - 8, 0, 8)]], axis=-1)
-    return _lower_ascii(words) if lower else words
+    return _lower_ascii(words)
 
 
 def names_as_words(names: list[str]) -> np.ndarray:
@@ -174,17 +174,17 @@ def names_as_words(names: list[str]) -> np.ndarray:
     return raw.view("<u8")
 
 
-def lookup(table: Table, rows: np.ndarray | slice, col: int, names: list[str], lower: bool) -> np.ndarray:
-    """Index into ``names`` of each token of column ``col`` (-1: not one of them).
+def lookup(table: Table, rows: np.ndarray | slice, col: int, names: list[str]) -> np.ndarray:
+    """Index into ``names`` of each token of column ``col``, in any case (-1: not one of them).
 
     The names must differ in their first 8 bytes: one sorted search on that word finds the candidate
     and both words confirm it (names longer than 16 bytes are never found).
     """
-    keys = names_as_words([n.lower() for n in names] if lower else names)
+    keys = names_as_words([n.lower() for n in names])
     assert np.unique(keys[:, 0]).size == len(names), "names must differ in their first 8 bytes"
     order = np.argsort(keys[:, 0])
     start, end = (b[:, 0] for b in table.bounds(rows, [col]))
-    words = name_words(table.buf, start, end, lower)
+    words = name_words(table.buf, start, end)
     candidate = order[np.minimum(np.searchsorted(keys[order, 0], words[:, 0]), len(names) - 1)]
     known = np.all(words == keys[candidate], axis=1) & (end - start <= NAME_WIDTH)
     return np.where(known, candidate, -1)

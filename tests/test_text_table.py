@@ -74,7 +74,7 @@ def test_lookup_is_case_insensitive_and_exact():
     names = ["car", "pedestrian", "car_2", "dontcare"]
     tokens = ["Car", "PEDESTRIAN", "car_2", "DontCare", "cars", "ca", "pedestrians", "Car_2", "car@2"]
     table = text_table.split("".join(f"0 {t} 1\n" for t in tokens).encode(), " ", (3,))
-    found = text_table.lookup(table, slice(None), 1, names, lower=True)
+    found = text_table.lookup(table, slice(None), 1, names)
     expected = [names.index(t.lower()) if t.lower() in names else -1 for t in tokens]
     np.testing.assert_array_equal(found, expected)
     np.testing.assert_array_equal(text_table.strings(table, slice(None), 1), tokens)

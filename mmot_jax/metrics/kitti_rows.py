@@ -62,13 +62,11 @@ def is_class(class_id: np.ndarray, class_ids: Sequence[int]) -> np.ndarray:
     return table[class_id]
 
 
-def _class_ids(types: Sequence[str], line: np.ndarray, path: Path, strict: bool = True) -> np.ndarray | None:
-    """``CLASS_IDS`` of type tokens (any case); if one is unknown: InputError naming its line, or None."""
+def _class_ids(types: Sequence[str], line: np.ndarray, path: Path) -> np.ndarray:
+    """``CLASS_IDS`` of type tokens (any case); InputError naming the line of an unknown one."""
     lookup = {name: CLASS_IDS.get(name.lower(), -1) for name in set(types)}
     class_id = np.fromiter(map(lookup.__getitem__, types), np.int64, len(types))
     if np.any(class_id < 0):
-        if not strict:
-            return None
         first = int(np.argmax(class_id < 0))
         raise InputError(f"{path}: line {line[first]}: unknown type {types[first]!r}; expected one of "
                          f"{sorted(CLASS_IDS)} (any case)")
@@ -90,7 +88,7 @@ def _rows_bytes(data: bytes, columns: Sequence[int], class_ids: Sequence[int] | 
     table = text_table.split(data, " ", tuple(columns))
     if table is None:
         return None
-    found = text_table.lookup(table, slice(None), _COL_TYPE, _TYPE_NAMES, lower=True)
+    found = text_table.lookup(table, slice(None), _COL_TYPE, _TYPE_NAMES)
     if np.any(found < 0):
         return None
     class_id = _TYPE_IDS[found]
