@@ -262,7 +262,9 @@ def track_batch(params, dets: Detections, config: TrackerConfig, dtype=np.float6
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``--kitti-car-val``: load KITTI Car val and track it with this tracker (an end-to-end reference)."""
+    """``--kitti-car-val``: track what ``experiments/track.py data=kitti data.split=val
+    data.category=Car`` tracks (its covariances and settings) with this tracker (an end-to-end
+    reference)."""
     import argparse
     import sys
     import time
@@ -274,12 +276,9 @@ def main(argv: list[str] | None = None) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import workloads as w
 
-    loaded = w.kitti_car_val()
-    if loaded is None:
-        raise SystemExit("KITTI data not found (set MMOT_KITTI_ROOT)")
-    dets, info = loaded
+    dets, params, config, info = w.track_command_inputs(["data=kitti", "data.category=Car", "data.split=val"])
     t0 = time.perf_counter()
-    track_batch(w.kitti_params(np.float64), dets, w.config_for(64, num_classes=3))
+    track_batch(params, dets, config)
     print(f"tracked {info['real_frames']} frames in {time.perf_counter() - t0:.2f} s")
 
 

@@ -169,28 +169,21 @@ def agreement(a: TrackOutputs, b: TrackOutputs, frame_valid: np.ndarray, box_ato
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Load a split and track it per track (the end-to-end reference command): ``--kitti-car-val``, or
-    ``--world PRESET`` (a synthetic world's val split, PT-2020 covariances, capacity ``--capacity``)."""
+    """Track what ``experiments/track.py`` tracks, per track (the end-to-end reference command):
+    ``--kitti-car-val`` (``data=kitti data.split=val data.category=Car``) or ``--world PRESET``
+    (``data=PRESET data.split=val``), with track.py's covariances, tracker settings and capacity."""
     parser = argparse.ArgumentParser(description=main.__doc__)
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--kitti-car-val", action="store_true")
     which.add_argument("--world", help="world preset of conf/data (small, medium, ...)")
-    parser.add_argument("--capacity", type=int, default=256, help="track slots M (--world)")
     parser.add_argument("--form", choices=FORMS, default="per_track")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import workloads as w
 
-    if args.world:
-        dets, info, classes = w.world_val(args.world)
-        params = w.nuscenes_params(classes=classes, dtype=np.float64)
-        config = w.config_for(args.capacity, len(classes))
-    else:
-        loaded = w.kitti_car_val()
-        if loaded is None:
-            raise SystemExit("KITTI data not found (set MMOT_KITTI_ROOT)")
-        dets, info = loaded
-        params, config = w.kitti_params(np.float64), w.config_for(64, num_classes=3)
+    overrides = ([f"data={args.world}"] if args.world else ["data=kitti", "data.category=Car"]) + [
+        "data.split=val"]
+    dets, params, config, info = w.track_command_inputs(overrides)
     t0 = time.perf_counter()
     track_batch(params, dets, config, args.form)
     print(f"tracked {info['real_frames']} frames in {time.perf_counter() - t0:.2f} s")

@@ -627,7 +627,7 @@ def suite_e2e(ctx: Ctx) -> Iterator[dict]:
         for form in ("per_track",) if ctx.mode == "quick" else ("per_track", "numpy_vectorised"):
             script = "per_track_reference.py" if form == "per_track" else "numpy_vectorised.py"
             cmd = [sys.executable, str(common.BENCH_DIR / script), "--kitti-car-val"]
-            refs[form], _ = _timed_command(cmd, {}, timeout)
+            refs[form], _ = _timed_command(cmd, env, timeout)  # the caches of the warm run (the estimate)
     (cold, cold_sum), (warm, warm_sum) = runs["cold"], runs["warm"]
     frames = cold_sum["frames"]
     yield common.record(
@@ -644,7 +644,7 @@ def suite_e2e(ctx: Ctx) -> Iterator[dict]:
         yield common.record(
             f"e2e/kitti_car_val/{form}", frames / wall, 0.0, reference="track.py warm (same run)",
             ratio=warm / wall, e2e_cold_s=wall, e2e_warm_s=wall, frames=frames,
-            note="no compilation: cold = warm; loads KITTI through mmot_jax.data.kitti, stand-in covariances")
+            note="no compilation: cold = warm; tracks what track.py tracks (covariances, settings, capacity)")
 
 
 def suite_external(ctx: Ctx) -> Iterator[dict]:

@@ -252,22 +252,31 @@ def kitti_car_val(root: str | Path | None = None) -> tuple[Detections, dict] | N
     return dets, info
 
 
-def world_val(preset: str) -> tuple[Detections, dict, tuple[str, ...]]:
-    """The val split of a synthetic world preset (conf/data/<preset>.yaml) as ``track.py data=<preset>
-    data.split=val`` loads it: (dets with NumPy leaves [S, T, N, ...], info, class names)."""
-    from omegaconf import OmegaConf
+def track_command_inputs(overrides: list[str]) -> tuple[Detections, TrackerParams, TrackerConfig, dict]:
+    """What ``experiments/track.py <overrides>`` tracks: (dets with NumPy leaves [S, T, N, ...], params
+    with float64 NumPy leaves, config, info), composed from conf/track.yaml with the same covariance
+    source (the estimate on the train split, through the same caches) and tracker settings, so that a
+    reference command tracks exactly what the project's command tracks."""
+    import jax
+    from hydra import compose, initialize_config_dir
 
-    from mmot_jax import config, datasets
+    from mmot_jax import compile_cache, config, covariance_source, datasets
+    from mmot_jax.settings import TrackOutput
+    from mmot_jax.types import tracker_config, tracker_params
 
-    node = OmegaConf.load(Path(__file__).resolve().parents[1] / "conf" / "data" / f"{preset}.yaml")
-    node.pop("defaults", None)
-    node.split = "val"
-    ds = datasets.load_data(config.data_settings(node))
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose("track", overrides=overrides)
+    compile_cache.enable(cfg.get("jax_cache"))  # the caches track.py reads (the covariance estimate)
+    s = config.to_settings(cfg, output=TrackOutput)
+    ds = datasets.load_data(s.data)
+    cov, _ = covariance_source.resolve(s.covariance, s.data, ds.classes)
+    as_host = lambda x: np.asarray(x, np.float64 if np.asarray(x).dtype.kind == "f" else None)  # noqa: E731
+    params = jax.tree.map(as_host, tracker_params(cov, s.tracker))
     dets = Detections(**{f.name: np.asarray(getattr(ds.dets, f.name)) for f in dataclasses.fields(ds.dets)})
     counts = dets.valid.sum(-1)[dets.frame_valid]
     info = {"scenes": len(ds.metas), "real_frames": int(dets.frame_valid.sum()),
             "dets_per_frame_mean": float(counts.mean()), "dets_per_frame_max": int(counts.max())}
-    return dets, info, tuple(ds.classes)
+    return dets, params, tracker_config(s.tracker, len(ds.classes)), info
 
 
 def scene_slice(dets: Detections, start: int, stop: int) -> Detections:
