@@ -276,7 +276,7 @@ def track_command_inputs(overrides: list[str]) -> tuple[Detections, TrackerParam
     counts = dets.valid.sum(-1)[dets.frame_valid]
     info = {"scenes": len(ds.metas), "real_frames": int(dets.frame_valid.sum()),
             "dets_per_frame_mean": float(counts.mean()), "dets_per_frame_max": int(counts.max())}
-    return dets, params, tracker_config(s.tracker, len(ds.classes)), info
+    return dets, params, tracker_config(s.tracker, len(ds.classes), ds.dets), info
 
 
 def scene_slice(dets: Detections, start: int, stop: int) -> Detections:

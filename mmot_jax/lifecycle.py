@@ -23,6 +23,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mmot_jax import kalman, pytree
 from mmot_jax.geometry import wrap_angle
@@ -181,11 +182,12 @@ def delete_dead(state: TrackState, max_age: jax.Array) -> TrackState:
 def prefix_count(mask: jax.Array) -> jax.Array:
     """Inclusive running count of a bool vector: [L] -> [L] int32.
 
-    A log-depth ``lax.associative_scan``: XLA's CPU sort (the previous stable argsort of the free
-    slots) and its cumsum were 35x and 3x slower on [S, 256] (16-scene batch: 1.36 ms, 0.11 ms,
-    0.04 ms per call).
+    ``jnp.cumsum``: on this jax it runs as fast as a log-depth ``lax.associative_scan`` on [S, 64] to
+    [S, 256] tables and compiles to one kernel instead of a dozen of slices and pads (0.16 s against
+    0.4-0.7 s of compile per call site). XLA's CPU sort (the first stable argsort of the free slots) was
+    35x slower.
     """
-    return jax.lax.associative_scan(jnp.add, mask.astype(jnp.int32))
+    return jnp.cumsum(mask.astype(jnp.int32), axis=-1, dtype=jnp.int32)
 
 
 def allocate_slots(free: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -292,3 +294,43 @@ def born_from(slot: jax.Array, capacity: int) -> jax.Array:
     n = slot.shape[0]
     out = jnp.full((capacity,), NO_DET, jnp.int32)
     return out.at[slot].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+
+
+CAPACITY_MULTIPLE = 32  # a sized track table is a whole number of the greedy matcher's 32-slot words
+
+
+def live_track_bound(active: np.ndarray, frame_valid: np.ndarray, max_age: int) -> int:
+    """The most slots a track table of these detections can ever need (host side, NumPy).
+
+    A slot is taken after frame t only by a track matched or born in one of the last ``max_age`` valid
+    frames (a track with time_since_update >= max_age is deleted before the births), and each active
+    detection updates or starts at most one track. So at most ``sum_{k < max_age} n_active(t - k)``
+    slots are in use after frame t, counting valid frames only (a padded frame does not age the
+    table). The bound holds for every matcher, cost and birth rule (a learned birth gate only removes
+    births), so a table of this size never overflows.
+
+    Args:
+      active: [S, T, N] (or [T, N]) bool detections that can match or start a track.
+      frame_valid: [S, T] (or [T]) bool real frames.
+      max_age: the largest max_age the table is stepped with.
+    Returns:
+      The bound (0 for no detection).
+    """
+    active = np.asarray(active, bool)
+    frame_valid = np.asarray(frame_valid, bool)
+    if active.ndim == 2:
+        active, frame_valid = active[None], frame_valid[None]
+    counts = active.sum(axis=-1)  # [S, T]
+    best = 0
+    for scene_counts, valid in zip(counts, frame_valid, strict=True):
+        c = np.concatenate([[0], np.cumsum(scene_counts[valid])])
+        width = min(int(max_age), len(c) - 1)
+        if width > 0:
+            best = max(best, int((c[width:] - c[:-width]).max()))
+    return best
+
+
+def sized_capacity(active: np.ndarray, frame_valid: np.ndarray, max_age: int) -> int:
+    """:func:`live_track_bound` rounded up to a multiple of :data:`CAPACITY_MULTIPLE` (at least one)."""
+    bound = live_track_bound(active, frame_valid, max_age)
+    return max(CAPACITY_MULTIPLE, -(-bound // CAPACITY_MULTIPLE) * CAPACITY_MULTIPLE)

@@ -61,14 +61,17 @@ class TrackerSettings:
     max_age: int = 2
     min_hits: int = 3
     min_score: Optional[float] = None
-    capacity: int = 128
+    # track slots per scene; None: sized from the detections tracked (lifecycle.sized_capacity: the
+    # most tracks the life cycle can keep, so no birth is ever dropped)
+    capacity: Optional[int] = None
 
     def __post_init__(self) -> None:
         _require(self.distance in DISTANCES, "tracker.distance", f"expected one of {DISTANCES}, got "
                  f"{self.distance!r}")
         _require(self.matcher in MATCHERS, "tracker.matcher",
                  f"expected one of {MATCHERS}, got {self.matcher!r}")
-        _require(self.capacity >= 1, "tracker.capacity", f"must be >= 1, got {self.capacity}")
+        _require(self.capacity is None or self.capacity >= 1, "tracker.capacity",
+                 f"must be >= 1 or null (sized from the data), got {self.capacity}")
         _require(self.max_age >= 1, "tracker.max_age", f"must be >= 1, got {self.max_age}")
         _require(self.min_hits >= 0, "tracker.min_hits", f"must be >= 0, got {self.min_hits}")
         # the threshold gates the cost: D_mah < T; -IoU < T (IoU > -T); -GIoU < T; centre tracking

@@ -119,9 +119,35 @@ def tracker_params(cov, tracker) -> TrackerParams:
     )
 
 
-def tracker_config(tracker, num_classes: int) -> TrackerConfig:
-    """The static TrackerConfig of :class:`mmot_jax.settings.TrackerSettings` for C classes."""
-    return TrackerConfig(capacity=tracker.capacity, num_classes=int(num_classes), distance=tracker.distance,
+def tracker_config(tracker, num_classes: int, dets: Detections | None = None, max_age: int | None = None,
+                   min_score: float | None = None) -> TrackerConfig:
+    """The static TrackerConfig of :class:`mmot_jax.settings.TrackerSettings` for C classes.
+
+    ``tracker.capacity`` None sizes the track table from the detections it will track
+    (:func:`mmot_jax.lifecycle.sized_capacity`: no birth can overflow it).
+
+    Args:
+      tracker: TrackerSettings (capacity, distance, matcher, max_age, min_score).
+      num_classes: C.
+      dets: the padded Detections [S, T, N, ...] to be tracked (needed when the capacity is None).
+      max_age: the largest max_age the table is stepped with (default ``tracker.max_age``; a sweep
+        passes its grid's largest).
+      min_score: the lowest score floor it is stepped with (default ``tracker.min_score``; None: every
+        valid detection counts).
+    """
+    capacity = tracker.capacity
+    if capacity is None:
+        if dets is None:
+            raise ValueError("tracker_config: tracker.capacity is None (sized from the data): pass dets")
+        from mmot_jax import lifecycle  # lifecycle imports this module
+
+        floor = tracker.min_score if min_score is None else min_score
+        active = np.asarray(dets.valid, bool)
+        if floor is not None:
+            active = active & (np.asarray(dets.score) >= np.float32(floor))
+        capacity = lifecycle.sized_capacity(active, dets.frame_valid,
+                                            tracker.max_age if max_age is None else max_age)
+    return TrackerConfig(capacity=int(capacity), num_classes=int(num_classes), distance=tracker.distance,
                          matcher=tracker.matcher)
 
 

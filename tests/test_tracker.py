@@ -345,3 +345,62 @@ def test_validate_detections_names_field():
     label[0, t, n] = C
     with pytest.raises(InputError, match="'label'"):
         tracker.track_batch(params, dets.replace(label=jnp.asarray(label)), config)
+
+
+def _scattered_scene(counts: list[int], n: int) -> dict:
+    """Detections that never match (each 1 km from every other, in every frame): every one starts a
+    track, which lives exactly max_age frames. counts[t] detections in frame t; no padded frame."""
+    t_len = len(counts)
+    box = np.zeros((t_len, n, 7))
+    box[..., 4:] = 1.0
+    valid = np.zeros((t_len, n), bool)
+    for t, c in enumerate(counts):
+        box[t, :c, 0] = 1000.0 * (t * n + np.arange(c))
+        valid[t, :c] = True
+    return dict(box=box, vel=np.zeros((t_len, n, 2)), score=np.ones((t_len, n)),
+                label=np.zeros((t_len, n), np.int32), valid=valid, frame_valid=np.ones(t_len, bool))
+
+
+def test_live_track_bound_hand_computed_and_attained():
+    """Window sums of max_age frames, by hand: counts 3 5 2 4 0 6 give 8 (max_age 2), 11 (max_age 3).
+    A table of exactly that size holds the scattered scene (which fills it: the bound is attained); one
+    slot fewer drops a birth (the oracle, unbounded rules otherwise)."""
+    from mmot_jax import lifecycle
+
+    counts = [3, 5, 2, 4, 0, 6]
+    scene = _scattered_scene(counts, 6)
+    assert lifecycle.live_track_bound(scene["valid"], scene["frame_valid"], 2) == 8
+    assert lifecycle.live_track_bound(scene["valid"], scene["frame_valid"], 3) == 11
+    # a padded frame does not age the table: the window skips it
+    padded = np.insert(scene["valid"], 2, False, axis=0)
+    fv = np.insert(scene["frame_valid"], 2, False)
+    assert lifecycle.live_track_bound(padded, fv, 2) == 8
+    assert lifecycle.sized_capacity(scene["valid"], scene["frame_valid"], 2) == lifecycle.CAPACITY_MULTIPLE
+
+    host, params = make_params(np.random.default_rng(5), masked=True, dtype=jnp.float32)
+    host = dataclasses.replace(host, max_age=2, min_score=0.0)
+    params = to_jax_params(host, jnp.float32)
+    config = TrackerConfig(capacity=8, num_classes=C)
+    dets1 = jax.tree.map(lambda x: x[0], stack([scene], jnp.float32))
+    out = jax.jit(tracker.track_scene, static_argnums=2)(params, dets1, config)
+    live = (np.asarray(out.track_id) != NO_ID).sum(axis=1)
+    assert int(np.asarray(out.overflow).sum()) == 0 and live.max() == 8
+    assert sum(fr.overflow for fr in ref.track_scene(host, scene, 7)) > 0
+    assert sum(fr.overflow for fr in ref.track_scene(host, scene, 8)) == 0
+
+
+@pytest.mark.parametrize("max_age", [1, 2, 3])
+def test_live_track_bound_holds_on_random_scenes(max_age):
+    """The oracle's live tracks never exceed the bound, so a table of that size never overflows."""
+    from mmot_jax import lifecycle
+
+    rng = np.random.default_rng(100 + max_age)
+    host, _ = make_params(rng, masked=False, dtype=jnp.float32)
+    host = dataclasses.replace(host, max_age=max_age, min_hits=1)
+    for _ in range(12):
+        scene = make_scene(rng)
+        active = scene["valid"] & (scene["score"] >= host.min_score)
+        bound = lifecycle.live_track_bound(active, scene["frame_valid"], max_age)
+        frames = ref.track_scene(host, scene, max(bound, 1))
+        assert max(len(fr.tracks) for fr in frames) <= bound
+        assert sum(fr.overflow for fr in frames) == 0

@@ -12,4 +12,4 @@ centre_gate: {car: 4.0, truck: 4.0, bus: 5.5, trailer: 3.0, pedestrian: 1.0, mot
 max_age: 2
 min_hits: 3
 min_score: null
-capacity: 128
+capacity: null  # sized from the detections (mmot_jax.lifecycle.sized_capacity)

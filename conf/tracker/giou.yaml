@@ -9,4 +9,4 @@ centre_gate: null
 max_age: 2
 min_hits: 3
 min_score: null
-capacity: 128
+capacity: null  # sized from the detections (mmot_jax.lifecycle.sized_capacity)

@@ -242,7 +242,7 @@ def track_row(
     ``ablation.tune``: (dataset, TrackOutputs, info)."""
     ds = session.dataset(s.data)
     cov, cov_info = session.covariances(s, ds.classes)
-    config = tracker_config(s.tracker, len(ds.classes))
+    config = tracker_config(s.tracker, len(ds.classes), ds.dets)
     params = tracker_params(cov, s.tracker)
     info: dict = {"covariance": cov_info.get("source"), "tracker": as_dict(s.tracker)}
     model = None
@@ -273,6 +273,7 @@ def track_row(
         info["tuned"] = choice.record
     info.update(timing)
     info["overflow"] = int(np.asarray(outputs.overflow).sum())
+    info["tracker_capacity"] = config.capacity
     return ds, outputs, info
 
 
@@ -297,16 +298,17 @@ def track_row_without_overflow(
     grown: list[int] = []
     while True:
         ds, outputs, info = track_row(s, spec, session, progress, row_dir)
-        if _overflow(info) == 0 or s.tracker.capacity * 2 > MAX_CAPACITY:
+        used = info.pop("tracker_capacity")  # tracker.capacity, or the size from the data when null
+        if _overflow(info) == 0 or used * 2 > MAX_CAPACITY:
             break
-        grown.append(s.tracker.capacity)
+        grown.append(used)
         log.warning("row %s: %d new tracks did not fit tracker.capacity=%d: tracking it again at %d",
-                    spec.name, _overflow(info), s.tracker.capacity, 2 * s.tracker.capacity)
-        s = s.replace(tracker=dataclasses.replace(s.tracker, capacity=2 * s.tracker.capacity))
-    info["capacity"] = {"used": s.tracker.capacity, "outgrown": grown}
+                    spec.name, _overflow(info), used, 2 * used)
+        s = s.replace(tracker=dataclasses.replace(s.tracker, capacity=2 * used))
+    info["capacity"] = {"used": used, "outgrown": grown}
     if _overflow(info):
         log.warning("row %s: %d new tracks did not fit even tracker.capacity=%d (summary.json 'overflow')",
-                    spec.name, _overflow(info), s.tracker.capacity)
+                    spec.name, _overflow(info), used)
     return ds, outputs, info
 
 

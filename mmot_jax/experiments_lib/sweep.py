@@ -81,14 +81,14 @@ def run_grid_command(
     if not ds.metas:
         raise InputError(f"{ds.split}: no scenes to sweep over")
     cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
-    config = tracker_config(s.tracker, len(ds.classes))
+    grid = grid_lib.make_grid(sweep.axes)
+    config = tracker_config(s.tracker, len(ds.classes), ds.dets, **grid_lib.capacity_extremes(grid, s.tracker))
     base = tracker_params(cov, s.tracker)
     learned_info: dict = {}
     if sweep.learned:
         inputs, learned_info = _learned_inputs(s, ds, out_dir, config)
     else:
         inputs = runner.baseline_inputs(config)
-    grid = grid_lib.make_grid(sweep.axes)
     points = grid.points()
     stacked = grid_lib.stack_params(base, grid)
     load_s = time.perf_counter() - t0

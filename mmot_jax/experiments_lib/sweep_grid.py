@@ -111,6 +111,15 @@ def make_grid(axes: Mapping[str, Any]) -> Grid:
     return Grid(names, tuple(axis_values(n, axes[n]) for n in names))
 
 
+def capacity_extremes(grid: Grid, tracker: Any) -> dict[str, Any]:
+    """The grid's largest max_age and lowest score floor (each the tracker's own when not an axis): the
+    settings a track table sized from the data must hold at every point (:func:`tracker_config`)."""
+    values = dict(zip(grid.names, grid.values, strict=True))
+    max_age = int(np.max(values["max_age"])) if "max_age" in values else tracker.max_age
+    min_score = float(np.min(values["min_score"])) if "min_score" in values else tracker.min_score
+    return {"max_age": max_age, "min_score": min_score}
+
+
 def point_params(base: TrackerParams, point: Mapping[str, float]) -> TrackerParams:
     """The scalar TrackerParams of one grid point (the config's params with the point's values set)."""
     updates: dict[str, jax.Array] = {}
