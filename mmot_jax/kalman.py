@@ -47,44 +47,40 @@ def _cholesky_columns(sym: jax.Array) -> list[jax.Array]:
                 acc = acc + cols[k][j - k :] * cols[k][j - k]
             t = t - acc
         diag = jnp.sqrt(t[0])
-        # one division per row: XLA rewrites a division by a broadcast into a product with the
-        # reciprocal, which rounds differently
-        col = jnp.stack([diag] + [t[r] / diag for r in range(1, d - j)])
+        # one division per entry, by a concatenated divisor: XLA rewrites a division by a broadcast
+        # into a product with the reciprocal, which rounds differently
+        col = diag[None]
+        if j + 1 < d:
+            col = jnp.concatenate([col, t[1:] / jnp.stack([diag] * (d - j - 1))])
         cols.append(jax.lax.optimization_barrier(col))
     return cols
 
 
 def _inverse_lower_rows(cols: list[jax.Array]) -> list[jax.Array]:
-    """L^-1 row by row from the columns of L (:func:`_cholesky_columns`): row i is ``L^-1[i, :i + 1]``.
+    """L^-1 row by row from the columns of L (:func:`_cholesky_columns`): row i is ``L^-1[i, :]``
+    [d, ...], zero right of the diagonal.
 
     Forward substitution on the identity, one vector over the row per step:
-    L^-1[i, j] = -(sum_{k=j}^{i-1} L[i, k] L^-1[k, j]) / L[i, i]. Earlier rows are zero-padded to
-    length i, so the terms k < j add exact zeros ahead of the textbook sum and every entry is the
-    same scalar formula as the unvectorised recurrence.
+    L^-1[i, j] = -(sum_{k=j}^{i-1} L[i, k] L^-1[k, j]) / L[i, i]. The earlier rows are zero right of
+    their diagonal, so the terms k < j add exact zeros ahead of the textbook sum and every entry is the
+    same scalar formula as the unvectorised recurrence. Rows are stored zero-padded once (a slice per
+    term, not a padding per term: fewer kernels for XLA).
     """
     d = len(cols)
     rows: list[jax.Array] = []
     for i in range(d):
         rdiag = 1.0 / cols[i][0]
         if i == 0:
-            rows.append(jax.lax.optimization_barrier(rdiag[None]))
-            continue
-        acc = None
-        for k in range(i):
-            prev = rows[k]
-            if k + 1 < i:
-                prev = jnp.concatenate([prev, jnp.zeros((i - k - 1,) + prev.shape[1:], prev.dtype)])
-            term = cols[k][i - k] * prev
-            acc = term if acc is None else acc + term
-        rows.append(jax.lax.optimization_barrier(jnp.concatenate([-acc * rdiag, rdiag[None]])))
+            head = rdiag[None]
+        else:
+            acc = None
+            for k in range(i):
+                term = cols[k][i - k] * rows[k][:i]
+                acc = term if acc is None else acc + term
+            head = jnp.concatenate([-acc * rdiag, rdiag[None]])
+        pad = jnp.zeros((d - i - 1,) + head.shape[1:], head.dtype)
+        rows.append(jax.lax.optimization_barrier(jnp.concatenate([head, pad]) if i + 1 < d else head))
     return rows
-
-
-def _lower_from_rows(rows: list[jax.Array]) -> jax.Array:
-    """Rows ``A[i, :i + 1]`` -> the lower-triangular table [d, d, ...] (zeros above the diagonal)."""
-    d = len(rows)
-    pad = lambda r: jnp.concatenate([r, jnp.zeros((d - r.shape[0],) + r.shape[1:], r.dtype)])
-    return jnp.stack([pad(r) for r in rows])
 
 
 def align_yaw(trk_yaw: jax.Array, det_yaw: jax.Array) -> jax.Array:
@@ -178,7 +174,7 @@ def inverse_cholesky_table(s: jax.Array) -> jax.Array:
     Column-wise Cholesky then row-wise forward substitution (:func:`_cholesky_columns`,
     :func:`_inverse_lower_rows`), each entry a contiguous batch row.
     """
-    return _lower_from_rows(_inverse_lower_rows(_cholesky_columns(symmetrise_table(s))))
+    return jnp.stack(_inverse_lower_rows(_cholesky_columns(symmetrise_table(s))))
 
 
 def update_table(
@@ -188,11 +184,10 @@ def update_table(
 
     With U = L^-1 H P (9 x 11) and z = L^-1 (o - H s): K = U^T L^-1, the mean becomes s + U^T z and the
     covariance P - K S K^T = P - U^T U. For the optimal gain this equals the Joseph-form update
-    P' = (I - KH) P (I - KH)^T + K R K^T; written as a sum of outer products it is symmetric by
-    construction, and L^-1 is the factor the distance stage already computed from the same predicted
-    covariance (S does not depend on the mean, so the heading alignment does not change it). PSD in
-    float32 is checked by the
-    property tests (tests/test_properties.py) and by the soak runs.
+    P' = (I - KH) P (I - KH)^T + K R K^T; written as a sum of outer products it is exactly symmetric
+    for a symmetric P, and L^-1 is the factor the distance stage already computed from the same
+    predicted covariance (S does not depend on the mean, so the heading alignment does not change it).
+    PSD in float32 is checked by the property tests (tests/test_properties.py) and by the soak runs.
 
     Args:
       mean: [11, M] predicted means.
@@ -210,19 +205,20 @@ def update_table(
     mean = mean.at[YAW].set(align_yaw(mean[YAW], det_yaw))
     hp = cov[:OBS_DIM] * m[:, None, None]  # [9, 11, M]: switched-off rows observe nothing
     resid = m[:, None] * (obs - mean[:OBS_DIM])  # [9, M]
-    # L^-1 is lower triangular: row a of U and z sums b <= a only.
-    u = jnp.stack([sum(linv[a, b] * hp[b] for b in range(a + 1)) for a in range(OBS_DIM)])  # [9, 11, M]
-    z = jnp.stack([sum(linv[a, b] * resid[b] for b in range(a + 1)) for a in range(OBS_DIM)])  # [9, M]
+    # U = L^-1 H P and z = L^-1 r as sums over the columns b of L^-1, each term one [9, ...] vector op
+    # (a few kernels for XLA, where a row-by-row form compiled one per row). The terms above the
+    # diagonal are exact zeros, so every entry is the same sum as the triangular one.
+    d_obs = linv.shape[0]
+    u = sum(linv[:, b, None] * hp[b][None] for b in range(d_obs))  # [9, 11, M]
+    z = sum(linv[:, b] * resid[b][None] for b in range(d_obs))  # [9, M]
     # Materialise U and z: fused into the [11, 11, M] outer-product loop, XLA recomputed every U entry
     # once per output entry (the profile's largest fusion: 55 % of the tracker step).
     u, z = jax.lax.optimization_barrier((u, z))
     # Unrolled sums over the 9 rows: jnp.sum over a leading axis of 9 became a slow library reduction.
     mean = mean + sum(u[a] * z[a] for a in range(OBS_DIM))
     mean = mean.at[YAW].set(wrap_angle(mean[YAW]))
-    # P - U^T U on the lower triangle only, mirrored: symmetric by construction, half the products.
-    # Row i holds columns j <= i, one vector op per term (few ops to trace and compile).
-    d = cov.shape[0]
-    low = [cov[i, : i + 1] - sum(u[a, i] * u[a, : i + 1] for a in range(OBS_DIM)) for i in range(d)]
-    cov = jnp.stack([jnp.concatenate([low[i], jnp.stack([low[j][i] for j in range(i + 1, d)])])
-                     if i + 1 < d else low[i] for i in range(d)])
+    # P - U^T U, one [11, 11, M] op per row of U (the row-by-row lower triangle compiled to ~50
+    # kernels): entries (i, j) and (j, i) subtract the same products in the same order, so the result
+    # is exactly symmetric (P is: the prediction symmetrises it).
+    cov = cov - sum(u[a][:, None] * u[a][None, :] for a in range(OBS_DIM))
     return mean, cov

@@ -27,9 +27,12 @@ def _free_pairs(admissible: jax.Array, det_to_trk: jax.Array, trk_to_det: jax.Ar
 def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The first k admissible track indices of every row, in index order, from a bit-packed mask.
 
-    One pass packs each row into 32-bit words (bit j of word w = column 32 w + j); then k rounds of
-    lowest-set-bit extraction run on the [N, W] words only. Prefix sums or top_k over [N, M] would be
-    the direct way, and both cost more than the whole rest of the tracker step on CPU.
+    One pass packs each row into 32-bit words (bit j of word w = column 32 w + j). Every word then
+    gives up its k lowest set bits at once (k rounds of lowest-set-bit extraction, elementwise on the
+    [N, W] words: one kernel), and the r-th bit of word w is the row's pair number (set bits in the
+    words before w) + r, which places it in the list. Prefix sums or top_k over [N, M] would be the
+    direct way, and both cost more than the whole rest of the tracker step on CPU; extracting across
+    words one pair at a time (a reduction over the words per pair) compiled to 26 kernels.
 
     Returns:
       (trk [N, k] int32 column indices, valid [N, k] bool, more [N] bool: the row has > k pairs).
@@ -39,20 +42,19 @@ def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax
     bits = jnp.pad(admissible, ((0, 0), (0, 32 * w - m))).reshape(n, w, 32)
     weights = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
     words = jnp.sum(jnp.where(bits, weights, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)  # [N, W]
-    word_idx = jnp.arange(w, dtype=jnp.int32)
-    trk, valid = [], []
+    pos, has, rest = [], [], words
     for _ in range(k):
-        nonzero = words != 0
-        first = jnp.min(jnp.where(nonzero, word_idx, w), axis=1)  # [N]
-        has = first < w
-        sel = word_idx[None, :] == first[:, None]
-        word = jnp.sum(jnp.where(sel, words, jnp.uint32(0)), axis=1, dtype=jnp.uint32)
-        low = word & (~word + jnp.uint32(1))  # lowest set bit
-        bit = 31 - jax.lax.clz(low).astype(jnp.int32)
-        trk.append(jnp.where(has, first * 32 + bit, 0))
-        valid.append(has)
-        words = jnp.where(sel, words ^ low[:, None], words)
-    return jnp.stack(trk, 1), jnp.stack(valid, 1), jnp.any(words != 0, axis=1)
+        low = rest & (~rest + jnp.uint32(1))  # lowest set bit
+        pos.append(31 - jax.lax.clz(low).astype(jnp.int32))
+        has.append(rest != 0)
+        rest = rest ^ low
+    column = jnp.stack(pos, -1) + 32 * jnp.arange(w, dtype=jnp.int32)[:, None]  # [N, W, k]
+    count = jax.lax.population_count(words).astype(jnp.int32)  # [N, W]
+    before = jnp.cumsum(count, axis=1) - count  # pairs in the earlier words
+    rank = jnp.where(jnp.stack(has, -1), before[..., None] + jnp.arange(k, dtype=jnp.int32), k)
+    slot = rank[:, None] == jnp.arange(k, dtype=jnp.int32)[None, :, None, None]  # [N, k, W, k]
+    trk = jnp.sum(jnp.where(slot, column[:, None], 0), axis=(2, 3), dtype=jnp.int32)
+    return trk, jnp.any(slot, axis=(2, 3)), jnp.sum(count, axis=1) > k
 
 
 def _list_round(trk, c, d2t, t2d):
