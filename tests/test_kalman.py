@@ -37,12 +37,15 @@ def np_H():
     return h
 
 
+# jitted: run op by op, the unrolled 9 x 9 / 11 x 11 table code is hundreds of tiny compiles
+@jax.jit
 def table_predict(x, P, Q):
     """predict_table of one track ([11], [11, 11]) through the table layout."""
     m, c = kalman.predict_table(jnp.asarray(x)[:, None], jnp.asarray(P)[..., None], jnp.asarray(Q)[..., None])
     return m[:, 0], c[..., 0]
 
 
+@jax.jit
 def table_update(x, P, z, R, mask):
     """innovation_table -> inverse_cholesky_table -> update_table of one track (what the tracker runs)."""
     mean, cov = jnp.asarray(x)[:, None], jnp.asarray(P)[..., None]
@@ -77,7 +80,7 @@ def test_inverse_cholesky_matches_numpy():
     rng = np.random.default_rng(5)
     S = np.stack([rand_spd(rng, 9) for _ in range(6)], axis=-1)  # [9, 9, M]
     with jax.enable_x64(True):
-        linv = np.asarray(kalman.inverse_cholesky_table(jnp.asarray(S)))
+        linv = np.asarray(jax.jit(kalman.inverse_cholesky_table)(jnp.asarray(S)))
     for j in range(S.shape[-1]):
         np.testing.assert_allclose(linv[..., j], np.linalg.inv(np.linalg.cholesky(S[..., j])), atol=1e-10)
 

@@ -189,20 +189,23 @@ def test_tracks_store_projections_of_last_matched_detection():
     lat = jax.tree.map(lambda x: jnp.asarray(x[0]), latents)
     hooks = lt.make_hooks(cfg)
     state = tracker.init_state(tparams(), TCONF, lt._encoding_template(cfg, frame.valid.shape[-1]))
+    # jitted (one program each): op by op, the frames' steps and projections were thousands of compiles
+    step = jax.jit(tracker.step, static_argnums=(3, 4))
+    encode = jax.jit(lambda p, lat_t: mod.encode_detections(p, cfg, *train.RawFeatures()(None, lat_t)))
+    g2_module = mod.build_modules(cfg)["g2"]
+    project = jax.jit(lambda p, f3, f2: g2_module.apply(
+        {"params": p["g2"]}, mod.fuse(p, cfg, f3, f2), method="project_trk"))
     last = {}
     for t in range(frame.valid.shape[0]):
         f = jax.tree.map(lambda x, t=t: x[t], frame)
-        enc = mod.encode_detections(
-            params, cfg, *train.RawFeatures()(None, {k: v[t] for k, v in lat.items()})
-        )
-        state, out = tracker.step(tparams(), state, f, TCONF, hooks, enc, params)
+        enc = encode(params, {k: v[t] for k, v in lat.items()})
+        state, out = step(tparams(), state, f, TCONF, hooks, enc, params)
         for m, d in enumerate(np.asarray(out.det_index)):
             if d >= 0:
                 last[m] = (t, d)
         for m, (tt, d) in last.items():
             if bool(state.valid[m]):
-                fused = mod.fuse(params, cfg, lat["f3d"][tt, d][None], lat["f2d"][tt, d][None])
-                g2 = mod.build_modules(cfg)["g2"].apply({"params": params["g2"]}, fused, method="project_trk")
+                g2 = project(params, lat["f3d"][tt, d][None], lat["f2d"][tt, d][None])
                 np.testing.assert_allclose(state.feature.g2_trk[m], g2[0], rtol=1e-5, atol=1e-5)
 
 

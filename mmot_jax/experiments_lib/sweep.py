@@ -82,7 +82,8 @@ def run_grid_command(
         raise InputError(f"{ds.split}: no scenes to sweep over")
     cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
     grid = grid_lib.make_grid(sweep.axes)
-    config = tracker_config(s.tracker, len(ds.classes), ds.dets, **grid_lib.capacity_extremes(grid, s.tracker))
+    extremes = grid_lib.capacity_extremes(grid, s.tracker)
+    config = tracker_config(s.tracker, len(ds.classes), ds.dets, **extremes)
     base = tracker_params(cov, s.tracker)
     learned_info: dict = {}
     if sweep.learned:

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from mmot_jax import distances, kalman
 
 
+@jax.jit  # one program per shape: run op by op, the 9 x 9 factorisation was hundreds of tiny compiles
 def mahalanobis_rows(det: jax.Array, o_hat: jax.Array, S: jax.Array, mask: jax.Array) -> jax.Array:
     """Mahalanobis distances D[n, m] from row-layout inputs.
 
