@@ -295,7 +295,8 @@ def test_a_row_that_overflows_is_tracked_again_at_twice_the_capacity(monkeypatch
     def fake_track_row(s, spec, session, progress, row_dir):
         seen.append(s.tracker.capacity)
         cap = s.tracker.capacity
-        info = {"overflow": max(0, 600 - cap), "tuned": {"overflow": max(0, 700 - cap)}}
+        info = {"overflow": max(0, 600 - cap), "tuned": {"overflow": max(0, 700 - cap)},
+                "tracker_capacity": cap}  # what track_row reports: the size it tracked with
         return None, None, info
 
     monkeypatch.setattr(ablation, "track_row", fake_track_row)

@@ -51,7 +51,7 @@ def tiny():
     tracker_s = group_settings("tracker", "mahalanobis")
     ds = datasets.load_data(data)
     cov = cov_lib.preset(group_node("covariance", "pt2020"), ds.classes)
-    config = tracker_config(tracker_s, len(ds.classes))
+    config = tracker_config(tracker_s, len(ds.classes), ds.dets)
     base = tracker_params(cov, tracker_s)
     grid = grid_lib.make_grid({"threshold": THRESHOLDS})
     inputs = runner.baseline_inputs(config)

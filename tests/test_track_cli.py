@@ -296,7 +296,7 @@ def test_every_config_composes(tracker, cov):
     from mmot_jax import covariance
     from mmot_jax.config import to_settings
     from mmot_jax.settings import TrackOutput
-    from mmot_jax.types import tracker_config, tracker_params
+    from mmot_jax.types import Detections, tracker_config, tracker_params
 
     # covariance=file leaves its path mandatory (???): the typed settings need one
     path = ["covariance.path=cov.yaml"] if cov == "file" else []
@@ -309,7 +309,13 @@ def test_every_config_composes(tracker, cov):
     classes = ("car", "pedestrian", "bicycle")
     preset_cfg = compose_preset()
     params = tracker_params(covariance.preset(preset_cfg, classes), s.tracker)
-    config = tracker_config(s.tracker, len(classes))
+    # the table is sized from the detections tracked (here: none, so the smallest size)
+    assert s.tracker.capacity is None
+    none = Detections(box=np.zeros((1, 2, 1, 7)), vel=np.zeros((1, 2, 1, 2)), score=np.zeros((1, 2, 1)),
+                      label=np.zeros((1, 2, 1), np.int32), valid=np.zeros((1, 2, 1), bool),
+                      frame_valid=np.ones((1, 2), bool))
+    config = tracker_config(s.tracker, len(classes), none)
+    assert config.capacity == 32
     assert config.distance in ("mahalanobis", "centre", "iou", "giou")
     assert config.matcher in ("greedy", "hungarian")
     assert params.centre_gate.shape == (3,) and np.isfinite(float(params.threshold))

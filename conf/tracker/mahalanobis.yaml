@@ -9,4 +9,4 @@ centre_gate: null  # only used by distance=centre
 max_age: 2  # delete after this many consecutive misses
 min_hits: 3  # hits before a track is reported (or frame index < min_hits)
 min_score: null  # detections below this score are ignored (null keeps all: PointRCNN scores are logits)
-capacity: null  # track slots M per scene; null: sized from the detections (no birth can overflow); overflow is counted in summary.json
+capacity: null  # track slots M per scene; null: sized from the detections, no birth can overflow
