@@ -9,9 +9,9 @@ before / after pair runs the same script in one window:
     JAX_PLATFORMS=cpu .venv/bin/python benchmarks/bench_compile.py
     JAX_PLATFORMS=cpu .venv/bin/python benchmarks/bench_compile.py --repo /path/to/old/checkout
 
-Programs: ``kitti_lanes`` (track.py's KITTI Car val program: 4 lanes x 1,059 frames, N = 24, M = 64, one
-class, lane resets), ``nuscenes_batch`` (16 scenes x 40 frames, N = 128, M = 256, 7 classes) and
-``step`` (one tracker step at the nuScenes size). One JSON line each.
+Programs: ``kitti_lanes`` (track.py's KITTI Car val program, ``runner.batched`` over packed lanes: 4 lanes
+x 1,059 frames, N = 24, M = 64, one class, lane resets), ``nuscenes_batch`` (16 scenes x 40 frames,
+N = 128, M = 256, 7 classes) and ``step`` (one tracker step at the nuScenes size). One JSON line each.
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mmot_jax import tracker  # noqa: E402
+from mmot_jax import runner, tracker  # noqa: E402
+from mmot_jax.settings import RunSettings  # noqa: E402
 from mmot_jax.types import Detections, TrackerConfig, TrackerParams  # noqa: E402
 
 
@@ -65,20 +66,24 @@ def _dets(lead: tuple[int, ...], n: int, classes: int) -> Detections:
 
 
 def programs() -> dict:
-    """name -> (jitted function, args, shape description)."""
+    """name -> (jitted function, args, shape description). The tracker parameters are arguments (traced,
+    as in the commands), never constants folded into the program."""
     kitti_p, kitti_c = _params(1, 7), TrackerConfig(capacity=64, num_classes=1)
     lanes, frames = 4, 1059
-    kitti = jax.jit(jax.vmap(lambda d, r: tracker.track_scene(kitti_p, d, kitti_c, reset=r)))
+    # track.py's program for packed lanes: runner.batched over the baseline's lane inputs
+    lane_inputs = runner.baseline_inputs(kitti_c).lanes(jnp.zeros((lanes, frames), bool))
+    kitti = jax.jit(runner.batched(lane_inputs, RunSettings()))
     nus_p, nus_c = _params(7, 9), TrackerConfig(capacity=256, num_classes=7)
-    nus = jax.jit(lambda d: tracker.track_batch(nus_p, d, nus_c))
+    nus = jax.jit(lambda p, d: tracker.track_batch(p, d, nus_c))
     state = tracker.init_state(nus_p, nus_c)
     one = jax.tree.map(lambda x: x[0, 0], _dets((1, 1), 128, 7))
-    step = jax.jit(lambda s, f: tracker.step(nus_p, s, f, nus_c))
+    step = jax.jit(lambda p, s, f: tracker.step(p, s, f, nus_c))
     return {
-        "kitti_lanes": (kitti, (_dets((lanes, frames), 24, 1), jnp.zeros((lanes, frames), bool)),
+        "kitti_lanes": (kitti, (kitti_p, _dets((lanes, frames), 24, 1), lane_inputs.scene_aux, None),
                         {"S": lanes, "T": frames, "N": 24, "M": 64, "C": 1}),
-        "nuscenes_batch": (nus, (_dets((16, 40), 128, 7),), {"S": 16, "T": 40, "N": 128, "M": 256, "C": 7}),
-        "step": (step, (state, one), {"S": 1, "T": 1, "N": 128, "M": 256, "C": 7}),
+        "nuscenes_batch": (nus, (nus_p, _dets((16, 40), 128, 7)),
+                           {"S": 16, "T": 40, "N": 128, "M": 256, "C": 7}),
+        "step": (step, (nus_p, state, one), {"S": 1, "T": 1, "N": 128, "M": 256, "C": 7}),
     }
 
 

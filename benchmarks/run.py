@@ -97,13 +97,17 @@ def _jax_tracker(cfg):
     return jax.jit(lambda p, d: tracker.track_batch(p, d, cfg))
 
 
-def _jax_lanes_tracker(cfg):
-    """jit of the tracker over packed lanes (``track.py``'s layout for scenes of unequal length)."""
+def _jax_lanes_tracker(cfg, reset):
+    """jit of ``track.py``'s program over packed lanes (``runner.batched`` of the baseline's lane
+    inputs): ``(params, lane dets, reset) -> TrackOutputs [K, T_lane, ...]``."""
     import jax
 
-    from mmot_jax import tracker
+    from mmot_jax import runner
+    from mmot_jax.settings import RunSettings
 
-    return jax.jit(lambda p, d, r: jax.vmap(lambda dd, rr: tracker.track_scene(p, dd, cfg, reset=rr))(d, r))
+    inputs = runner.baseline_inputs(cfg).lanes(reset)
+    fn = runner.batched(inputs, RunSettings())
+    return jax.jit(lambda p, d, r: fn(p, d, r, inputs.shared_aux))
 
 
 def _time_jax(cfg, params, dets, repeats, pack: bool = False):
@@ -120,7 +124,8 @@ def _time_jax(cfg, params, dets, repeats, pack: bool = False):
     layout = lanes.plan(np.asarray(dets.frame_valid)) if pack else None
     if layout is not None and layout.saves_frames:
         lane_dets, reset = lanes.pack(dets, layout)
-        t = common.time_jitted(_jax_lanes_tracker(cfg), (pj, w.to_device(lane_dets), w.to_device(reset)),
+        reset = w.to_device(reset)
+        t = common.time_jitted(_jax_lanes_tracker(cfg, reset), (pj, w.to_device(lane_dets), reset),
                                repeats=repeats)
         t["out"] = lanes.unpack(jax.tree.map(np.asarray, t["out"]), layout)
         t["lanes"] = layout.num_lanes
