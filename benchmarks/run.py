@@ -71,8 +71,9 @@ MODES = {
     # quick: the NumPy references' rates do not depend on S (one and eight scenes keep it under 2 min)
     "quick": Sizes(16, 40, 128, 256, 1, 8, 3, (1, 8, 32), (32, 128), (128, 256), 8, 4, 8, 1, (8,),
                    ((8, 128),), True),
+    # full: the learned suite on 32 scenes (its four variants, two as slow as the dense form: ~10 min)
     "full": Sizes(150, 40, 128, 256, 10, 150, 5, (1, 8, 32, 150, 700), (16, 32, 64, 128, 256, 512),
-                  (64, 128, 256, 512), 32, 8, 32, 150, (8, 32, 150), ((8, 128), (32, 128), (150, 128),
+                  (64, 128, 256, 512), 32, 8, 32, 32, (8, 32, 150), ((8, 128), (32, 128), (150, 128),
                                                                 (32, 64), (32, 256)), True),
 }
 
@@ -411,22 +412,44 @@ def learned_flops_per_frame(cfg, n: int, m: int) -> dict[str, float]:
             "total": 2 * (per_det * n + per_pair * n * m)}
 
 
+def learned_flops_listed(cfg, n: int, pairs: int) -> dict[str, float]:
+    """As :func:`learned_flops_per_frame` for the tracking form: the folded encoder (G1's hidden layer,
+    then one [H1 + C S S] x [J K] product per detection, ``mmot_jax.nn.modules.fold_encoder``) and the
+    pairwise MLPs on a list of ``pairs`` candidate pairs."""
+    c, sp, k, h = cfg.f3d_channels, cfg.f3d_size, cfg.conv_channels, cfg.mlp_hidden
+    flat = c * sp * sp
+    width = (4 * cfg.use_dc + cfg.use_ti) * k
+    per_det = (cfg.f2d_dim * cfg.g1_hidden + cfg.g1_hidden * width if cfg.mode == "2d3d" else 0)
+    per_det += flat * width + cfg.use_ti * (k * h + h)
+    per_pair = 2 * cfg.use_dc * (k * h + h)
+    return {"per_detection": 2 * per_det * n, "pairwise": 2 * per_pair * pairs,
+            "total": 2 * (per_det * n + per_pair * pairs)}
+
+
 def suite_learned(ctx: Ctx) -> Iterator[dict]:
-    """Learned path (G1-G4 at the paper's feature sizes) inside the tracker; FLOPs per frame."""
+    """Learned path (G1-G4 at the paper's feature sizes) inside the tracker, as track.py runs it
+    (``runner.learned_inputs`` + ``runner.batched``): the dense form of the previous release (every
+    N x M pair, the modules' own encoder) against the default (the folded encoder, G2 / G3 on the
+    candidate pairs of a budget sized from the data) and a D_mah-gated list with a small budget, whose
+    audit counts the admissible pairs it loses; FLOPs per frame; outputs compared with the dense form."""
     import jax
     import numpy as np
     import workloads as w
 
+    from mmot_jax import runner
     from mmot_jax.data.features import SyntheticFeatureSource
     from mmot_jax.nn import learned_tracker as lt
     from mmot_jax.nn import modules as mod
+    from mmot_jax.nn import pair_lists as pl
     from mmot_jax.nn import train as train_lib
+    from mmot_jax.nn.inputs import FeatureInputs
+    from mmot_jax.settings import RunSettings
 
     s = ctx.sizes
     s_n = s.learned_scenes
     paper = mod.ModelConfig() if ctx.mode != "smoke" else mod.ModelConfig(
         f3d_channels=16, f2d_dim=38, g1_hidden=32, conv_channels=8, mlp_hidden=8)
-    # ~8 GFLOP per frame at the paper's sizes: quick mode tracks 10 frames (the rate is per frame).
+    # ~3-8 GFLOP per frame at the paper's sizes: quick mode tracks 10 frames (the rate is per frame).
     frames = s.frames if ctx.mode == "full" else min(s.frames, 10)
     dets, info = w.synthetic_nuscenes(s_n, frames, capacity=s.n, density=1.0 if s.n >= 64 else None, seed=6)
     cfg = w.config_for(s.m)
@@ -438,38 +461,59 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
     source = SyntheticFeatureSource.create(0, LATENT_DIM, LATENT_DIM, paper.f3d_channels, paper.f3d_size,
                                            paper.f2d_dim - 6, 6)
     model_params = mod.init_params(jax.random.PRNGKey(0), paper)
-    feature_fn = train_lib.SourceFeatures()
-
-    chunk = lt.DEFAULT_SCENE_CHUNK
-
-    def run(prm, d, mp, lat, src):
-        return lt.track_batch(prm, d, cfg, lt.LearnedModel(mp, paper, {}), lat, feature_fn, src,
-                              scene_chunk=chunk)
-
-    args = (w.to_device(w.nuscenes_params()), w.to_device(dets), model_params, w.to_device(latents), source)
-    # The full 150-scene batch runs ~5 min per call: no untimed warm-up call there (compile is separate).
-    t = common.time_jitted(jax.jit(run), args, repeats=1, warmup=ctx.mode != "full")
-    base = common.time_jitted(_jax_tracker(cfg), args[:2], repeats=1)
+    # G3's output layer starts at zero (alpha = beta = 0: D = D_mah exactly); random output weights make
+    # the learned cost depart from D_mah, so that "equal to the dense form" is a real check.
+    g3_out = model_params["g3"]["trunk"]["out"]
+    g3_out["kernel"] = 0.3 * jax.random.normal(jax.random.PRNGKey(3), g3_out["kernel"].shape)
+    feats = FeatureInputs(latents, train_lib.SourceFeatures(), source, paper.f3d_shape, paper.f2d_dim,
+                          "synthetic latents")
+    params = w.to_device(w.nuscenes_params())
+    base = lt.LearnedModel(model_params, paper, {})
+    t0 = time.perf_counter()
+    common.block(base.tracking_params)  # formed once per model (a user's load), outside the timed call
+    fold_s = time.perf_counter() - t0
+    exact = base.sized_pairs(dets, cfg, int(params.max_age), float(params.min_score))
+    gated = pl.PairPlan(budget=1024, gate_scale=2.0)
+    variants = [("learned/dense_previous", pl.DENSE, False,
+                 "every N x M pair, the modules' own encoder (the previous release)"),
+                ("learned/g1_g4_paper_sizes", exact.pairs, True,
+                 "default: folded encoder, every candidate pair (budget sized from the data)"),
+                ("learned/gated_list", gated, True, "folded encoder, D_mah < 2T, 1,024 pairs per frame"),
+                ("learned/gated_list_audit", dataclasses.replace(gated, audit=True), True,
+                 "the gated list's check: the dense form computed too, its lost admissible pairs counted "
+                 "(not a speed figure)")]
     n_frames = w.valid_frames(dets)
-    fps, base_fps = n_frames / t["steady_s"], n_frames / base["steady_s"]
-    try:
-        # XLA counts a while-loop body once, not per trip: the flops are those of one frame of one
-        # scene chunk (lax.map body) plus one frame of the remainder chunk (checked at S = 8, one
-        # chunk: 0.82 GFLOP "per frame" over 10 frames = 8.2 GFLOP = one step).
-        counted = s_n if s_n <= chunk else chunk + s_n % chunk
-        xla_flops = float(t["compiled"].cost_analysis()["flops"]) / counted
-    except Exception:  # noqa: BLE001  (cost analysis is best effort)
-        xla_flops = None
-    est = learned_flops_per_frame(paper, s.n, s.m)
-    yield common.record(
-        "learned/g1_g4_paper_sizes", fps, t["compile_s"], reference="3D path, same detections (same run)",
-        ratio=fps / base_fps, baseline_frames_per_s=base_fps, steady_s=t["steady_s"], S=s_n, T=frames,
-        scene_chunk=chunk, real_frames=n_frames,
-        N=s.n, M=s.m, device=common.device_name(), params=mod.count_params(model_params),
-        gflop_per_frame_analytic=est["total"] / 1e9, gflop_per_frame_pairwise=est["pairwise"] / 1e9,
-        gflop_per_frame_xla=None if xla_flops is None else xla_flops / 1e9,
-        achieved_gflop_per_s=est["total"] * fps / 1e9,
-        gflop_per_s_needed_for_1000fps=est["total"] * 1000 / 1e9, mode=paper.mode)
+    base_3d = common.time_jitted(_jax_tracker(cfg), (params, w.to_device(dets)), repeats=1)
+    base_fps = n_frames / base_3d["steady_s"]
+    dense_out = None
+    for name, plan, folded, what in variants:
+        inputs = runner.learned_inputs(base.with_pairs(plan), feats, cfg)
+        shared = inputs.shared_aux if folded else (model_params, source)
+        fn = jax.jit(runner.batched(inputs, RunSettings()))
+        args = (params, w.to_device(dets), w.to_device(inputs.scene_aux), shared)
+        # The full 150-scene batch runs minutes per call: no untimed warm-up call there.
+        t = common.time_jitted(fn, args, repeats=1, warmup=ctx.mode != "full")
+        out = t["out"]
+        fps = n_frames / t["steady_s"]
+        same = None
+        if dense_out is None:
+            dense_out = out
+        else:
+            same = all(np.array_equal(np.asarray(getattr(dense_out, f)), np.asarray(getattr(out, f)))
+                       for f in ("track_id", "reported", "det_index"))
+        listed = plan.budget if plan.budget is not None else s.n * s.m
+        est = (learned_flops_listed(paper, s.n, listed) if folded
+               else learned_flops_per_frame(paper, s.n, s.m))
+        yield common.record(
+            name, fps, t["compile_s"], reference="3D path, same detections (same run)",
+            ratio=fps / base_fps, baseline_frames_per_s=base_fps, steady_s=t["steady_s"], S=s_n, T=frames,
+            scene_chunk=lt.DEFAULT_SCENE_CHUNK, real_frames=n_frames, N=s.n, M=s.m, variant=what,
+            pair_budget=plan.budget, pair_gate_scale=plan.gate_scale, fold_s=fold_s if folded else None,
+            pair_overflow=pl.overflow_total(out), lost_admissible_pairs=(
+                pl.overflow_total(out) if plan.audit else None),
+            ids_equal_dense=same, device=common.device_name(), params=mod.count_params(model_params),
+            gflop_per_frame_analytic=est["total"] / 1e9, gflop_per_frame_pairwise=est["pairwise"] / 1e9,
+            achieved_gflop_per_s=est["total"] * fps / 1e9, mode=paper.mode)
 
 
 def suite_dtype(ctx: Ctx) -> Iterator[dict]:

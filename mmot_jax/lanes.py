@@ -90,6 +90,8 @@ def unpack(out: TrackOutputs, p: LanePlan) -> TrackOutputs:
     lane = p.lane[scene]
 
     def unlay(name, x):
+        if x is None:  # an optional field the tracker did not fill
+            return None
         x = np.asarray(x)
         res = np.full((p.length.size, p.num_frames, *x.shape[2:]), _PADDING.get(name, 0), x.dtype)
         res[scene, frame] = x[lane, lane_frame]

@@ -90,14 +90,16 @@ def learned_inputs(model: LearnedModel, feats: Any, config: TrackerConfig) -> Tr
     # flax, optax and orbax come with the learned modules: imported when a learned run needs them
     from mmot_jax.nn import learned_tracker as lt
 
-    cfg, feature_fn = model.cfg, feats.feature_fn
+    cfg, feature_fn, plan = model.cfg, feats.feature_fn, model.pairs
 
     def scene_fn(params, dets, latents, shared):
         model_params, feature_params = shared
-        return lt.track_scene(params, dets, config, cfg, model_params, latents, feature_fn, feature_params)
+        return lt.track_scene(params, dets, config, cfg, model_params, latents, feature_fn, feature_params,
+                              plan)
 
     latents = jax.tree.map(jnp.asarray, feats.latents)
-    return TrackerInputs(scene_fn, latents, (model.params, feats.feature_params), lt.DEFAULT_SCENE_CHUNK)
+    shared = (model.tracking_params, feats.feature_params)  # the folded encoder, formed once
+    return TrackerInputs(scene_fn, latents, shared, lt.DEFAULT_SCENE_CHUNK)
 
 
 def scene_chunk(inputs: TrackerInputs, run: RunSettings) -> int | None:

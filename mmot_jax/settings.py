@@ -237,7 +237,23 @@ DataSettings = Union[WorldData, KittiData, NuscenesJsonData]
 
 
 @dataclasses.dataclass
-class LearnedModel:
+class PairListSettings:
+    """How a learned model tracks: G2 / G3 on each frame's candidate pairs only
+    (:mod:`mmot_jax.nn.pair_lists`; tracking, not training). The fields of both model groups."""
+
+    pair_list: bool = True  # false: the dense N x M form
+    pair_budget: Optional[int] = None  # pairs per frame; null: sized from the data, no frame overflows
+    pair_gate: Optional[float] = None  # list only D_mah < pair_gate x T (an approximation); null: all
+
+    def __post_init__(self) -> None:
+        _require(self.pair_budget is None or self.pair_budget > 0, "model.pair_budget",
+                 f"expected a positive pair count or null, got {self.pair_budget}")
+        _require(self.pair_gate is None or self.pair_gate > 0, "model.pair_gate",
+                 f"expected a positive multiple of the gate or null, got {self.pair_gate}")
+
+
+@dataclasses.dataclass
+class LearnedModel(PairListSettings):
     """conf/model/learned*.yaml: :class:`mmot_jax.nn.modules.ModelConfig` less the feature sizes the
     data fixes (null: from the data's features), plus the checkpoint to track with."""
 
@@ -256,7 +272,7 @@ class LearnedModel:
 
 
 @dataclasses.dataclass
-class NoModel:
+class NoModel(PairListSettings):
     """conf/model/none.yaml: the baseline, or a trained checkpoint with per-run switches (null: as
     trained)."""
 

@@ -18,9 +18,11 @@ for ``track_batch``), and a static :class:`Hooks`. Each track stores a feature p
 matched detection's feature (or ``hooks.update_feature(trk_row, det_row)`` per slot, vmapped). Network
 weights go in ``hook_params`` (a traced pytree, e.g. flax params), reachable as ``ctx.hook_params``.
 
-- ``hooks.combine_cost(D, det_feat, trk_feat, ctx) -> D``: D [N, M] raw cost of ``config.distance``
-  (before gating), det_feat leaves [N, ...], trk_feat leaves [M, ...], ctx a :class:`CostContext`.
-  The returned cost is gated with the same rule (cost < threshold) and masked by validity and class.
+- ``hooks.combine_cost(D, det_feat, trk_feat, ctx) -> (D, dropped)``: D [N, M] raw cost of
+  ``config.distance`` (before gating), det_feat leaves [N, ...], trk_feat leaves [M, ...], ctx a
+  :class:`CostContext`. The returned cost is gated with the same rule (cost < threshold) and masked by
+  validity and class; ``dropped`` is None or an [] int32 count of pairs the hook left out (a pair-list
+  budget), reported per frame as ``TrackOutputs.pair_overflow``.
 - ``hooks.birth_prob(det_feat, ctx) -> [N]``: probability that an unmatched active detection starts a
   track; a track is born iff P > :data:`BIRTH_PROB_THRESHOLD`. (ctx is passed so that traced network
   weights reach the hook; ctx.det_to_trk tells which detections were matched.) With
@@ -68,7 +70,7 @@ __all__ = [
 class Hooks:
     """Static callables through which the learned modules plug in (see the module docstring)."""
 
-    combine_cost: Callable | None = None  # (D[N,M], det_feat, trk_feat, ctx) -> D[N,M]
+    combine_cost: Callable | None = None  # (D[N,M], det_feat, trk_feat, ctx) -> (D[N,M], dropped or None)
     birth_prob: Callable | None = None  # (det_feat, ctx) -> [N] probability
     update_feature: Callable | None = None  # (trk_row, det_row) -> trk_row; default: replace
     birth_confirms: bool = False  # a birth_prob birth is reported at once (True) or after min_hits
@@ -96,6 +98,8 @@ class CostContext:
     trk_label: jax.Array  # [M] int32
     trk_valid: jax.Array  # [M] bool
     det_to_trk: jax.Array  # [N] int32 matches (UNMATCHED before matching)
+    candidates: jax.Array  # [N, M] bool pairs that can be admissible (same class, active, live)
+    gate: jax.Array  # [] or [M] the gate the cost is compared with (cost < gate is admissible)
     hook_params: Any  # traced weights of the learned modules
 
 
@@ -131,7 +135,8 @@ def _gather_rows(tree: Any, index: jax.Array) -> Any:
     return jax.tree.map(lambda x: x[jnp.clip(index, 0, max(x.shape[0] - 1, 0))], tree)
 
 
-def _frame_outputs(state: TrackState, report: jax.Array, det_index: jax.Array, overflow) -> TrackOutputs:
+def _frame_outputs(state: TrackState, report: jax.Array, det_index: jax.Array, overflow,
+                   pair_overflow=None) -> TrackOutputs:
     live = state.valid
     box = jnp.where(live[:, None], state.mean[:BOX_DIM].T, 0.0)
     vel = jnp.where(live[:, None], state.mean[kalman.VEL : kalman.VEL + 2].T, 0.0)
@@ -144,6 +149,7 @@ def _frame_outputs(state: TrackState, report: jax.Array, det_index: jax.Array, o
         reported=report,
         det_index=det_index,
         overflow=overflow,
+        pair_overflow=pair_overflow,
     )
 
 
@@ -190,6 +196,7 @@ def step(
     candidates = distances.candidate_pairs(frame.label, det_active, state.label, state.valid)
     cost = jax.lax.optimization_barrier(
         distances.raw_cost_matrix(config.distance, det_obs, o_hat, linv, prev_xy, obs_mask, candidates))
+    gate = distances.gate_for(config.distance, params.threshold, params.centre_gate, state.label)
     ctx = CostContext(
         det_obs=det_obs,
         det_score=frame.score,
@@ -202,11 +209,13 @@ def step(
         trk_label=state.label,
         trk_valid=state.valid,
         det_to_trk=jnp.full(frame.valid.shape, matching.UNMATCHED, jnp.int32),
+        candidates=candidates,
+        gate=gate,
         hook_params=hook_params,
     )
+    pair_overflow = None
     if hooks.combine_cost is not None:
-        cost = hooks.combine_cost(cost, det_feat, state.feature, ctx)
-    gate = distances.gate_for(config.distance, params.threshold, params.centre_gate, state.label)
+        cost, pair_overflow = hooks.combine_cost(cost, det_feat, state.feature, ctx)
     admissible = distances.below_gate(cost, gate, candidates)
     masked = distances.mask_costs(cost, admissible)
     masked, admissible = jax.lax.optimization_barrier((masked, admissible))
@@ -237,7 +246,7 @@ def step(
         )
     report = lifecycle.reported(state, params.max_age, params.min_hits) & keep
     det_index = jnp.where(matched, trk_to_det, born)
-    out = _frame_outputs(state, report, det_index, overflow)
+    out = _frame_outputs(state, report, det_index, overflow, pair_overflow)
     return state.replace(frame_index=state.frame_index + keep.astype(jnp.int32)), out
 
 

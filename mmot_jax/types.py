@@ -163,6 +163,9 @@ class TrackOutputs:
     reported: jax.Array  # [T, M] bool: the PT reporting rule holds (write this box)
     det_index: jax.Array  # [T, M] int32 detection matched this frame, NO_DET otherwise
     overflow: jax.Array  # [T] int32 new tracks that did not fit the capacity this frame
+    # [T] int32 candidate pairs of the learned cost that did not fit its pair budget this frame
+    # (mmot_jax.nn.pair_lists); None without a pair list (the baseline, the dense learned cost)
+    pair_overflow: jax.Array | None = None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -126,3 +126,13 @@ def test_learned_flops_formula_counts_paper_sizes():
     # The pairwise MLPs of G2 and G3 dominate at N = 128, M = 256 (> 4 GFLOP per frame).
     assert flops["pairwise"] > 4e9 and flops["total"] > flops["pairwise"]
 
+
+
+def test_learned_flops_of_the_tracking_form_by_hand():
+    from mmot_jax.nn.modules import ModelConfig
+
+    flops = run.learned_flops_listed(ModelConfig(), n=128, pairs=1000)
+    # per detection: G1 hidden 1030 x 1536, then [1536 + 512*9] x (5 x 256), G4's MLP 256 x 128 (+ bias)
+    per_det = 1030 * 1536 + (1536 + 512 * 9) * 5 * 256 + 256 * 128 + 128
+    assert flops["per_detection"] == 2 * 128 * per_det
+    assert flops["pairwise"] == 2 * 1000 * 2 * (256 * 128 + 128)

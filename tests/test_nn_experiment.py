@@ -153,3 +153,41 @@ def test_train_command_records_the_data_guard(tmp_path, caplog):
     assert written["resumed_from_step"] is None  # trained from scratch
     model = learned.load_model(NoModel(checkpoint=str(tmp_path / "checkpoints")))
     assert (model.cfg.use_dc, model.cfg.use_ti) == (True, False)
+
+
+def _track_settings(overrides: list[str]) -> Settings:
+    from mmot_jax.settings import TrackOutput
+
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(config_name="track", overrides=overrides)
+    return to_settings(cfg, output=TrackOutput)
+
+
+def test_track_command_pair_list_equals_dense_and_is_reported(tmp_path):
+    # experiments/track.py's path with a trained checkpoint: the default pair list (budget sized from the
+    # data) writes the same results as the dense form (model.pair_list=false); a budget of one pair per
+    # frame is counted, never silent; an invalid budget is an input error naming the key.
+    from mmot_jax.experiments_lib import track_command
+
+    cfg = _train_settings([
+        "data=tiny", "model.mode=3d", "train=quick", "train.stage1_epochs=1", "train.stage2_epochs=1",
+        "model.conv_channels=8", "model.mlp_hidden=8", "train.progress=false", "train.min_positive_pairs=0",
+        "train.min_positive_births=0"])
+    ckpt = learned.run_train(cfg, tmp_path / "train")["checkpoints"]
+    runs = {}
+    variants = [("listed", []), ("dense", ["model.pair_list=false"]), ("one", ["model.pair_budget=1"])]
+    for name, extra in variants:
+        out = tmp_path / name
+        track_command.run_track(_track_settings(["data=tiny", f"model.checkpoint={ckpt}", *extra]), out)
+        runs[name] = json.loads((out / "summary.json").read_text())
+    listed, dense, one = (runs[k]["learned"]["pair_list"] for k in ("listed", "dense", "one"))
+    assert dense["budget"] is None and dense["overflow"] is None
+    assert listed["budget"] is not None and listed["overflow"]["total"] == 0
+    assert one["budget"] == 1 and one["overflow"]["total"] > 0
+    files = sorted(p.relative_to(tmp_path / "dense") for p in (tmp_path / "dense").rglob("*.json")
+                   if p.name != "summary.json")
+    assert files
+    for rel in files:
+        assert (tmp_path / "listed" / rel).read_bytes() == (tmp_path / "dense" / rel).read_bytes(), rel
+    with pytest.raises(InputError, match="model.pair_budget"):
+        _track_settings(["data=tiny", f"model.checkpoint={ckpt}", "model.pair_budget=0"])

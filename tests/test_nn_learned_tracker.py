@@ -12,6 +12,7 @@ from mmot_jax import tracker
 from mmot_jax.errors import InputError
 from mmot_jax.nn import learned_tracker as lt
 from mmot_jax.nn import modules as mod
+from mmot_jax.nn import pair_lists as pl
 from mmot_jax.nn import pairs, train
 from mmot_jax.types import Detections, SceneGT, TrackerConfig, TrackerParams
 
@@ -119,6 +120,87 @@ def test_scene_chunking_does_not_change_outputs():
         out = lt.track_batch(tparams(), dets, TCONF, model, latents, train.RawFeatures(), scene_chunk=chunk)
         _assert_same(out, whole)
         np.testing.assert_array_equal(out.overflow, whole.overflow)
+
+
+def _trained_like(seed=0):
+    """Module weights with a non-trivial G3 (alpha, beta != 0): the learned cost departs from D_mah."""
+    params = mod.init_params(jax.random.key(seed), CFG)
+    return _set(params, "g3", ("trunk", "out", "kernel"),
+                lambda k: 3.0 * jax.random.normal(jax.random.key(seed + 7), k.shape))
+
+
+def _candidate_counts(dets, out, min_score=0.0):
+    """[S, T] same-class (active detection, live track) pairs of each frame, from the run's own outputs
+    (the live tracks before frame t are those of the table after frame t - 1)."""
+    active = np.asarray(dets.valid) & (np.asarray(dets.score) >= min_score)
+    active = active & np.asarray(dets.frame_valid)[..., None]
+    live = np.asarray(out.track_id) >= 0  # [S, T, M]
+    label = np.asarray(out.label)
+    counts = np.zeros(active.shape[:2], np.int64)
+    for s in range(active.shape[0]):
+        for t in range(1, active.shape[1]):
+            same = np.asarray(dets.label)[s, t][:, None] == label[s, t - 1][None, :]
+            counts[s, t] = (active[s, t][:, None] & live[s, t - 1][None, :] & same).sum()
+    return counts
+
+
+def test_pair_list_equals_dense_form():
+    # 12 detections x 32 slots: the data-sized budget (pair_lists.class_pair_bound) is below N x M.
+    dets, _, latents = scenes(s=3, t=7, n=12, seed=4)
+    config = TrackerConfig(capacity=32, num_classes=C)
+    model = lt.LearnedModel(_trained_like(), CFG, {})
+    dense = lt.track_batch(tparams(), dets, config, model, latents, train.RawFeatures())
+    sized = model.sized_pairs(dets, config, max_age=2, min_score=0.0)
+    assert sized.pairs.budget is not None and sized.pairs.budget < 12 * 32
+    listed = lt.track_batch(tparams(), dets, config, sized, latents, train.RawFeatures())
+    _assert_same(listed, dense)
+    np.testing.assert_array_equal(listed.pair_overflow, 0)
+    assert dense.pair_overflow is None
+    # the learned cost matters here: the baseline tracks differently
+    base = tracker.track_batch(tparams(), jax.tree.map(jnp.asarray, dets), config)
+    assert not np.array_equal(np.asarray(base.det_index), np.asarray(dense.det_index))
+    # the budget bounds every frame's candidate pairs
+    assert _candidate_counts(dets, dense).max() <= pl.class_pair_bound(
+        np.asarray(dets.valid) & (np.asarray(dets.score) >= 0), dets.label, dets.frame_valid, 2, 32)
+
+
+def test_pair_budget_overflow_is_counted():
+    dets, _, latents = scenes(s=2, t=6, n=12, seed=5)
+    config = TrackerConfig(capacity=32, num_classes=C)
+    model = lt.LearnedModel(_trained_like(1), CFG, {}).with_pairs(pl.PairPlan(budget=5))
+    out = lt.track_batch(tparams(), dets, config, model, latents, train.RawFeatures())
+    want = np.maximum(_candidate_counts(dets, out) - 5, 0)
+    assert want.sum() > 0
+    np.testing.assert_array_equal(out.pair_overflow, want)
+
+
+def test_class_pair_bound_hand_cases():
+    # frame 0: class 0 x2, class 1 x1; frame 1: class 0 x1, class 1 x3; max_age 1 (window: frame 0).
+    label = np.array([[[0, 0, 1, -1], [0, 1, 1, 1]]])
+    active = label >= 0
+    fv = np.ones((1, 2), bool)
+    # capacity 10: 1 x 2 + 3 x 1 = 5; capacity 2: class 1 (3 dets) takes its 1 track, class 0 one: 3 + 1
+    assert pl.class_pair_bound(active, label, fv, 1, 10) == 5
+    assert pl.class_pair_bound(active, label, fv, 1, 2) == 4
+    assert pl.class_pair_bound(active, label, fv, 0, 10) == 0
+    assert pl.sized_budget(5, 12, 32) == pl.BUDGET_MULTIPLE
+    assert pl.sized_budget(5, 4, 8) is None  # no smaller than the 4 x 8 grid: dense
+
+
+def test_class_pair_bound_is_attained_when_nothing_matches():
+    # Nothing is admissible (T < 0): every detection starts a track that lives max_age frames, so frame t
+    # has n(t) (n(t-1) + n(t-2)) candidate pairs: the bound.
+    dets, _, _ = scenes(s=2, t=8, n=10, seed=6)
+    dets = dets.replace(label=np.zeros_like(dets.label))
+    config = TrackerConfig(capacity=64, num_classes=C)
+    out = tracker.track_batch(tparams(threshold=-1.0), jax.tree.map(jnp.asarray, dets), config)
+    counts = _candidate_counts(dets, out)
+    n = np.asarray(dets.valid).sum(axis=2)
+    want = np.zeros_like(counts)
+    want[:, 1] = n[:, 1] * n[:, 0]
+    want[:, 2:] = n[:, 2:] * (n[:, 1:-1] + n[:, :-2])
+    np.testing.assert_array_equal(counts, want)
+    assert pl.class_pair_bound(np.asarray(dets.valid), dets.label, dets.frame_valid, 2, 64) == want.max()
 
 
 def test_birth_gate_and_cost_shift():

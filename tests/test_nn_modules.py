@@ -198,3 +198,59 @@ def test_g4_score_input_switch():
     h = np.maximum(np.asarray(score)[:, None] * w_s + np.asarray(g4["hidden"]["bias"]), 0)
     want = h @ np.asarray(g4["out"]["kernel"])[:, 0] + np.asarray(g4["out"]["bias"])[0]
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
+
+
+def _numpy_encoding(params, cfg, f3d, f2d, score):
+    """The encoding computed in float64 NumPy from the module definitions (G1 MLP + reshape + F3D, the
+    3x3-conv halves as einsums, G4's MLP on the score-extended conv output)."""
+    p = jax.tree.map(lambda x: np.asarray(x, np.float64), params)
+    f3d, f2d = np.asarray(f3d, np.float64), np.asarray(f2d, np.float64)
+    fused = f3d
+    if cfg.mode == "2d3d":
+        h = np.maximum(f2d @ p["g1"]["hidden"]["kernel"] + p["g1"]["hidden"]["bias"], 0)
+        fused = (h @ p["g1"]["out"]["kernel"] + p["g1"]["out"]["bias"]).reshape(f3d.shape) + f3d
+    c, out = cfg.f3d_channels, {}
+    conv = lambda k: np.einsum("nchw,hwck->nk", fused, k)  # noqa: E731
+    if cfg.use_dc:
+        for g in ("g2", "g3"):
+            t = p[g]["trunk"]
+            out[f"{g}_det"] = conv(t["conv_kernel"][:, :, :c]) + t["conv_bias"]
+            out[f"{g}_trk"] = conv(t["conv_kernel"][:, :, c:])
+    if cfg.use_ti:
+        g4 = p["g4"]
+        h = np.maximum(conv(g4["conv_kernel"]) + g4["conv_bias"], 0)
+        if cfg.g4_score:
+            h = np.concatenate([h, np.asarray(score, np.float64)[:, None]], axis=1)
+        h = np.maximum(h @ g4["hidden"]["kernel"] + g4["hidden"]["bias"], 0)
+        out["init_logit"] = (h @ g4["out"]["kernel"] + g4["out"]["bias"])[:, 0]
+    return out
+
+
+@pytest.mark.parametrize("switches", [dict(), dict(mode="3d"), dict(use_ti=False), dict(use_dc=False),
+                                      dict(g4_score=False)], ids=["all", "3d", "dc", "ti", "noscore"])
+def test_folded_encoder_equals_the_modules(switches):
+    cfg = M.ModelConfig(**{**SMALL.__dict__, **switches})
+    params = _random_g3_out(M.init_params(jax.random.key(9), cfg), jax.random.key(90)) if cfg.use_dc else \
+        M.init_params(jax.random.key(9), cfg)
+    f3d, f2d = _feats(jax.random.key(10), (7,), cfg)
+    score = jax.random.uniform(jax.random.key(11), (7,))
+    want = _numpy_encoding(params, cfg, f3d, f2d, score)
+    for enc in (M.encode_folded(M.tracking_params(params, cfg), cfg, f3d, f2d, score),
+                M.encode_for_tracking(M.tracking_params(params, cfg), cfg, f3d, f2d, score),
+                M.encode_detections(params, cfg, f3d, f2d, score)):
+        for name, value in want.items():
+            np.testing.assert_allclose(getattr(enc, name), value, rtol=1e-5, atol=1e-5, err_msg=name)
+        if not cfg.use_dc:
+            assert enc.g2_det.shape == (7, 0)
+
+
+def test_listed_pairs_equal_the_dense_combination():
+    params = _random_g3_out(M.init_params(jax.random.key(12), SMALL), jax.random.key(120))
+    f3d, f2d = _feats(jax.random.key(13), (6,), SMALL)
+    enc = M.encode_detections(params, SMALL, f3d, f2d, jnp.ones(6))
+    trk = M.track_encoding(jax.tree_util.tree_map(lambda x: x[1:5], enc))
+    d_mah = jax.random.uniform(jax.random.key(14), (6, 4)) * 20
+    dense = M.combine(params, SMALL, d_mah, enc, trk)
+    det, tr = np.nonzero(np.arange(24).reshape(6, 4) % 3 == 0)
+    listed = M.combine_listed(params, SMALL, d_mah, enc, trk, jnp.asarray(det), jnp.asarray(tr))
+    np.testing.assert_allclose(listed, np.asarray(dense)[det, tr], rtol=1e-6, atol=1e-6)

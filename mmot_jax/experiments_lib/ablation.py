@@ -43,7 +43,7 @@ from mmot_jax import covariance_source, datasets, runner, tracklet_filter
 from mmot_jax.config import Settings, as_dict
 from mmot_jax.errors import InputError
 from mmot_jax.experiments_lib import ablation_cache as cache
-from mmot_jax.experiments_lib import ablation_figures, learned
+from mmot_jax.experiments_lib import ablation_figures, learned, sweep_grid
 from mmot_jax.experiments_lib import ablation_tables as tables_lib
 from mmot_jax.experiments_lib import ablation_tune as tune_lib
 from mmot_jax.io import atomic_write_json, atomic_write_text
@@ -51,6 +51,7 @@ from mmot_jax.metrics import kitti as kitti_metrics
 from mmot_jax.metrics import nuscenes as nusc_metrics
 from mmot_jax.nn import guard as guard_lib
 from mmot_jax.nn import learned_tracker as lt
+from mmot_jax.nn import pair_lists
 from mmot_jax.nn import train as train_lib
 from mmot_jax.types import tracker_config, tracker_params
 
@@ -226,13 +227,25 @@ def tune(s: Settings, spec: RowSpec | None, model: Any, session: Session, progre
             fold_ds = datasets.load_data(fold_data)
             fold_cov, _ = covariance_source.resolve(s.covariance, fold_data, fold_ds.classes)
             # the modules too are fitted on the other folds only
-            fold_inputs = learned.tracker_inputs(fitted_model(fold_data), fold_data, fold_ds, config)
+            fold_inputs = learned.tracker_inputs(fitted_model(fold_data), fold_data, fold_ds, config,
+                                                 pair_request(s))
             return tracker_params(fold_cov, s.tracker), config, fold_inputs, fold_ds
 
         scratch = row_dir / ("tuning" if spec is not None else "tuning_baseline")
         return tune_lib.tune_kitti(s, setup, s.run, s.job.kitti.iou_threshold, scratch)
     return tune_lib.tune_world(s, params, config, lambda d, split_ds: learned.tracker_inputs(
-        model, d, split_ds, config), s.run, ds.classes)
+        model, d, split_ds, config, pair_request(s)), s.run, ds.classes)
+
+
+def pair_request(s: Settings) -> learned.PairRequest:
+    """The learned rows' pair list, sized for every tuning point the row may track at (the tuning
+    grid's largest max_age and lowest score floor)."""
+    if not s.job.ablation.tune:
+        return learned.pair_request(s)
+    tuning = s.job.tuning
+    grids = tuning.kitti_grids if is_kitti(s) else tuning.grids
+    grid = tune_lib.grid_for(grids, s.tracker.distance)
+    return learned.pair_request(s, **sweep_grid.capacity_extremes(grid, s.tracker))
 
 
 def track_row(
@@ -249,7 +262,7 @@ def track_row(
     if spec.learned:
         model, model_info = row_model(s, spec, session, progress)
         info.update(model_info)
-    inputs = learned.tracker_inputs(model, s.data, ds, config)
+    inputs = learned.tracker_inputs(model, s.data, ds, config, pair_request(s))
     if not s.job.ablation.tune:
         outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
     else:
@@ -273,6 +286,10 @@ def track_row(
         info["tuned"] = choice.record
     info.update(timing)
     info["overflow"] = int(np.asarray(outputs.overflow).sum())
+    info["pair_overflow"] = pair_lists.overflow_total(outputs)  # None: no pair list (baseline, dense)
+    if info["pair_overflow"]:
+        log.warning("row %s: %d candidate pairs did not fit model.pair_budget (summary.json 'pair_overflow')",
+                    spec.name, info["pair_overflow"])
     info["tracker_capacity"] = config.capacity
     return ds, outputs, info
 

@@ -169,6 +169,8 @@ def compose_by_class(per_point: Sequence[TrackOutputs], class_point: Sequence[in
         box=cat("box"), vel=cat("vel"), track_id=cat("track_id"), score=cat("score"), label=cat("label"),
         reported=cat("reported"), det_index=cat("det_index"),
         overflow=np.max(np.stack([np.asarray(p.overflow) for p in per_point]), axis=0),
+        pair_overflow=None if per_point[0].pair_overflow is None else np.max(
+            np.stack([np.asarray(p.pair_overflow) for p in per_point]), axis=0),
     )
 
 

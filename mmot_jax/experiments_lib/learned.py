@@ -29,6 +29,7 @@ from mmot_jax.io import atomic_write_json
 from mmot_jax.nn import descriptors, guard, inputs
 from mmot_jax.nn import learned_tracker as lt
 from mmot_jax.nn import modules as mod
+from mmot_jax.nn import pair_lists as pl
 from mmot_jax.nn import pairs as pairs_lib
 from mmot_jax.nn import train as train_lib
 from mmot_jax.types import TrackerConfig, tracker_config, tracker_params
@@ -49,16 +50,46 @@ def load_model(model: st.ModelSettings | None) -> lt.LearnedModel | None:
     return loaded
 
 
+@dataclasses.dataclass(frozen=True)
+class PairRequest:
+    """The pair-list settings of a run and the tracker settings its budget is sized for: the largest
+    ``max_age`` and the lowest score floor the tracker runs with (a grid's extremes)."""
+
+    settings: st.PairListSettings
+    max_age: int
+    min_score: float | None
+
+
+def pair_request(s: Settings, max_age: int | None = None, min_score: float | None = None) -> PairRequest:
+    """The :class:`PairRequest` of ``s.model`` for ``s.tracker`` (or the given extremes of a grid)."""
+    model = s.model if isinstance(s.model, st.PairListSettings) else st.PairListSettings(pair_list=False)
+    return PairRequest(model, s.tracker.max_age if max_age is None else int(max_age),
+                       s.tracker.min_score if min_score is None else min_score)
+
+
+def with_pair_list(model: lt.LearnedModel, request: PairRequest | None, ds: datasets.Dataset,
+                   config: TrackerConfig) -> lt.LearnedModel:
+    """``model`` on the candidate-pair list of ``request`` sized for ``ds`` (unchanged without a
+    request; the dense form with ``pair_list`` off or without the distance combination)."""
+    if request is None:
+        return model
+    if not request.settings.pair_list or not model.cfg.use_dc:
+        return model.with_pairs(pl.DENSE)
+    p = request.settings
+    return model.sized_pairs(ds.dets, config, request.max_age, request.min_score, p.pair_budget, p.pair_gate)
+
+
 def tracker_inputs(
-    model: lt.LearnedModel | None, data: st.DataSettings, ds: datasets.Dataset, config: TrackerConfig
+    model: lt.LearnedModel | None, data: st.DataSettings, ds: datasets.Dataset, config: TrackerConfig,
+    pairs: PairRequest | None = None,
 ) -> runner.TrackerInputs:
-    """The tracker of a run: the learned modules of ``model`` on ``ds``'s features, or the baseline
-    when there is no model or the guard left no switch on (the same rules, without encoding features
-    nobody reads)."""
+    """The tracker of a run: the learned modules of ``model`` on ``ds``'s features (G2 / G3 on the
+    pair list of ``pairs``, :func:`with_pair_list`), or the baseline when there is no model or the
+    guard left no switch on (the same rules, without encoding features nobody reads)."""
     if model is None or not guard.uses_learned_modules(model):
         return runner.baseline_inputs(config)
     feats = inputs.feature_inputs(data, ds, str(ds.split), train=False)
-    return runner.learned_inputs(model, feats, config)
+    return runner.learned_inputs(with_pair_list(model, pairs, ds, config), feats, config)
 
 
 # The last split's recorded examples, keyed by the settings that determine them: the ablation job

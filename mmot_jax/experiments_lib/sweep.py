@@ -25,11 +25,13 @@ from mmot_jax.experiments_lib import learned
 from mmot_jax.experiments_lib import sweep_grid as grid_lib
 from mmot_jax.experiments_lib import sweep_report as report_lib
 from mmot_jax.metrics import nuscenes as nusc_metrics
+from mmot_jax.nn import pair_lists
 from mmot_jax.settings import TrainOutput
 from mmot_jax.types import tracker_config, tracker_params
 
 
-def _learned_inputs(s: Settings, ds: datasets.Dataset, out_dir: Path, config: Any) -> tuple[Any, dict]:
+def _learned_inputs(s: Settings, ds: datasets.Dataset, out_dir: Path, config: Any,
+                    extremes: dict | None = None) -> tuple[Any, dict]:
     """Train (or load ``model.checkpoint``) the learned modules: (their tracker inputs, info)."""
     info: dict = {}
     model = s.model
@@ -45,7 +47,8 @@ def _learned_inputs(s: Settings, ds: datasets.Dataset, out_dir: Path, config: An
     loaded = learned.load_model(model)
     info["data_guard"] = loaded.meta["tracking_guard"]
     info["checkpoint"] = str(model.checkpoint)
-    return learned.tracker_inputs(loaded, s.data, ds, config), info
+    request = learned.pair_request(s, **(extremes or {}))  # the pair list holds every grid point
+    return learned.tracker_inputs(loaded, s.data, ds, config, request), info
 
 
 def _equality(outputs: Any, singles: list, atol: float) -> dict:
@@ -87,7 +90,7 @@ def run_grid_command(
     base = tracker_params(cov, s.tracker)
     learned_info: dict = {}
     if sweep.learned:
-        inputs, learned_info = _learned_inputs(s, ds, out_dir, config)
+        inputs, learned_info = _learned_inputs(s, ds, out_dir, config, extremes)
     else:
         inputs = runner.baseline_inputs(config)
     points = grid.points()
@@ -125,6 +128,7 @@ def run_grid_command(
         "timing_s": timing,
         "equal_to_pointwise": equality,
         "overflow": int(np.asarray(outputs.overflow).sum()),
+        "pair_overflow": pair_lists.overflow_total(outputs),  # None: no pair list (baseline, dense)
         "device": runner.device_name(),
         "job": {"overrides": dict(job_overrides or {})},
         **learned_info,

@@ -26,12 +26,15 @@ from mmot_jax.types import SceneMeta, TrackOutputs, tracker_config, tracker_para
 logger = logging.getLogger(__name__)
 
 
-def overflow_summary(outputs: TrackOutputs, metas: list[SceneMeta]) -> dict:
-    """Births that did not fit the track table: total, frames with any, and per scene."""
-    per_scene = np.asarray(outputs.overflow).sum(axis=1)
+def overflow_summary(outputs: TrackOutputs, metas: list[SceneMeta], field: str = "overflow") -> dict:
+    """What did not fit, per frame ``outputs.<field>`` [S, T] (births that did not fit the track table,
+    or with ``pair_overflow`` the candidate pairs that did not fit the pair budget): total, frames with
+    any, and per scene."""
+    counts = np.asarray(getattr(outputs, field))
+    per_scene = counts.sum(axis=1)
     return {
         "total": int(per_scene.sum()),
-        "frames": int((np.asarray(outputs.overflow) > 0).sum()),
+        "frames": int((counts > 0).sum()),
         "per_scene": {m.name: int(n) for m, n in zip(metas, per_scene, strict=True) if n},
     }
 
@@ -61,7 +64,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
         # flax, optax and orbax come with the learned modules: a baseline run never imports them
         from mmot_jax.experiments_lib import learned
 
-        model = learned.load_model(s.model)
+        model = learned.with_pair_list(learned.load_model(s.model), learned.pair_request(s), ds, config)
         inputs = learned.tracker_inputs(model, s.data, ds, config)
     outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
     written = datasets.write_outputs(ds, outputs, out_dir)
@@ -70,6 +73,13 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
         logger.warning("capacity: %d new tracks did not fit tracker.capacity=%d (in %d frames; summary.json "
                        "'overflow' lists the scenes): raise tracker.capacity", overflow["total"],
                        config.capacity, overflow["frames"])
+    pair_overflow = None
+    if outputs.pair_overflow is not None:
+        pair_overflow = overflow_summary(outputs, ds.metas, "pair_overflow")
+    if pair_overflow and pair_overflow["total"]:
+        logger.warning("model.pair_budget: %d candidate pairs did not fit the %d per frame (in %d frames; "
+                       "summary.json 'learned.pair_list'): raise model.pair_budget or leave it null",
+                       pair_overflow["total"], model.pairs.budget, pair_overflow["frames"])
     if s.output.covariance:
         cov_lib.write_file(out_dir / s.output.covariance, cov, name="used",
                            description=f"covariances used: {cov.source}")
@@ -112,6 +122,9 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
             "use_dc": bool(model.cfg.use_dc),
             "use_ti": bool(model.cfg.use_ti),
             "ti_mode": model.cfg.ti_mode,
+            # G2 / G3 on a per-frame candidate-pair list (budget null: the dense N x M form)
+            "pair_list": {"budget": model.pairs.budget, "gate_scale": model.pairs.gate_scale,
+                          "overflow": pair_overflow},
         },
         "written": written,
         "inputs": inputs_report,

@@ -25,23 +25,44 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mmot_jax import tracker
 from mmot_jax.errors import InputError
 from mmot_jax.nn import checkpoint
 from mmot_jax.nn import modules as mod
+from mmot_jax.nn import pair_lists as pl
 from mmot_jax.nn import train as train_lib
 from mmot_jax.types import Detections, TrackerConfig, TrackerParams, TrackOutputs
 
 
 @dataclasses.dataclass(frozen=True)
 class CombineCost:
-    """Cost hook: D [N, M] -> D + alpha (D_feat - (0.5 + beta)) with the stored track projections."""
+    """Cost hook: D [N, M] -> D + alpha (D_feat - (0.5 + beta)) with the stored track projections.
+
+    With a pair budget (``plan.budget``) G2 / G3 run on the frame's listed candidate pairs only
+    (:mod:`mmot_jax.nn.pair_lists`); every other pair gets +inf. Returns (cost [N, M], pairs that did
+    not fit the budget [] int32, or None for the dense form).
+    """
 
     cfg: mod.ModelConfig
+    plan: pl.PairPlan = pl.DENSE
 
     def __call__(self, cost, det_feat, trk_feat, ctx):
-        return mod.combine(ctx.hook_params, self.cfg, cost, det_feat, mod.track_encoding(trk_feat))
+        trk = mod.track_encoding(trk_feat)
+        if self.plan.budget is None:
+            return mod.combine(ctx.hook_params, self.cfg, cost, det_feat, trk), None
+        listed = ctx.candidates
+        if self.plan.gate_scale is not None:
+            listed = listed & (cost < self.plan.gate_scale * ctx.gate)
+        pairs, dropped = pl.select_pairs(listed, self.plan.budget)
+        values = mod.combine_listed(ctx.hook_params, self.cfg, cost, det_feat, trk, pairs.det, pairs.trk)
+        combined = pl.scatter_costs(values, pairs, cost.shape)
+        if self.plan.audit:  # admissible pairs of the dense form that the list lost
+            dense = mod.combine(ctx.hook_params, self.cfg, cost, det_feat, trk)
+            lost = ctx.candidates & (dense < ctx.gate) & ~(combined < ctx.gate)
+            dropped = jnp.sum(lost, dtype=jnp.int32)
+        return combined, dropped
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,11 +73,11 @@ class BirthProb:
         return jax.nn.sigmoid(det_feat.init_logit)
 
 
-def make_hooks(cfg: mod.ModelConfig) -> tracker.Hooks:
-    """Static tracker hooks of a model config (``use_dc`` -> cost hook, ``use_ti`` -> birth hook that
-    confirms its births when ``ti_mode`` is "paper")."""
+def make_hooks(cfg: mod.ModelConfig, plan: pl.PairPlan = pl.DENSE) -> tracker.Hooks:
+    """Static tracker hooks of a model config (``use_dc`` -> cost hook, on the pair list of ``plan``;
+    ``use_ti`` -> birth hook that confirms its births when ``ti_mode`` is "paper")."""
     return tracker.Hooks(
-        combine_cost=CombineCost(cfg) if cfg.use_dc else None,
+        combine_cost=CombineCost(cfg, plan) if cfg.use_dc else None,
         birth_prob=BirthProb() if cfg.use_ti else None,
         birth_confirms=bool(cfg.use_ti and cfg.ti_mode == "paper"),
     )
@@ -69,10 +90,45 @@ class LearnedModel:
     params: dict  # {"g1"?, "g2"?, "g3"?, "g4"?} flax params
     cfg: mod.ModelConfig  # static; use_dc / use_ti may be switched off with :meth:`with_switches`
     meta: dict  # the checkpoint's meta (training config, data stats, history)
+    pairs: pl.PairPlan = pl.DENSE  # static: G2 / G3 on a candidate-pair list (:meth:`with_pairs`)
 
     @property
     def hooks(self) -> tracker.Hooks:
-        return make_hooks(self.cfg)
+        return make_hooks(self.cfg, self.pairs)
+
+    @functools.cached_property
+    def tracking_params(self) -> dict:
+        """The weights the tracker runs with: :attr:`params` plus the folded per-detection encoder
+        (:func:`mmot_jax.nn.modules.tracking_params`, formed once per model)."""
+        return _tracking_params(self.params, self.cfg)
+
+    def with_pairs(self, plan: pl.PairPlan) -> LearnedModel:
+        """The same model with the pairwise terms evaluated on the pair list of ``plan``."""
+        new = dataclasses.replace(self, pairs=plan)
+        if "tracking_params" in self.__dict__:  # same weights: keep the folded encoder
+            new.__dict__["tracking_params"] = self.__dict__["tracking_params"]
+        return new
+
+    def sized_pairs(self, dets: Detections, config: TrackerConfig, max_age: int, min_score: float | None,
+                    budget: int | None = None, gate_scale: float | None = None) -> LearnedModel:
+        """The model with a pair list for tracking ``dets`` (host arrays [S, T, N, ...]).
+
+        ``budget`` None sizes it from the data (:func:`mmot_jax.nn.pair_lists.class_pair_bound` with
+        the largest ``max_age`` and lowest score floor the tracker will run with): no frame can
+        overflow it, so without ``gate_scale`` the costs equal the dense form's. The dense form is
+        kept when the list would not be smaller.
+        """
+        if budget is None:
+            active = np.asarray(dets.valid, bool)
+            if min_score is not None:
+                active = active & (np.asarray(dets.score) >= np.float32(min_score))
+            bound = pl.class_pair_bound(active, dets.label, dets.frame_valid, max_age, config.capacity)
+            n = int(np.asarray(dets.valid).shape[-1])
+            budget = pl.sized_budget(bound, n, config.capacity)
+            if budget is None and gate_scale is None:
+                return self.with_pairs(pl.DENSE)
+            budget = budget or n * config.capacity
+        return self.with_pairs(pl.PairPlan(int(budget), gate_scale))
 
     def with_switches(
         self, use_dc: bool | None = None, use_ti: bool | None = None, ti_mode: str | None = None
@@ -95,7 +151,12 @@ class LearnedModel:
             raise InputError(f"model.ti_mode: expected one of {list(mod.TI_MODES)}, got {mode!r}")
         cfg = dataclasses.replace(self.cfg, use_dc=dc, use_ti=ti, ti_mode=mode)
         keep = set(mod.build_modules(cfg))
-        return LearnedModel({k: v for k, v in self.params.items() if k in keep}, cfg, self.meta)
+        return LearnedModel({k: v for k, v in self.params.items() if k in keep}, cfg, self.meta, self.pairs)
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _tracking_params(params: dict, cfg: mod.ModelConfig) -> dict:
+    return mod.tracking_params(params, cfg)
 
 
 def load_for_tracking(checkpoint_dir: str | Path, step: int | None = None) -> LearnedModel:
@@ -138,6 +199,7 @@ def track_scene(
     latents: Any,
     feature_fn: Callable,
     feature_params: Any = None,
+    plan: pl.PairPlan = pl.DENSE,
 ) -> TrackOutputs:
     """Track one scene with the learned hooks: scan over frames, encoding each frame's detections.
 
@@ -146,20 +208,22 @@ def track_scene(
       dets: Detections [T, N, ...] of one scene.
       config: static tracker config.
       cfg: static model config (switches included).
-      model_params: trained module parameters (traced).
+      model_params: trained module parameters (traced): ``LearnedModel.tracking_params`` (with the
+        folded encoder) or the module parameters themselves.
       latents: pytree of [T, N, ...] per-detection latents.
       feature_fn: static (feature_params, rows [N, ...]) -> (F3D [N, C, S, S], F2D [N, F]).
       feature_params: traced pytree for ``feature_fn`` (e.g. a FeatureSource) or None.
+      plan: static pair list of the pairwise terms (:class:`mmot_jax.nn.pair_lists.PairPlan`).
     Returns:
-      TrackOutputs [T, M, ...].
+      TrackOutputs [T, M, ...] (pair_overflow [T] with a pair budget).
     """
-    hooks = make_hooks(cfg)
+    hooks = make_hooks(cfg, plan)
     state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]), hooks)
 
     def body(state, xs):
         frame, lat = xs
         f3d, f2d = feature_fn(feature_params, lat)
-        enc = mod.encode_detections(model_params, cfg, f3d, f2d, frame.score)
+        enc = mod.encode_for_tracking(model_params, cfg, f3d, f2d, frame.score)
         return tracker.step(params, state, frame, config, hooks, enc, model_params)
 
     _, outs = jax.lax.scan(body, state, (dets, latents))
@@ -171,10 +235,11 @@ def track_scene(
 DEFAULT_SCENE_CHUNK = 8
 
 
-@functools.partial(jax.jit, static_argnames=("config", "cfg", "feature_fn", "scene_chunk"))
-def _track_batch(params, dets, config, cfg, model_params, latents, feature_fn, feature_params, scene_chunk):
+@functools.partial(jax.jit, static_argnames=("config", "cfg", "feature_fn", "scene_chunk", "plan"))
+def _track_batch(params, dets, config, cfg, model_params, latents, feature_fn, feature_params, scene_chunk,
+                 plan):
     fn = functools.partial(
-        track_scene, config=config, cfg=cfg, feature_fn=feature_fn, feature_params=feature_params
+        track_scene, config=config, cfg=cfg, feature_fn=feature_fn, feature_params=feature_params, plan=plan
     )
     one = lambda xs: fn(params, xs[0], model_params=model_params, latents=xs[1])
     return tracker.map_scenes(one, (dets, latents), scene_chunk)
@@ -215,5 +280,5 @@ def track_batch(
         tracker.validate_detections(dets, config)
     dets = jax.tree.map(jnp.asarray, dets)
     latents = jax.tree.map(jnp.asarray, latents)
-    return _track_batch(params, dets, config, model.cfg, model.params, latents, feature_fn, feature_params,
-                        scene_chunk)
+    return _track_batch(params, dets, config, model.cfg, model.tracking_params, latents, feature_fn,
+                        feature_params, scene_chunk, model.pairs)

@@ -378,3 +378,109 @@ def combine(
     d_feat = jax.nn.sigmoid(feature_distance_logits(params, cfg, det, trk))
     alpha, beta = coefficients(params, cfg, det, trk)
     return combined_distance(d_mah, d_feat, alpha, beta)
+
+
+def combine_listed(
+    params: dict, cfg: ModelConfig, d_mah: jax.Array, det: DetectionEncoding, trk: TrackEncoding,
+    det_index: jax.Array, trk_index: jax.Array,
+) -> jax.Array:
+    """Combined distance [P] of listed pairs only: the same per-pair arithmetic as :func:`combine` on
+    rows det_index [P] of ``det`` (leaves [N, ...]) and trk_index [P] of ``trk`` (leaves [M, ...]),
+    with d_mah [N, M]."""
+    modules = build_modules(cfg)
+    logits = modules["g2"].apply(
+        {"params": params["g2"]}, det.g2_det[det_index], trk.g2[trk_index], method="pair_logits")
+    alpha, beta = modules["g3"].apply(
+        {"params": params["g3"]}, det.g3_det[det_index], trk.g3[trk_index], method="pair_coefficients")
+    return combined_distance(d_mah[det_index, trk_index], jax.nn.sigmoid(logits), alpha, beta)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tracking form of the per-detection encoder: one GEMM per frame instead of G1's output layer and five
+# 3x3-conv projections. Every projection is linear in F_fused = W_out h + b_out + F3D (G1's output
+# layer, reshaped), so  W_i F_fused = (W_i W_out) h + W_i b_out + W_i F3D : the products W_i W_out are
+# formed once per model, and per detection the encoder is  [h ; F3D] @ W + b  with W [H1 + C S S, J K]
+# (J = the enabled projections). Per detection at the paper's sizes: 9.4 M multiply-adds instead of
+# 14.5 M. The same function as encode_detections in exact arithmetic; in float32 it differs by
+# rounding (~1e-6 relative, tests/test_nn_modules.py).
+
+ENCODER = "encoder"  # the key of the folded encoder in a tracking parameter dict
+
+
+def _projection_parts(params: dict, cfg: ModelConfig) -> list[tuple[str, jax.Array, jax.Array | None]]:
+    """(name, kernel [S, S, C, K], bias [K] or None) of each enabled per-detection projection."""
+    c = cfg.f3d_channels
+    parts: list[tuple[str, jax.Array, jax.Array | None]] = []
+    if cfg.use_dc:
+        for name in ("g2", "g3"):
+            trunk = params[name]["trunk"]
+            kernel = trunk["conv_kernel"]
+            parts.append((f"{name}_det", kernel[:, :, DET_HALF * c:(DET_HALF + 1) * c], trunk["conv_bias"]))
+            parts.append((f"{name}_trk", kernel[:, :, TRK_HALF * c:(TRK_HALF + 1) * c], None))
+    if cfg.use_ti:
+        parts.append(("g4", params["g4"]["conv_kernel"], params["g4"]["conv_bias"]))
+    return parts
+
+
+def fold_encoder(params: dict, cfg: ModelConfig) -> dict:
+    """The folded encoder {"w": [H1 + C S S, J K] (or [C S S, J K] in mode "3d"), "b": [J K]} of
+    ``params`` (see the section comment). Computed once per model (``LearnedModel.tracking_params``)."""
+    parts = _projection_parts(params, cfg)
+    k = cfg.conv_channels
+    # kernel [S, S, C, K] -> rows in F's flattening order (c, h, w), the order of G1's reshape
+    flat = jnp.concatenate([jnp.moveaxis(kern, 2, 0).reshape(-1, k) for _, kern, _ in parts], axis=-1)
+    bias = jnp.concatenate([jnp.zeros(k, flat.dtype) if b is None else b for _, _, b in parts])
+    if cfg.mode == "3d":
+        return {"w": flat, "b": bias}
+    out = params["g1"]["out"]
+    return {"w": jnp.concatenate([out["kernel"] @ flat, flat], axis=0), "b": bias + out["bias"] @ flat}
+
+
+def _dense(p: dict, x: jax.Array) -> jax.Array:
+    return x @ p["kernel"] + p["bias"]
+
+
+def encode_folded(
+    params: dict, cfg: ModelConfig, f3d: jax.Array, f2d: jax.Array, score: jax.Array | None = None
+) -> DetectionEncoding:
+    """:func:`encode_detections` with the folded encoder ``params[ENCODER]`` (one GEMM per call).
+
+    Shapes: f3d [N, C, S, S], f2d [N, F], score [N] -> DetectionEncoding [N].
+    """
+    enc = params[ENCODER]
+    lead = f3d.shape[:-3]
+    x = f3d.reshape(*lead, -1)
+    if cfg.mode == "2d3d":
+        h = nn.relu(_dense(params["g1"]["hidden"], f2d))
+        x = jnp.concatenate([h, x], axis=-1)
+    proj = x @ enc["w"] + enc["b"]  # [N, J K]
+    k = cfg.conv_channels
+    names = [name for name, _, _ in _projection_parts(params, cfg)]
+    rows = {name: proj[..., j * k:(j + 1) * k] for j, name in enumerate(names)}
+    empty = jnp.zeros((*lead, 0), proj.dtype)
+    init_logit = jnp.zeros(lead, proj.dtype)
+    if cfg.use_ti:
+        g4 = params["g4"]
+        hid = nn.relu(rows["g4"])
+        if cfg.g4_score:
+            hid = jnp.concatenate([hid, jnp.asarray(score, hid.dtype)[..., None]], axis=-1)
+        init_logit = _dense(g4["out"], nn.relu(_dense(g4["hidden"], hid)))[..., 0]
+    return DetectionEncoding(
+        g2_det=rows.get("g2_det", empty), g2_trk=rows.get("g2_trk", empty),
+        g3_det=rows.get("g3_det", empty), g3_trk=rows.get("g3_trk", empty), init_logit=init_logit,
+    )
+
+
+def tracking_params(params: dict, cfg: ModelConfig) -> dict:
+    """``params`` plus the folded encoder: what the learned tracker encodes detections with."""
+    return {**params, ENCODER: fold_encoder(params, cfg)}
+
+
+def encode_for_tracking(
+    params: dict, cfg: ModelConfig, f3d: jax.Array, f2d: jax.Array, score: jax.Array | None = None
+) -> DetectionEncoding:
+    """The tracker's per-detection encoding: folded when ``params`` holds the folded encoder
+    (:func:`tracking_params`), else the modules themselves (:func:`encode_detections`)."""
+    if ENCODER in params:
+        return encode_folded(params, cfg, f3d, f2d, score)
+    return encode_detections(params, cfg, f3d, f2d, score)

@@ -1,0 +1,156 @@
+"""Candidate-pair lists of the learned distance: G2 / G3 evaluated only where a match is possible.
+
+The combined distance D = D_mah + alpha (D_feat - (0.5 + beta)) is only ever compared with the gate
+on admissible pairs: same class, an active detection and a live track (``tracker.CostContext
+.candidates``). Per frame the cost hook lists those pairs, at most a static ``budget`` P of them
+(optionally only those with D_mah below a wide gate, ``gate_scale`` x the tracker's gate), evaluates
+the two pairwise MLPs on the [P, K] list and scatters the result into an [N, M] cost whose other
+entries are +inf (never admissible). The dense form evaluates all N x M pairs, ~10x more at nuScenes
+density (7 classes, half the slots padding).
+
+Exactness. Without a D_mah gate the list holds every admissible pair as long as it fits the budget,
+and :func:`class_pair_bound` gives a budget no frame can exceed (from the detections alone, like
+:func:`mmot_jax.lifecycle.live_track_bound`): then the admissible set and its costs are those of the
+dense form. Pairs that do not fit a smaller budget are counted per frame
+(``TrackOutputs.pair_overflow``), never dropped silently. A D_mah gate is an approximation: a pair
+outside it cannot match, whatever G3 says; the benchmark counts the admissible pairs it loses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mmot_jax import pytree
+
+BUDGET_MULTIPLE = 64  # budgets are rounded up to this (fewer distinct compiled shapes)
+
+
+@dataclasses.dataclass(frozen=True)
+class PairPlan:
+    """Static plan of the learned cost's pair list.
+
+    Attributes:
+      budget: P, the most pairs listed per frame and scene (None: the dense [N, M] form).
+      gate_scale: list only pairs with D_mah < gate_scale x the tracker's gate (None: every admissible
+        pair; the exact form).
+      audit: a check, not for speed: the hook also computes the dense form and counts, instead of the
+        pairs over budget, the pairs admissible in the dense form that the list loses (over budget or
+        outside the gate). Zero in every frame: the outputs are those of the dense form.
+    """
+
+    budget: int | None = None
+    gate_scale: float | None = None
+    audit: bool = False
+
+    def __post_init__(self) -> None:
+        if self.budget is not None and self.budget < 1:
+            raise ValueError(f"PairPlan.budget must be a positive pair count or None, got {self.budget}")
+        if self.gate_scale is not None and not self.gate_scale > 0:
+            raise ValueError(f"PairPlan.gate_scale must be > 0 or None, got {self.gate_scale}")
+        if self.audit and self.budget is None:
+            raise ValueError("PairPlan.audit compares a pair list with the dense form: set a budget")
+
+
+DENSE = PairPlan()
+
+
+@pytree.dataclass
+class PairList:
+    """A static-length list of (detection, track) pairs of one frame."""
+
+    det: jax.Array  # [P] int32 detection index (0 where not valid)
+    trk: jax.Array  # [P] int32 track slot (0 where not valid)
+    valid: jax.Array  # [P] bool real entries (a prefix of the list)
+
+
+def select_pairs(mask: jax.Array, budget: int) -> tuple[PairList, jax.Array]:
+    """The first ``budget`` True entries of ``mask`` in row-major order.
+
+    Args:
+      mask: [N, M] bool pairs to list.
+      budget: static P.
+    Returns:
+      (PairList [P], dropped [] int32: True entries that did not fit).
+    """
+    det, trk = jnp.nonzero(mask, size=budget, fill_value=0)
+    total = jnp.sum(mask, dtype=jnp.int32)
+    valid = jnp.arange(budget) < total
+    return PairList(det.astype(jnp.int32), trk.astype(jnp.int32), valid), jnp.maximum(total - budget, 0)
+
+
+def scatter_costs(values: jax.Array, pairs: PairList, shape: tuple[int, int]) -> jax.Array:
+    """[P] pair costs -> [N, M] cost, +inf off the list (so never admissible)."""
+    n = shape[0]
+    det = jnp.where(pairs.valid, pairs.det, n)  # out of bounds: dropped by the scatter
+    full = jnp.full(shape, jnp.inf, values.dtype)
+    return full.at[det, pairs.trk].set(values, mode="drop", unique_indices=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Host side: a budget no frame can exceed.
+
+
+def class_pair_bound(
+    active: np.ndarray, label: np.ndarray, frame_valid: np.ndarray, max_age: int, capacity: int
+) -> int:
+    """The most same-class (active detection, live track) pairs any frame of these scenes can have.
+
+    Before frame t the table holds only tracks matched or born in one of the last ``max_age`` valid
+    frames, one per active detection (:func:`mmot_jax.lifecycle.live_track_bound`), and a track keeps
+    its birth class (it only matches detections of its class). So at most W_c(t) = the class-c active
+    detections of those frames are live class-c tracks, and at most ``capacity`` in all: the pairs of
+    frame t are at most max sum_c n_c(t) L_c over L_c <= W_c(t), sum_c L_c <= capacity, which the
+    classes with the most detections of frame t filled first attain. The bound holds for every matcher,
+    cost and birth rule (a learned birth gate only removes births).
+
+    Args:
+      active: [S, T, N] bool detections that can match or start a track.
+      label: [S, T, N] int class of each detection.
+      frame_valid: [S, T] bool real frames.
+      max_age: the largest max_age the tracker runs with.
+      capacity: M, track slots.
+    Returns:
+      The bound (0 without active detections).
+    """
+    active = np.asarray(active, bool)
+    label = np.asarray(label)
+    frame_valid = np.asarray(frame_valid, bool)
+    classes = int(label[active].max(initial=-1)) + 1
+    if classes == 0:
+        return 0
+    best = 0
+    for s in range(active.shape[0]):
+        keep = frame_valid[s]
+        act, lab = active[s][keep], label[s][keep]  # [T', N]
+        counts = np.stack([(act & (lab == c)).sum(axis=1) for c in range(classes)], axis=1)  # [T', C]
+        cum = np.concatenate([np.zeros((1, classes), np.int64), np.cumsum(counts, axis=0)])
+        width = max(int(max_age), 0)
+        start = np.maximum(np.arange(len(counts)) - width, 0)
+        window = cum[np.arange(len(counts))] - cum[start]  # [T', C] class-c dets of the previous frames
+        order = np.argsort(-counts, axis=1, kind="stable")
+        n_sorted = np.take_along_axis(counts, order, axis=1)
+        w_sorted = np.minimum(np.take_along_axis(window, order, axis=1), capacity)
+        # fill the classes with the most detections first, up to capacity slots in all
+        before = np.concatenate([np.zeros((len(counts), 1), np.int64), np.cumsum(w_sorted, axis=1)[:, :-1]],
+                                axis=1)
+        live = np.clip(capacity - before, 0, w_sorted)
+        if len(counts):
+            best = max(best, int((n_sorted * live).sum(axis=1).max()))
+    return best
+
+
+def sized_budget(bound: int, n: int, m: int) -> int | None:
+    """The pair budget of a bound: rounded up to :data:`BUDGET_MULTIPLE`; None (dense) when the list
+    would not be smaller than the N x M grid."""
+    budget = max(BUDGET_MULTIPLE, -(-int(bound) // BUDGET_MULTIPLE) * BUDGET_MULTIPLE)
+    return None if budget >= n * m else budget
+
+
+def overflow_total(outputs) -> int | None:
+    """Candidate pairs of TrackOutputs that did not fit the pair budget, over all frames (None: dense)."""
+    counts = getattr(outputs, "pair_overflow", None)
+    return None if counts is None else int(np.asarray(counts).sum())
