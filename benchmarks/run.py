@@ -472,12 +472,15 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
     t0 = time.perf_counter()
     common.block(base.tracking_params)  # formed once per model (a user's load), outside the timed call
     fold_s = time.perf_counter() - t0
-    exact = base.sized_pairs(dets, cfg, int(params.max_age), float(params.min_score))
+    # what track.py's learned path does (experiments_lib.learned.sized_for_data): the valid detections
+    # encoded before each scene's scan, the pair budget sized from the data
+    sized = base.sized_encoder(dets)
+    exact = sized.sized_pairs(dets, cfg, int(params.max_age), float(params.min_score))
     gated = pl.PairPlan(budget=1024, gate_scale=2.0)
     variants = [("learned/dense_previous", pl.DENSE, False,
                  "every N x M pair, the modules' own encoder (the previous release)"),
                 ("learned/g1_g4_paper_sizes", exact.pairs, True,
-                 "default: folded encoder, every candidate pair (budget sized from the data)"),
+                 "default: folded encoder on the valid detections, every candidate pair (sized budget)"),
                 ("learned/gated_list", gated, True, "folded encoder, D_mah < 2T, 1,024 pairs per frame"),
                 ("learned/gated_list_audit", dataclasses.replace(gated, audit=True), True,
                  "the gated list's check: the dense form computed too, its lost admissible pairs counted "
@@ -487,7 +490,8 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
     base_fps = n_frames / base_3d["steady_s"]
     dense_out = None
     for name, plan, folded, what in variants:
-        inputs = runner.learned_inputs(base.with_pairs(plan), feats, cfg)
+        model = (sized if folded else base).with_pairs(plan)
+        inputs = runner.learned_inputs(model, feats, cfg)
         shared = inputs.shared_aux if folded else (model_params, source)
         fn = jax.jit(runner.batched(inputs, RunSettings()))
         args = (params, w.to_device(dets), w.to_device(inputs.scene_aux), shared)
@@ -502,13 +506,16 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
             same = all(np.array_equal(np.asarray(getattr(dense_out, f)), np.asarray(getattr(out, f)))
                        for f in ("track_id", "reported", "det_index"))
         listed = plan.budget if plan.budget is not None else s.n * s.m
-        est = (learned_flops_listed(paper, s.n, listed) if folded
+        # rows encoded per frame: the N slots in the scan, or a scene's encode_rows over its T frames
+        rows = s.n if model.encode_rows is None else model.encode_rows / frames
+        est = (learned_flops_listed(paper, rows, listed) if folded
                else learned_flops_per_frame(paper, s.n, s.m))
         yield common.record(
             name, fps, t["compile_s"], reference="3D path, same detections (same run)",
             ratio=fps / base_fps, baseline_frames_per_s=base_fps, steady_s=t["steady_s"], S=s_n, T=frames,
             scene_chunk=lt.DEFAULT_SCENE_CHUNK, real_frames=n_frames, N=s.n, M=s.m, variant=what,
             pair_budget=plan.budget, pair_gate_scale=plan.gate_scale, fold_s=fold_s if folded else None,
+            encode_rows=model.encode_rows, valid_detections=int(np.asarray(dets.valid).sum()),
             pair_overflow=pl.overflow_total(out), lost_admissible_pairs=(
                 pl.overflow_total(out) if plan.audit else None),
             ids_equal_dense=same, device=common.device_name(), params=mod.count_params(model_params),

@@ -90,12 +90,12 @@ def learned_inputs(model: LearnedModel, feats: Any, config: TrackerConfig) -> Tr
     # flax, optax and orbax come with the learned modules: imported when a learned run needs them
     from mmot_jax.nn import learned_tracker as lt
 
-    cfg, feature_fn, plan = model.cfg, feats.feature_fn, model.pairs
+    cfg, feature_fn, plan, rows = model.cfg, feats.feature_fn, model.pairs, model.encode_rows
 
     def scene_fn(params, dets, latents, shared):
         model_params, feature_params = shared
         return lt.track_scene(params, dets, config, cfg, model_params, latents, feature_fn, feature_params,
-                              plan)
+                              plan, rows)
 
     latents = jax.tree.map(jnp.asarray, feats.latents)
     shared = (model.tracking_params, feats.feature_params)  # the folded encoder, formed once

@@ -225,4 +225,5 @@ def test_tracklet_filter_drops_tracks_by_their_mean_reported_score():
 def jax_free_scene(out, s):
     import dataclasses
 
-    return dataclasses.replace(out, **{f.name: getattr(out, f.name)[s] for f in dataclasses.fields(out)})
+    fields = {f.name: getattr(out, f.name) for f in dataclasses.fields(out)}
+    return dataclasses.replace(out, **{k: None if v is None else v[s] for k, v in fields.items()})

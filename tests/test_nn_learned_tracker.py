@@ -164,6 +164,20 @@ def test_pair_list_equals_dense_form():
         np.asarray(dets.valid) & (np.asarray(dets.score) >= 0), dets.label, dets.frame_valid, 2, 32)
 
 
+def test_encoding_the_valid_detections_before_the_scan_equals_the_scan():
+    dets, _, latents = scenes(s=3, t=7, n=12, seed=8)
+    config = TrackerConfig(capacity=32, num_classes=C)
+    model = lt.LearnedModel(_trained_like(2), CFG, {})
+    in_scan = lt.track_batch(tparams(), dets, config, model, latents, train.RawFeatures())
+    sized = model.sized_encoder(dets)
+    most = np.asarray(dets.valid).reshape(3, -1).sum(axis=1).max()
+    assert sized.encode_rows % lt.ENCODE_BLOCK == 0 and most <= sized.encode_rows < most + lt.ENCODE_BLOCK
+    before = lt.track_batch(tparams(), dets, config, sized, latents, train.RawFeatures(), scene_chunk=2)
+    _assert_same(before, in_scan)
+    # the per-chunk encodings [T, N, 4K + 1] over the memory cap: encoded in the scan
+    assert model.sized_encoder(dets, memory_bytes=100).encode_rows is None
+
+
 def test_pair_budget_overflow_is_counted():
     dets, _, latents = scenes(s=2, t=6, n=12, seed=5)
     config = TrackerConfig(capacity=32, num_classes=C)

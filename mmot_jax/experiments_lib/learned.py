@@ -60,19 +60,26 @@ class PairRequest:
     min_score: float | None
 
 
-def pair_request(s: Settings, max_age: int | None = None, min_score: float | None = None) -> PairRequest:
-    """The :class:`PairRequest` of ``s.model`` for ``s.tracker`` (or the given extremes of a grid)."""
+def pair_request(s: Settings, max_age: int | None = None,
+                 min_score: float | None = None) -> PairRequest | None:
+    """The :class:`PairRequest` of ``s.model`` for ``s.tracker`` (or the given extremes of a grid);
+    None (the model as it is) for settings without a tracker group."""
+    if s.tracker is None and max_age is None:
+        return None
     model = s.model if isinstance(s.model, st.PairListSettings) else st.PairListSettings(pair_list=False)
     return PairRequest(model, s.tracker.max_age if max_age is None else int(max_age),
                        s.tracker.min_score if min_score is None else min_score)
 
 
-def with_pair_list(model: lt.LearnedModel, request: PairRequest | None, ds: datasets.Dataset,
+def sized_for_data(model: lt.LearnedModel, request: PairRequest | None, ds: datasets.Dataset,
                    config: TrackerConfig) -> lt.LearnedModel:
-    """``model`` on the candidate-pair list of ``request`` sized for ``ds`` (unchanged without a
-    request; the dense form with ``pair_list`` off or without the distance combination)."""
+    """``model`` sized for tracking ``ds`` (unchanged without a request): the valid detections
+    encoded before each scene's scan (:meth:`~mmot_jax.nn.learned_tracker.LearnedModel.sized_encoder`)
+    and G2 / G3 on the candidate-pair list of ``request`` (the dense form with ``pair_list`` off or
+    without the distance combination)."""
     if request is None:
         return model
+    model = model.sized_encoder(ds.dets)
     if not request.settings.pair_list or not model.cfg.use_dc:
         return model.with_pairs(pl.DENSE)
     p = request.settings
@@ -84,12 +91,12 @@ def tracker_inputs(
     pairs: PairRequest | None = None,
 ) -> runner.TrackerInputs:
     """The tracker of a run: the learned modules of ``model`` on ``ds``'s features (G2 / G3 on the
-    pair list of ``pairs``, :func:`with_pair_list`), or the baseline when there is no model or the
+    pair list of ``pairs``, :func:`sized_for_data`), or the baseline when there is no model or the
     guard left no switch on (the same rules, without encoding features nobody reads)."""
     if model is None or not guard.uses_learned_modules(model):
         return runner.baseline_inputs(config)
     feats = inputs.feature_inputs(data, ds, str(ds.split), train=False)
-    return runner.learned_inputs(with_pair_list(model, pairs, ds, config), feats, config)
+    return runner.learned_inputs(sized_for_data(model, pairs, ds, config), feats, config)
 
 
 # The last split's recorded examples, keyed by the settings that determine them: the ablation job

@@ -64,7 +64,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
         # flax, optax and orbax come with the learned modules: a baseline run never imports them
         from mmot_jax.experiments_lib import learned
 
-        model = learned.with_pair_list(learned.load_model(s.model), learned.pair_request(s), ds, config)
+        model = learned.sized_for_data(learned.load_model(s.model), learned.pair_request(s), ds, config)
         inputs = learned.tracker_inputs(model, s.data, ds, config)
     outputs, timing = runner.track(params, ds.dets, config, inputs, s.run)
     written = datasets.write_outputs(ds, outputs, out_dir)
@@ -125,6 +125,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
             # G2 / G3 on a per-frame candidate-pair list (budget null: the dense N x M form)
             "pair_list": {"budget": model.pairs.budget, "gate_scale": model.pairs.gate_scale,
                           "overflow": pair_overflow},
+            "encode_rows": model.encode_rows,  # valid detections encoded before a scene's scan (null: in it)
         },
         "written": written,
         "inputs": inputs_report,

@@ -35,6 +35,10 @@ from mmot_jax.nn import pair_lists as pl
 from mmot_jax.nn import train as train_lib
 from mmot_jax.types import Detections, TrackerConfig, TrackerParams, TrackOutputs
 
+# Scenes vectorised together by the learned track_batch. Smaller than the core's chunk: a scene's
+# learned working set is ~40x larger (two [N, M, K] pairwise tensors + the G1 hidden layer per frame).
+DEFAULT_SCENE_CHUNK = 8
+
 
 @dataclasses.dataclass(frozen=True)
 class CombineCost:
@@ -91,6 +95,7 @@ class LearnedModel:
     cfg: mod.ModelConfig  # static; use_dc / use_ti may be switched off with :meth:`with_switches`
     meta: dict  # the checkpoint's meta (training config, data stats, history)
     pairs: pl.PairPlan = pl.DENSE  # static: G2 / G3 on a candidate-pair list (:meth:`with_pairs`)
+    encode_rows: int | None = None  # static: valid detections encoded before the scan (sized_encoder)
 
     @property
     def hooks(self) -> tracker.Hooks:
@@ -104,8 +109,27 @@ class LearnedModel:
 
     def with_pairs(self, plan: pl.PairPlan) -> LearnedModel:
         """The same model with the pairwise terms evaluated on the pair list of ``plan``."""
-        new = dataclasses.replace(self, pairs=plan)
-        if "tracking_params" in self.__dict__:  # same weights: keep the folded encoder
+        return self._replace_static(pairs=plan)
+
+    def sized_encoder(self, dets: Detections, scene_chunk: int | None = DEFAULT_SCENE_CHUNK,
+                      memory_bytes: int = 1 << 30) -> LearnedModel:
+        """The model encoding each scene's valid detections before its scan (``encode_rows``: the most
+        valid detections of a scene of ``dets``, rounded up to :data:`ENCODE_BLOCK`), or in the scan
+        (None) when the scenes' encodings [T, N, 4K + 1] of one chunk would exceed ``memory_bytes``."""
+        valid = np.asarray(dets.valid, bool)
+        t, n = valid.shape[-2:]
+        width = 4 * self.cfg.conv_channels * self.cfg.use_dc + 1
+        chunk = valid.shape[0] if scene_chunk is None else min(scene_chunk, valid.shape[0])
+        rows = None
+        if chunk * t * n * width * 4 <= memory_bytes:
+            most = int(valid.reshape(valid.shape[0], -1).sum(axis=1).max(initial=0))
+            rows = max(ENCODE_BLOCK, -(-most // ENCODE_BLOCK) * ENCODE_BLOCK)
+        return self._replace_static(encode_rows=rows)
+
+    def _replace_static(self, **changes: Any) -> LearnedModel:
+        """dataclasses.replace of static fields, keeping the folded encoder (same weights)."""
+        new = dataclasses.replace(self, **changes)
+        if "tracking_params" in self.__dict__:
             new.__dict__["tracking_params"] = self.__dict__["tracking_params"]
         return new
 
@@ -151,7 +175,8 @@ class LearnedModel:
             raise InputError(f"model.ti_mode: expected one of {list(mod.TI_MODES)}, got {mode!r}")
         cfg = dataclasses.replace(self.cfg, use_dc=dc, use_ti=ti, ti_mode=mode)
         keep = set(mod.build_modules(cfg))
-        return LearnedModel({k: v for k, v in self.params.items() if k in keep}, cfg, self.meta, self.pairs)
+        return LearnedModel({k: v for k, v in self.params.items() if k in keep}, cfg, self.meta, self.pairs,
+                            self.encode_rows)
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
@@ -200,8 +225,10 @@ def track_scene(
     feature_fn: Callable,
     feature_params: Any = None,
     plan: pl.PairPlan = pl.DENSE,
+    encode_rows: int | None = None,
 ) -> TrackOutputs:
-    """Track one scene with the learned hooks: scan over frames, encoding each frame's detections.
+    """Track one scene with the learned hooks: scan over frames, encoding each frame's detections
+    (in the scan, or with ``encode_rows`` all of the scene's valid detections at once before it).
 
     Args:
       params: tracker parameters (traced).
@@ -214,33 +241,73 @@ def track_scene(
       feature_fn: static (feature_params, rows [N, ...]) -> (F3D [N, C, S, S], F2D [N, F]).
       feature_params: traced pytree for ``feature_fn`` (e.g. a FeatureSource) or None.
       plan: static pair list of the pairwise terms (:class:`mmot_jax.nn.pair_lists.PairPlan`).
+      encode_rows: static; None: encode each frame's N detection slots inside the scan. An int R (a
+        multiple of :data:`ENCODE_BLOCK`, at least the scene's valid detections,
+        :meth:`LearnedModel.sized_encoder`): encode only the valid detections, in blocks of
+        :data:`ENCODE_BLOCK` rows before the scan (no work on padding slots, larger products).
     Returns:
       TrackOutputs [T, M, ...] (pair_overflow [T] with a pair budget).
     """
     hooks = make_hooks(cfg, plan)
     state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]), hooks)
+    encode = functools.partial(_encode_rows, model_params, cfg, feature_fn, feature_params)
+    if encode_rows is None:
+        def body(state, xs):
+            frame, lat = xs
+            return tracker.step(params, state, frame, config, hooks, encode(lat, frame.score), model_params)
 
-    def body(state, xs):
-        frame, lat = xs
-        f3d, f2d = feature_fn(feature_params, lat)
-        enc = mod.encode_for_tracking(model_params, cfg, f3d, f2d, frame.score)
+        _, outs = jax.lax.scan(body, state, (dets, latents))
+        return outs
+    encodings = _encode_valid(encode, latents, dets.score, dets.valid, encode_rows)
+
+    def step(state, xs):
+        frame, enc = xs
         return tracker.step(params, state, frame, config, hooks, enc, model_params)
 
-    _, outs = jax.lax.scan(body, state, (dets, latents))
+    _, outs = jax.lax.scan(step, state, (dets, encodings))
     return outs
 
 
-# Scenes vectorised together by the learned track_batch. Smaller than the core's chunk: a scene's
-# learned working set is ~40x larger (two [N, M, K] pairwise tensors + the G1 hidden layer per frame).
-DEFAULT_SCENE_CHUNK = 8
+ENCODE_BLOCK = 512  # rows encoded together before the scan (bounds the expanded features in memory)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "cfg", "feature_fn", "scene_chunk", "plan"))
+def _encode_rows(model_params, cfg, feature_fn, feature_params, rows, score) -> mod.DetectionEncoding:
+    """Encoding [R] of latent rows [R, ...] with scores [R]."""
+    f3d, f2d = feature_fn(feature_params, rows)
+    return mod.encode_for_tracking(model_params, cfg, f3d, f2d, score)
+
+
+def _encode_valid(encode: Callable, latents: Any, score: jax.Array, valid: jax.Array,
+                  rows: int) -> mod.DetectionEncoding:
+    """Encodings [T, N] of a scene's valid detections (zero in the other slots, which no step reads:
+    a pair or a birth needs an active detection), ``rows`` static >= their count.
+
+    Shapes: latents leaves [T, N, ...], score / valid [T, N].
+    """
+    t, n = valid.shape
+    index = jnp.nonzero(valid.reshape(-1), size=rows, fill_value=0)[0]  # [R] valid slots first
+    listed = jnp.arange(rows) < jnp.sum(valid, dtype=jnp.int32)
+    blocks = lambda x: x.reshape(t * n, *x.shape[2:])[index].reshape(  # noqa: E731
+        rows // ENCODE_BLOCK, ENCODE_BLOCK, *x.shape[2:])
+    enc = jax.lax.map(lambda xs: encode(*xs), (jax.tree.map(blocks, latents), blocks(score)))
+    target = jnp.where(listed, index, t * n)  # the unlisted tail: dropped by the scatter
+
+    def scatter(x):
+        flat = x.reshape(rows, *x.shape[2:])
+        out = jnp.zeros((t * n, *flat.shape[1:]), flat.dtype).at[target].set(flat, mode="drop")
+        return out.reshape(t, n, *flat.shape[1:])
+
+    return jax.tree.map(scatter, enc)
+
+
+
+
+@functools.partial(jax.jit, static_argnames=("config", "cfg", "feature_fn", "scene_chunk", "plan",
+                                             "encode_rows"))
 def _track_batch(params, dets, config, cfg, model_params, latents, feature_fn, feature_params, scene_chunk,
-                 plan):
-    fn = functools.partial(
-        track_scene, config=config, cfg=cfg, feature_fn=feature_fn, feature_params=feature_params, plan=plan
-    )
+                 plan, encode_rows):
+    fn = functools.partial(track_scene, config=config, cfg=cfg, feature_fn=feature_fn,
+                           feature_params=feature_params, plan=plan, encode_rows=encode_rows)
     one = lambda xs: fn(params, xs[0], model_params=model_params, latents=xs[1])
     return tracker.map_scenes(one, (dets, latents), scene_chunk)
 
@@ -281,4 +348,4 @@ def track_batch(
     dets = jax.tree.map(jnp.asarray, dets)
     latents = jax.tree.map(jnp.asarray, latents)
     return _track_batch(params, dets, config, model.cfg, model.tracking_params, latents, feature_fn,
-                        feature_params, scene_chunk, model.pairs)
+                        feature_params, scene_chunk, model.pairs, model.encode_rows)

@@ -22,6 +22,7 @@ its track-side halves (:func:`track_encoding`), so a frame costs one [N, M, K] a
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import flax.linen as nn
 import jax
@@ -428,8 +429,10 @@ def fold_encoder(params: dict, cfg: ModelConfig) -> dict:
     parts = _projection_parts(params, cfg)
     k = cfg.conv_channels
     # kernel [S, S, C, K] -> rows in F's flattening order (c, h, w), the order of G1's reshape
-    flat = jnp.concatenate([jnp.moveaxis(kern, 2, 0).reshape(-1, k) for _, kern, _ in parts], axis=-1)
-    bias = jnp.concatenate([jnp.zeros(k, flat.dtype) if b is None else b for _, _, b in parts])
+    flat = jnp.concatenate([jnp.zeros((math.prod(cfg.f3d_shape), 0), jnp.float32)]
+                           + [jnp.moveaxis(kern, 2, 0).reshape(-1, k) for _, kern, _ in parts], axis=-1)
+    bias = jnp.concatenate([jnp.zeros(0, flat.dtype)]
+                           + [jnp.zeros(k, flat.dtype) if b is None else b for _, _, b in parts])
     if cfg.mode == "3d":
         return {"w": flat, "b": bias}
     out = params["g1"]["out"]
