@@ -46,7 +46,8 @@ class CombineCost:
 
     With a pair budget (``plan.budget``) G2 / G3 run on the frame's listed candidate pairs only
     (:mod:`mmot_jax.nn.pair_lists`); every other pair gets +inf. Returns (cost [N, M], pairs that did
-    not fit the budget [] int32, or None for the dense form).
+    not fit the budget [] int32, or None for the dense form; with ``plan.audit``, the admissible pairs
+    of the dense form that the list lost instead).
     """
 
     cfg: mod.ModelConfig
