@@ -73,6 +73,7 @@ TEST_INDEX: dict[str, tuple[str, ...]] = {
     "mmot_jax.nn.learned_tracker": ("test_nn_learned_tracker.py",),
     "mmot_jax.nn.losses": ("test_nn_losses.py",),
     "mmot_jax.nn.modules": ("test_nn_modules.py",),
+    "mmot_jax.nn.pair_lists": ("test_nn_learned_tracker.py", "test_nn_experiment.py"),
     "mmot_jax.nn.pairs": ("test_nn_learned_tracker.py", "test_nn_train.py"),
     "mmot_jax.nn.train": ("test_nn_train.py",),
     "mmot_jax.runner": ("test_track_cli.py", "test_sweep.py", "test_nn_learned_tracker.py"),
