@@ -71,7 +71,7 @@ MODES = {
     # quick: the NumPy references' rates do not depend on S (one and eight scenes keep it under 2 min)
     "quick": Sizes(16, 40, 128, 256, 1, 8, 3, (1, 8, 32), (32, 128), (128, 256), 8, 4, 8, 1, (8,),
                    ((8, 128),), True),
-    # full: the learned suite on 32 scenes (its four variants, two as slow as the dense form: ~10 min)
+    # full: the learned suite on 32 scenes (five variants, three as slow as the dense form: ~7 min)
     "full": Sizes(150, 40, 128, 256, 10, 150, 5, (1, 8, 32, 150, 700), (16, 32, 64, 128, 256, 512),
                   (64, 128, 256, 512), 32, 8, 32, 32, (8, 32, 150), ((8, 128), (32, 128), (150, 128),
                                                                 (32, 64), (32, 256)), True),
@@ -479,6 +479,8 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
     gated = pl.PairPlan(budget=1024, gate_scale=2.0)
     variants = [("learned/dense_previous", pl.DENSE, False,
                  "every N x M pair, the modules' own encoder (the previous release)"),
+                ("learned/dense_folded", pl.DENSE, True,
+                 "every N x M pair, the folded encoder on the valid detections (the pair lists' reference)"),
                 ("learned/g1_g4_paper_sizes", exact.pairs, True,
                  "default: folded encoder on the valid detections, every candidate pair (sized budget)"),
                 ("learned/gated_list", gated, True, "folded encoder, D_mah < 2T, 1,024 pairs per frame"),
@@ -488,7 +490,13 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
     n_frames = w.valid_frames(dets)
     base_3d = common.time_jitted(_jax_tracker(cfg), (params, w.to_device(dets)), repeats=1)
     base_fps = n_frames / base_3d["steady_s"]
-    dense_out = None
+    outs: dict = {}
+
+    def differing(a, b) -> int:
+        """Entries of det_index and track_id that differ between two runs."""
+        return sum(int((np.asarray(getattr(a, f)) != np.asarray(getattr(b, f))).sum())
+                   for f in ("det_index", "track_id"))
+
     for name, plan, folded, what in variants:
         model = (sized if folded else base).with_pairs(plan)
         inputs = runner.learned_inputs(model, feats, cfg)
@@ -499,12 +507,13 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
         t = common.time_jitted(fn, args, repeats=1, warmup=ctx.mode != "full")
         out = t["out"]
         fps = n_frames / t["steady_s"]
-        same = None
-        if dense_out is None:
-            dense_out = out
-        else:
-            same = all(np.array_equal(np.asarray(getattr(dense_out, f)), np.asarray(getattr(out, f)))
-                       for f in ("track_id", "reported", "det_index"))
+        outs[name] = out
+        # the pair lists against the dense form with the same encoder; the folded encoder against the
+        # previous release (float32 rounding of the fold can flip a near-tie)
+        reference = "learned/dense_folded" if folded and name != "learned/dense_folded" else None
+        same = None if reference is None else differing(outs[reference], out) == 0
+        previous = outs["learned/dense_previous"]
+        vs_previous = None if name == "learned/dense_previous" else differing(previous, out)
         listed = plan.budget if plan.budget is not None else s.n * s.m
         # rows encoded per frame: the N slots in the scan, or a scene's encode_rows over its T frames
         rows = s.n if model.encode_rows is None else model.encode_rows / frames
@@ -518,7 +527,8 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
             encode_rows=model.encode_rows, valid_detections=int(np.asarray(dets.valid).sum()),
             pair_overflow=pl.overflow_total(out), lost_admissible_pairs=(
                 pl.overflow_total(out) if plan.audit else None),
-            ids_equal_dense=same, device=common.device_name(), params=mod.count_params(model_params),
+            ids_equal_dense=same, differing_ids_vs_previous=vs_previous,
+            device=common.device_name(), params=mod.count_params(model_params),
             gflop_per_frame_analytic=est["total"] / 1e9, gflop_per_frame_pairwise=est["pairwise"] / 1e9,
             achieved_gflop_per_s=est["total"] * fps / 1e9, mode=paper.mode)
 
