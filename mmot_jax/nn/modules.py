@@ -401,7 +401,7 @@ def combine_listed(
 # 3x3-conv projections. Every projection is linear in F_fused = W_out h + b_out + F3D (G1's output
 # layer, reshaped), so  W_i F_fused = (W_i W_out) h + W_i b_out + W_i F3D : the products W_i W_out are
 # formed once per model, and per detection the encoder is  [h ; F3D] @ W + b  with W [H1 + C S S, J K]
-# (J = the enabled projections). Per detection at the paper's sizes: 9.4 M multiply-adds instead of
+# (J = the enabled projections). Per detection at the paper's sizes: 9.5 M multiply-adds instead of
 # 14.5 M. The same function as encode_detections in exact arithmetic; in float32 it differs by
 # rounding (~1e-6 relative, tests/test_nn_modules.py).
 
