@@ -299,6 +299,15 @@ def born_from(slot: jax.Array, capacity: int) -> jax.Array:
 CAPACITY_MULTIPLE = 32  # a sized track table is a whole number of the greedy matcher's 32-slot words
 
 
+def active_detections(dets: Any, min_score: float | None) -> np.ndarray:
+    """[S, T, N] (host) bool: valid detections with score >= ``min_score`` (None: every valid one), in
+    the tracker's float32 comparison — the detections that can match or start a track."""
+    active = np.asarray(dets.valid, bool)
+    if min_score is not None:
+        active = active & (np.asarray(dets.score) >= np.float32(min_score))
+    return active
+
+
 def live_track_bound(active: np.ndarray, frame_valid: np.ndarray, max_age: int) -> int:
     """The most slots a track table of these detections can ever need (host side, NumPy).
 

@@ -142,10 +142,7 @@ def tracker_config(tracker, num_classes: int, dets: Detections | None = None, ma
         from mmot_jax import lifecycle  # lifecycle imports this module
 
         floor = tracker.min_score if min_score is None else min_score
-        active = np.asarray(dets.valid, bool)
-        if floor is not None:
-            active = active & (np.asarray(dets.score) >= np.float32(floor))
-        capacity = lifecycle.sized_capacity(active, dets.frame_valid,
+        capacity = lifecycle.sized_capacity(lifecycle.active_detections(dets, floor), dets.frame_valid,
                                             tracker.max_age if max_age is None else max_age)
     return TrackerConfig(capacity=int(capacity), num_classes=int(num_classes), distance=tracker.distance,
                          matcher=tracker.matcher)

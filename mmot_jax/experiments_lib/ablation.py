@@ -242,9 +242,7 @@ def pair_request(s: Settings) -> learned.PairRequest:
     grid's largest max_age and lowest score floor)."""
     if not s.job.ablation.tune:
         return learned.pair_request(s)
-    tuning = s.job.tuning
-    grids = tuning.kitti_grids if is_kitti(s) else tuning.grids
-    grid = tune_lib.grid_for(grids, s.tracker.distance)
+    grid = tune_lib.row_grid(s, kitti=is_kitti(s))
     return learned.pair_request(s, **sweep_grid.capacity_extremes(grid, s.tracker))
 
 

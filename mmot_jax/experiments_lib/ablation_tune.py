@@ -57,6 +57,13 @@ class Choice:
     tracklet_min_score: float | None = None
 
 
+def row_grid(s: Any, kitti: bool) -> sweep_grid.Grid:
+    """The tuning grid of a row: ``tuning.kitti_grids`` (KITTI's folds) or ``tuning.grids`` (the
+    world's tuning split), for its ``tracker.distance``."""
+    tuning = s.job.tuning
+    return grid_for(tuning.kitti_grids if kitti else tuning.grids, s.tracker.distance)
+
+
 def grid_for(grids: Mapping[str, Mapping[str, Sequence[float]]], distance: str) -> sweep_grid.Grid:
     """The tuning grid of ``tracker.distance`` (``tuning.grids``)."""
     if distance not in grids:
@@ -117,7 +124,7 @@ def tune_world(
     ds = datasets.load_data(data)
     if tuple(ds.classes) != tuple(classes):
         raise InputError(f"tuning split classes {ds.classes} differ from the tracked classes {classes}")
-    grid = grid_for(tuning.grids, s.tracker.distance)
+    grid = row_grid(s, kitti=False)
     points = grid.points()
     inputs = make_inputs(data, ds)
     outputs, timing = sweep_grid.run_grid(inputs, sweep_grid.stack_params(base, grid), ds.dets, run)
@@ -198,7 +205,7 @@ def tune_kitti(
       scratch: a folder for the grid points' result files (removed afterwards).
     """
     tuning = s.job.tuning
-    grid = grid_for(tuning.kitti_grids, s.tracker.distance)
+    grid = row_grid(s, kitti=True)
     points = grid.points()
     # filter axis: None (every tracklet kept) first, then the thresholds of the offline tracklet filter
     filters: list[float | None] = [None, *tuning.kitti_tracklet_min_score]

@@ -63,11 +63,10 @@ class PairRequest:
 def pair_request(s: Settings, max_age: int | None = None,
                  min_score: float | None = None) -> PairRequest | None:
     """The :class:`PairRequest` of ``s.model`` for ``s.tracker`` (or the given extremes of a grid);
-    None (the model as it is) for settings without a tracker group."""
-    if s.tracker is None and max_age is None:
+    None (the model as it is) for settings without a tracker or a model group."""
+    if (s.tracker is None and max_age is None) or not isinstance(s.model, st.PairListSettings):
         return None
-    model = s.model if isinstance(s.model, st.PairListSettings) else st.PairListSettings(pair_list=False)
-    return PairRequest(model, s.tracker.max_age if max_age is None else int(max_age),
+    return PairRequest(s.model, s.tracker.max_age if max_age is None else int(max_age),
                        s.tracker.min_score if min_score is None else min_score)
 
 

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmot_jax import tracker
+from mmot_jax import lifecycle, tracker
 from mmot_jax.errors import InputError
 from mmot_jax.nn import checkpoint
 from mmot_jax.nn import modules as mod
@@ -144,9 +144,7 @@ class LearnedModel:
         kept when the list would not be smaller.
         """
         if budget is None:
-            active = np.asarray(dets.valid, bool)
-            if min_score is not None:
-                active = active & (np.asarray(dets.score) >= np.float32(min_score))
+            active = lifecycle.active_detections(dets, min_score)
             bound = pl.class_pair_bound(active, dets.label, dets.frame_valid, max_age, config.capacity)
             n = int(np.asarray(dets.valid).shape[-1])
             budget = pl.sized_budget(bound, n, config.capacity)
