@@ -217,9 +217,10 @@ def step(
     if hooks.combine_cost is not None:
         cost, pair_overflow = hooks.combine_cost(cost, det_feat, state.feature, ctx)
     admissible = distances.below_gate(cost, gate, candidates)
-    masked = distances.mask_costs(cost, admissible)
-    masked, admissible = jax.lax.optimization_barrier((masked, admissible))
-    det_to_trk, trk_to_det = matching.match(config.matcher, masked, admissible)
+    # The matchers read the cost at admissible pairs only, so it is not masked: an [N, M] select
+    # (INF_COST off the mask) was 11 % of a step at nuScenes size.
+    admissible = jax.lax.optimization_barrier(admissible)
+    det_to_trk, trk_to_det = matching.match(config.matcher, cost, admissible)
 
     state = lifecycle.update_matched(state, trk_to_det, det_obs, frame.score, linv, obs_mask)
     matched = trk_to_det != matching.UNMATCHED

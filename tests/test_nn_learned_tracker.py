@@ -433,3 +433,53 @@ def test_load_for_tracking_round_trip(tmp_path):
         model.with_switches(use_dc=False).with_switches(use_dc=True)
     with pytest.raises(InputError):
         lt.load_for_tracking(tmp_path / "missing")
+
+
+@pytest.mark.parametrize("size,block", [(10, 4), (12, 4), (3, 8), (7, 1)])
+def test_map_prefix_computes_the_blocks_the_prefix_fills(size, block):
+    # NumPy reference: fn on every row, kept on the rows of the blocks [0, ceil(count / b) b) (the last
+    # block clipped to the list), zero past them; counts differ per scene under vmap.
+    rng = np.random.default_rng(size * block)
+    rows = {"a": rng.normal(size=(3, size, 2)).astype(np.float32), "k": rng.integers(0, 9, (3, size))}
+    counts = np.array([0, min(size, block + 1), size], np.int32)
+
+    def fn(x):
+        return {"y": x["a"].sum(-1) * 2.0 + x["k"], "z": x["a"] ** 2}
+
+    out = jax.jit(jax.vmap(lambda r, c: pl.map_prefix(fn, r, c, block)))(rows, counts)
+    b = min(block, size)
+    for i, count in enumerate(counts):
+        done = min(size, -(-int(count) // b) * b)
+        keep = np.arange(size) < done
+        want_y = np.where(keep, rows["a"][i].sum(-1) * 2.0 + rows["k"][i], 0.0)
+        np.testing.assert_allclose(np.asarray(out["y"][i]), want_y, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(out["z"][i]), np.where(keep[:, None], rows["a"][i] ** 2, 0.0),
+                                   rtol=1e-6)
+
+
+def test_pair_list_in_small_blocks_equals_the_dense_form():
+    # several trips of the pairwise MLPs per frame, the last one overlapping its neighbour
+    dets, _, latents = scenes(s=3, t=8, n=12, seed=4)
+    config = TrackerConfig(capacity=32, num_classes=C)
+    model = lt.LearnedModel(_trained_like(), CFG, {})
+    dense = lt.track_batch(tparams(), dets, config, model, latents, train.RawFeatures())
+    sized = model.sized_pairs(dets, config, max_age=2, min_score=0.0)
+    blocked = sized.with_pairs(dataclasses.replace(sized.pairs, block=7))
+    _assert_same(lt.track_batch(tparams(), dets, config, blocked, latents, train.RawFeatures()), dense)
+    with pytest.raises(ValueError, match="block"):
+        pl.PairPlan(budget=64, block=0)
+
+
+def test_encoding_in_small_blocks_encodes_every_valid_detection():
+    rng = np.random.default_rng(2)
+    valid = rng.random((5, 6)) < 0.6
+    lat = {"x": rng.normal(size=(5, 6, 3)).astype(np.float32)}
+    score = rng.random((5, 6)).astype(np.float32)
+    rows = 32  # >= the 5 x 6 slots, several blocks of 4 rows (the valid ones fill about 5 of them)
+
+    def encode(lat_rows, score_rows):
+        return {"e": lat_rows["x"] * 3.0 + score_rows[:, None]}
+
+    enc = jax.jit(lambda la, sc, va: lt._encode_valid(encode, la, sc, va, rows, block=4))(lat, score, valid)
+    want = np.where(valid[..., None], lat["x"] * 3.0 + score[..., None], 0.0)
+    np.testing.assert_allclose(np.asarray(enc["e"]), want, rtol=1e-6, atol=1e-6)

@@ -61,7 +61,12 @@ class CombineCost:
         if self.plan.gate_scale is not None:
             listed = listed & (cost < self.plan.gate_scale * ctx.gate)
         pairs, dropped = pl.select_pairs(listed, self.plan.budget)
-        values = mod.combine_listed(ctx.hook_params, self.cfg, cost, det_feat, trk, pairs.det, pairs.trk)
+        # the pairwise MLPs on the listed prefix only (a frame's pairs are a fraction of the budget)
+        def one_block(index):
+            return mod.combine_listed(ctx.hook_params, self.cfg, cost, det_feat, trk, *index)
+
+        values = pl.map_prefix(one_block, (pairs.det, pairs.trk), jnp.sum(pairs.valid, dtype=jnp.int32),
+                               self.plan.block)
         combined = pl.scatter_costs(values, pairs, cost.shape)
         if self.plan.audit:  # admissible pairs of the dense form that the list lost
             dense = mod.combine(ctx.hook_params, self.cfg, cost, det_feat, trk)
@@ -243,7 +248,8 @@ def track_scene(
       encode_rows: static; None: encode each frame's N detection slots inside the scan. An int R (a
         multiple of :data:`ENCODE_BLOCK`, at least the scene's valid detections,
         :meth:`LearnedModel.sized_encoder`): encode only the valid detections, in blocks of
-        :data:`ENCODE_BLOCK` rows before the scan (no work on padding slots, larger products).
+        :data:`ENCODE_BLOCK` rows before the scan, only the blocks they fill (no work on padding
+        slots, larger products).
     Returns:
       TrackOutputs [T, M, ...] (pair_overflow [T] with a pair budget).
     """
@@ -277,28 +283,27 @@ def _encode_rows(model_params, cfg, feature_fn, feature_params, rows, score) -> 
 
 
 def _encode_valid(encode: Callable, latents: Any, score: jax.Array, valid: jax.Array,
-                  rows: int) -> mod.DetectionEncoding:
+                  rows: int, block: int = ENCODE_BLOCK) -> mod.DetectionEncoding:
     """Encodings [T, N] of a scene's valid detections (zero in the other slots, which no step reads:
     a pair or a birth needs an active detection), ``rows`` static >= their count.
 
-    Shapes: latents leaves [T, N, ...], score / valid [T, N].
+    Shapes: latents leaves [T, N, ...], score / valid [T, N]. ``block``: static rows per trip of the
+    encoder (:func:`mmot_jax.nn.pair_lists.map_prefix`).
     """
     t, n = valid.shape
     index = jnp.nonzero(valid.reshape(-1), size=rows, fill_value=0)[0]  # [R] valid slots first
-    listed = jnp.arange(rows) < jnp.sum(valid, dtype=jnp.int32)
-    blocks = lambda x: x.reshape(t * n, *x.shape[2:])[index].reshape(  # noqa: E731
-        rows // ENCODE_BLOCK, ENCODE_BLOCK, *x.shape[2:])
-    enc = jax.lax.map(lambda xs: encode(*xs), (jax.tree.map(blocks, latents), blocks(score)))
+    count = jnp.sum(valid, dtype=jnp.int32)
+    listed = jnp.arange(rows) < count
+    gather = lambda x: x.reshape(t * n, *x.shape[2:])[index]  # noqa: E731
+    # blocks past the scene's valid count are not encoded (they stay zero and are never scattered)
+    enc = pl.map_prefix(lambda xs: encode(*xs), (jax.tree.map(gather, latents), gather(score)), count, block)
     target = jnp.where(listed, index, t * n)  # the unlisted tail: dropped by the scatter
 
-    def scatter(x):
-        flat = x.reshape(rows, *x.shape[2:])
+    def scatter(flat):
         out = jnp.zeros((t * n, *flat.shape[1:]), flat.dtype).at[target].set(flat, mode="drop")
         return out.reshape(t, n, *flat.shape[1:])
 
     return jax.tree.map(scatter, enc)
-
-
 
 
 @functools.partial(jax.jit, static_argnames=("config", "cfg", "feature_fn", "scene_chunk", "plan",

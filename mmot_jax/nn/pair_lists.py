@@ -4,7 +4,8 @@ The combined distance D = D_mah + alpha (D_feat - (0.5 + beta)) is only ever com
 on admissible pairs: same class, an active detection and a live track (``tracker.CostContext
 .candidates``). Per frame the cost hook lists those pairs, at most a static ``budget`` P of them
 (optionally only those with D_mah below a wide gate, ``gate_scale`` x the tracker's gate), evaluates
-the two pairwise MLPs on the [P, K] list and scatters the result into an [N, M] cost whose other
+the two pairwise MLPs on the used prefix of the [P, K] list, block by block (:func:`map_prefix`: the
+budget bounds the worst frame, a typical frame fills half of it), and scatters the result into an [N, M] cost whose other
 entries are +inf (never admissible). The dense form evaluates all N x M pairs, ~10x more at nuScenes
 density (7 classes, half the slots padding).
 
@@ -19,6 +20,8 @@ outside it cannot match, whatever G3 says; the benchmark counts the admissible p
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +30,7 @@ import numpy as np
 from mmot_jax import pytree
 
 BUDGET_MULTIPLE = 64  # budgets are rounded up to this (fewer distinct compiled shapes)
+PAIR_BLOCK = 512  # listed pairs per trip of the pairwise MLPs (a [512, K] product keeps the GEMM efficient)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +41,8 @@ class PairPlan:
       budget: P, the most pairs listed per frame and scene (None: the dense [N, M] form).
       gate_scale: list only pairs with D_mah < gate_scale x the tracker's gate (None: every admissible
         pair; the exact form).
+      block: listed pairs per trip of the pairwise MLPs (:func:`map_prefix`: only the trips the
+        frame's pairs fill run).
       audit: a check, not for speed: the hook also computes the dense form and counts, instead of the
         pairs over budget, the pairs admissible in the dense form that the list loses (over budget or
         outside the gate). Zero in every frame: the outputs are those of the dense form.
@@ -45,12 +51,16 @@ class PairPlan:
     budget: int | None = None
     gate_scale: float | None = None
     audit: bool = False
+    block: int = PAIR_BLOCK
+
 
     def __post_init__(self) -> None:
         if self.budget is not None and self.budget < 1:
             raise ValueError(f"PairPlan.budget must be a positive pair count or None, got {self.budget}")
         if self.gate_scale is not None and not self.gate_scale > 0:
             raise ValueError(f"PairPlan.gate_scale must be > 0 or None, got {self.gate_scale}")
+        if self.block < 1:
+            raise ValueError(f"PairPlan.block must be a positive row count, got {self.block}")
         if self.audit and self.budget is None:
             raise ValueError("PairPlan.audit compares a pair list with the dense form: set a budget")
 
@@ -80,6 +90,44 @@ def select_pairs(mask: jax.Array, budget: int) -> tuple[PairList, jax.Array]:
     total = jnp.sum(mask, dtype=jnp.int32)
     valid = jnp.arange(budget) < total
     return PairList(det.astype(jnp.int32), trk.astype(jnp.int32), valid), jnp.maximum(total - budget, 0)
+
+
+def map_prefix(fn: Callable, rows: Any, count: jax.Array, block: int) -> Any:
+    """``fn`` over the first ``count`` rows of a static-length list, block by block.
+
+    The list is static (a budget), its used prefix is not: a frame lists a few thousand candidate
+    pairs, the sized budget bounds the worst frame, and computing the whole budget did 2x the
+    pairwise work on the benchmark workload. So the blocks run in a loop of ceil(count / block)
+    trips (under vmap: the batch's largest count), and the rows past the last block come back zero.
+    The last block starts at P - block, overlapping its neighbour: overlapping rows get the same
+    values (``fn`` is row-wise), so no padding of the list is needed.
+
+    Args:
+      fn: row-wise function of a pytree of [B, ...] leaves -> pytree of [B, ...] leaves.
+      rows: pytree of [P, ...] leaves, the list.
+      count: [] int32 rows in use (a prefix).
+      block: static rows per trip (capped at P).
+    Returns:
+      fn(rows) on rows [0, ceil(count / block) * block) (clipped to P), zeros past them.
+    """
+    size = jax.tree.leaves(rows)[0].shape[0]
+    block = max(1, min(block, size))
+
+    def start(i):
+        return jnp.minimum(i * block, size - block)
+
+    def take(i):
+        return jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, start(i), block), rows)
+
+    shapes = jax.eval_shape(fn, take(0))
+    out = jax.tree.map(lambda a: jnp.zeros((size,) + a.shape[1:], a.dtype), shapes)
+
+    def body(i, acc):
+        part = fn(take(i))
+        return jax.tree.map(lambda o, v: jax.lax.dynamic_update_slice_in_dim(o, v, start(i), 0), acc, part)
+
+    trips = (jnp.asarray(count, jnp.int32) + block - 1) // block
+    return jax.lax.fori_loop(0, trips, body, out)
 
 
 def scatter_costs(values: jax.Array, pairs: PairList, shape: tuple[int, int]) -> jax.Array:
