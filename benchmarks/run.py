@@ -213,6 +213,38 @@ def suite_tracker_3d(ctx: Ctx) -> Iterator[dict]:
     dets, info = w.synthetic_nuscenes(s.scenes, s.frames, capacity=s.n, density=1.0 if s.n >= 64 else None)
     yield from _side_by_side(ctx, "tracker_3d", w.nuscenes_params(), dets, w.config_for(s.m), info,
                              min(s.numpy_scenes, s.scenes), min(s.per_track_scenes, s.scenes))
+    yield _class_blocks(dets, w.nuscenes_params(), s.m)
+
+
+def _class_blocks(dets, params, m: int) -> dict:
+    """What class-partitioned slot blocks would size to on this workload (host arithmetic, no run).
+
+    Each class c would get its own detection block N_c (its most detections in a frame) and slot block
+    M_c (its own live-track bound, ``lifecycle.sized_capacity`` on its detections). The pairwise work
+    becomes sum_c N_c M_c instead of N M, but the per-track work (predict, innovation factors,
+    update, birth) runs over sum_c M_c slots instead of the joint table's M: the classes' worst frames
+    do not coincide, so their bounds add up to more than the joint bound.
+    """
+    import numpy as np
+
+    from mmot_jax import lifecycle
+
+    label, valid, fv = np.asarray(dets.label), np.asarray(dets.valid, bool), np.asarray(dets.frame_valid)
+    active = lifecycle.active_detections(dets, float(np.asarray(params.min_score)))
+    max_age = int(np.max(np.asarray(params.max_age)))
+    n_c, m_c = [], []
+    for c in range(int(label[valid].max(initial=-1)) + 1):
+        n_c.append(int((valid & (label == c)).sum(-1).max()))
+        m_c.append(lifecycle.sized_capacity(active & (label == c), fv, max_age))
+    n = int(valid.shape[-1])
+    pairs = sum(a * b for a, b in zip(n_c, m_c, strict=True))
+    return common.record(
+        "tracker_3d/class_blocks", None, None, N=n, M=m,
+        joint_capacity=lifecycle.sized_capacity(active, fv, max_age),
+        class_N=n_c, class_M=m_c, sum_class_N=sum(n_c), sum_class_M=sum(m_c),
+        pairwise_work_vs_joint=pairs / (n * m), per_track_work_vs_joint=sum(m_c) / m,
+        note="class-partitioned blocks sized from the data, per class with the joint table's rule: "
+             "pairwise work sum N_c M_c / (N M), per-track work sum M_c / M")
 
 
 def suite_kitti_car(ctx: Ctx) -> Iterator[dict]:
@@ -426,6 +458,32 @@ def learned_flops_listed(cfg, n: int, pairs: int) -> dict[str, float]:
             "total": 2 * (per_det * n + per_pair * pairs)}
 
 
+def _candidate_pairs(dets, out, min_score: float):
+    """[S, T] same-class (active detection, live track) pairs of each frame: the detections of class c
+    times the class-c tracks live after the previous frame (what the cost hook lists)."""
+    import numpy as np
+
+    active = np.asarray(dets.valid, bool) & (np.asarray(dets.score) >= np.float32(min_score))
+    label, live, trk_label = np.asarray(dets.label), np.asarray(out.track_id) >= 0, np.asarray(out.label)
+    counts = np.zeros(active.shape[:2], np.int64)
+    for c in np.unique(label[active]):
+        before = (live & (trk_label == c)).sum(-1)
+        before = np.concatenate([np.zeros_like(before[:, :1]), before[:, :-1]], axis=1)
+        counts += (active & (label == c)).sum(-1) * before
+    return counts
+
+
+def _chunk_max_blocks(counts, block: int, size: int, chunk: int):
+    """Rows computed by ``pair_lists.map_prefix`` over lists of ``size`` rows for ``counts`` [S, T] used
+    rows, ``chunk`` scenes vectorised together (the chunk runs its largest count's trips): [chunks, T]."""
+    import numpy as np
+
+    block = min(block, size)
+    trips = -(-np.asarray(counts) // block)
+    groups = [trips[i:i + chunk].max(axis=0) for i in range(0, len(trips), chunk)]
+    return np.minimum(np.stack(groups) * block, size)
+
+
 def suite_learned(ctx: Ctx) -> Iterator[dict]:
     """Learned path (G1-G4 at the paper's feature sizes) inside the tracker, as track.py runs it
     (``runner.learned_inputs`` + ``runner.batched``): the dense form of the previous release (every
@@ -514,9 +572,18 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
         same = None if reference is None else differing(outs[reference], out) == 0
         previous = outs["learned/dense_previous"]
         vs_previous = None if name == "learned/dense_previous" else differing(previous, out)
-        listed = plan.budget if plan.budget is not None else s.n * s.m
-        # rows encoded per frame: the N slots in the scan, or a scene's encode_rows over its T frames
-        rows = s.n if model.encode_rows is None else model.encode_rows / frames
+        # the work the program really does per frame: every N x M pair, or the trips of pair blocks the
+        # frame's candidate pairs fill (the largest count of the vectorised chunk decides); the N slots
+        # encoded in the scan, or the blocks of a scene's valid detections before it
+        candidates = _candidate_pairs(dets, out, float(params.min_score))
+        chunk = lt.DEFAULT_SCENE_CHUNK
+        listed = (s.n * s.m if plan.budget is None
+                  else _chunk_max_blocks(candidates, plan.block, plan.budget, chunk).mean())
+        if model.encode_rows is None:
+            rows = s.n
+        else:
+            valid_s = np.asarray(dets.valid).reshape(s_n, 1, -1).sum(-1)
+            rows = _chunk_max_blocks(valid_s, lt.ENCODE_BLOCK, model.encode_rows, chunk).mean() / frames
         est = (learned_flops_listed(paper, rows, listed) if folded
                else learned_flops_per_frame(paper, s.n, s.m))
         yield common.record(
@@ -528,6 +595,8 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
             pair_overflow=pl.overflow_total(out), lost_admissible_pairs=(
                 pl.overflow_total(out) if plan.audit else None),
             ids_equal_dense=same, differing_ids_vs_previous=vs_previous,
+            candidate_pairs_per_frame_mean=float(candidates.mean()), pairs_computed_per_frame=float(listed),
+            rows_encoded_per_frame=float(rows),
             device=common.device_name(), params=mod.count_params(model_params),
             gflop_per_frame_analytic=est["total"] / 1e9, gflop_per_frame_pairwise=est["pairwise"] / 1e9,
             achieved_gflop_per_s=est["total"] * fps / 1e9, mode=paper.mode)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import json
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -107,8 +108,28 @@ def test_smoke_run_tracker_side_by_side(tmp_path):
     assert "tracker_3d/jax_f32" in names, out
     for rec in out:
         assert not rec["name"].endswith("/error"), rec
-        assert rec["frames_per_s"] > 0 and rec["ratio"] > 0
+        if rec["name"] != "tracker_3d/class_blocks":  # an analysis row (sizes, no timing)
+            assert rec["frames_per_s"] > 0 and rec["ratio"] > 0
+    assert "tracker_3d/class_blocks" in names
     assert "tracker_3d" in (tmp_path / "R.md").read_text()
+
+
+def test_class_blocks_sizes_by_hand():
+    # frame 0: class 0 x2, class 1 x1; frame 1: class 0 x1, class 1 x3; max_age 1. Per class the bound
+    # is 2 and 3 live tracks, each rounded up to one 32-slot word; jointly 4 -> 32.
+    from mmot_jax.types import Detections
+
+    label = np.array([[[0, 0, 1, 0], [0, 1, 1, 1]]], np.int32)
+    valid = np.array([[[True, True, True, False], [True] * 4]])
+    z = np.zeros(label.shape, np.float32)
+    dets = Detections(box=np.zeros(label.shape + (7,), np.float32),
+                      vel=np.zeros(label.shape + (2,), np.float32), score=z + 1, label=label,
+                      valid=valid, frame_valid=np.ones((1, 2), bool))
+    params = types.SimpleNamespace(min_score=np.float32(0.0), max_age=np.int32(1))
+    rec = run._class_blocks(dets, params, m=32)
+    assert rec["class_N"] == [2, 3] and rec["class_M"] == [32, 32] and rec["joint_capacity"] == 32
+    assert rec["pairwise_work_vs_joint"] == (2 * 32 + 3 * 32) / (4 * 32)
+    assert rec["per_track_work_vs_joint"] == 2.0
 
 
 def test_subprocess_records_report_timeouts_and_errors():

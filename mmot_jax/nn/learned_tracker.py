@@ -273,7 +273,9 @@ def track_scene(
     return outs
 
 
-ENCODE_BLOCK = 512  # rows encoded together before the scan (bounds the expanded features in memory)
+# Rows encoded together before the scan: it bounds the expanded features in memory, and a scene pays
+# for at most one partly filled block (pair_lists.map_prefix).
+ENCODE_BLOCK = 128
 
 
 def _encode_rows(model_params, cfg, feature_fn, feature_params, rows, score) -> mod.DetectionEncoding:

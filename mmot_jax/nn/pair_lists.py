@@ -5,9 +5,9 @@ on admissible pairs: same class, an active detection and a live track (``tracker
 .candidates``). Per frame the cost hook lists those pairs, at most a static ``budget`` P of them
 (optionally only those with D_mah below a wide gate, ``gate_scale`` x the tracker's gate), evaluates
 the two pairwise MLPs on the used prefix of the [P, K] list, block by block (:func:`map_prefix`: the
-budget bounds the worst frame, a typical frame fills half of it), and scatters the result into an [N, M] cost whose other
-entries are +inf (never admissible). The dense form evaluates all N x M pairs, ~10x more at nuScenes
-density (7 classes, half the slots padding).
+budget bounds the worst frame, a typical frame fills half of it), and scatters the result into an
+[N, M] cost whose other entries are +inf (never admissible). The dense form evaluates all N x M
+pairs, ~10x more at nuScenes density (7 classes, half the slots padding).
 
 Exactness. Without a D_mah gate the list holds every admissible pair as long as it fits the budget,
 and :func:`class_pair_bound` gives a budget no frame can exceed (from the detections alone, like
@@ -30,7 +30,7 @@ import numpy as np
 from mmot_jax import pytree
 
 BUDGET_MULTIPLE = 64  # budgets are rounded up to this (fewer distinct compiled shapes)
-PAIR_BLOCK = 512  # listed pairs per trip of the pairwise MLPs (a [512, K] product keeps the GEMM efficient)
+PAIR_BLOCK = 256  # listed pairs per trip of the pairwise MLPs (4 % faster than 512, with ENCODE_BLOCK 128)
 
 
 @dataclasses.dataclass(frozen=True)
