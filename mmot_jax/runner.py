@@ -9,7 +9,8 @@ rows, the sweep's pointwise check and both grid layouts — goes through the pie
   not baked into the program);
 - :func:`batched`: that function over the scenes of a batch in the layout of ``run.batch_mode``
   (:func:`mmot_jax.tracker.map_scenes`: ``chunk`` scenes vectorised together, ``vmap`` all at once,
-  ``map`` one at a time);
+  ``map`` one at a time), or the tracker's own chunk function over the same groups
+  (``TrackerInputs.chunk_fn``, :func:`mmot_jax.tracker.map_chunks`);
 - :func:`compile_timed` / :func:`timed_call`: one compiled call, compile and steady state timed apart.
 """
 
@@ -50,6 +51,9 @@ class TrackerInputs:
         (:mod:`mmot_jax.program_cache`); None: never cached.
       lanes: ``reset [K, T_lane] -> TrackerInputs`` of the same tracker over packed lanes
         (:mod:`mmot_jax.lanes`; the resets are its scene aux); None: not packable.
+      chunk_fn: ``(params, dets [C, T, ...], scene aux [C, ...], shared aux) -> TrackOutputs [C, ...]``,
+        the same tracker over a chunk of scenes at once, for work shared by the chunk (learned: its
+        detections encoded together); None: ``scene_fn`` vmapped over the chunk.
     """
 
     scene_fn: SceneFn
@@ -58,6 +62,7 @@ class TrackerInputs:
     max_chunk: int | None = None
     key: str | None = None
     lanes: Callable[[Any], TrackerInputs] | None = None
+    chunk_fn: Callable | None = None
 
 
 def baseline_inputs(config: TrackerConfig) -> TrackerInputs:
@@ -97,9 +102,14 @@ def learned_inputs(model: LearnedModel, feats: Any, config: TrackerConfig) -> Tr
         return lt.track_scene(params, dets, config, cfg, model_params, latents, feature_fn, feature_params,
                               plan, rows)
 
+    def chunk_fn(params, dets, latents, shared):
+        model_params, feature_params = shared
+        return lt.track_chunk(params, dets, config, cfg, model_params, latents, feature_fn, feature_params,
+                              plan, rows)
+
     latents = jax.tree.map(jnp.asarray, feats.latents)
     shared = (model.tracking_params, feats.feature_params)  # the folded encoder, formed once
-    return TrackerInputs(scene_fn, latents, shared, lt.DEFAULT_SCENE_CHUNK)
+    return TrackerInputs(scene_fn, latents, shared, lt.DEFAULT_SCENE_CHUNK, chunk_fn=chunk_fn)
 
 
 def scene_chunk(inputs: TrackerInputs, run: RunSettings) -> int | None:
@@ -118,6 +128,9 @@ def batched(inputs: TrackerInputs, run: RunSettings) -> Callable:
     chunk = scene_chunk(inputs, run)
 
     def fn(params, dets, scene_aux, shared_aux):
+        if inputs.chunk_fn is not None:
+            group = lambda xs: inputs.chunk_fn(params, xs[0], xs[1], shared_aux)  # noqa: E731
+            return tracker.map_chunks(group, (dets, scene_aux), chunk)
         one = lambda xs: inputs.scene_fn(params, xs[0], xs[1], shared_aux)  # noqa: E731
         return tracker.map_scenes(one, (dets, scene_aux), chunk)
 

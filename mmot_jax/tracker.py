@@ -304,6 +304,24 @@ def map_scenes(fn: Callable, xs: Any, scene_chunk: int | None) -> Any:
     return jax.lax.map(fn, xs, batch_size=scene_chunk)
 
 
+def map_chunks(fn: Callable, xs: Any, chunk: int | None) -> Any:
+    """``fn`` over consecutive groups of ``chunk`` items of the leading axis of ``xs``, one group after
+    the other (``lax.map``; the last group smaller when ``chunk`` does not divide the batch): ``fn``
+    maps a pytree of [C, ...] leaves to [C, ...] leaves. None (or a chunk at least the batch): one
+    group. For a whole-chunk step (the learned path encodes a chunk's detections together); per-item
+    functions use :func:`map_scenes`."""
+    num = jax.tree.leaves(xs)[0].shape[0]
+    if chunk is None or chunk >= num:
+        return fn(xs)
+    full = num // chunk * chunk
+    head = jax.tree.map(lambda x: x[:full].reshape(num // chunk, chunk, *x.shape[1:]), xs)
+    out = jax.tree.map(lambda x: x.reshape(full, *x.shape[2:]), jax.lax.map(fn, head))
+    if full == num:
+        return out
+    tail = fn(jax.tree.map(lambda x: x[full:], xs))
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, tail)
+
+
 @functools.partial(jax.jit, static_argnames=("config", "hooks", "scene_chunk"))
 def _track_batch(params, dets, config, hooks, det_feat, hook_params, scene_chunk):
     fn = functools.partial(track_scene, config=config, hooks=hooks, hook_params=hook_params)

@@ -144,14 +144,18 @@ def _candidate_counts(dets, out, min_score=0.0):
     return counts
 
 
-def test_pair_list_equals_dense_form():
+@pytest.mark.parametrize("block", [None, 7])
+def test_pair_list_equals_dense_form(block):
     # 12 detections x 32 slots: the data-sized budget (pair_lists.class_pair_bound) is below N x M.
+    # block 7: several trips of the pairwise MLPs per frame, the last one overlapping its neighbour.
     dets, _, latents = scenes(s=3, t=7, n=12, seed=4)
     config = TrackerConfig(capacity=32, num_classes=C)
     model = lt.LearnedModel(_trained_like(), CFG, {})
     dense = lt.track_batch(tparams(), dets, config, model, latents, train.RawFeatures())
     sized = model.sized_pairs(dets, config, max_age=2, min_score=0.0)
     assert sized.pairs.budget is not None and sized.pairs.budget < 12 * 32
+    if block is not None:
+        sized = sized.with_pairs(dataclasses.replace(sized.pairs, block=block))
     listed = lt.track_batch(tparams(), dets, config, sized, latents, train.RawFeatures())
     _assert_same(listed, dense)
     np.testing.assert_array_equal(listed.pair_overflow, 0)
@@ -457,15 +461,7 @@ def test_map_prefix_computes_the_blocks_the_prefix_fills(size, block):
                                    rtol=1e-6)
 
 
-def test_pair_list_in_small_blocks_equals_the_dense_form():
-    # several trips of the pairwise MLPs per frame, the last one overlapping its neighbour
-    dets, _, latents = scenes(s=3, t=8, n=12, seed=4)
-    config = TrackerConfig(capacity=32, num_classes=C)
-    model = lt.LearnedModel(_trained_like(), CFG, {})
-    dense = lt.track_batch(tparams(), dets, config, model, latents, train.RawFeatures())
-    sized = model.sized_pairs(dets, config, max_age=2, min_score=0.0)
-    blocked = sized.with_pairs(dataclasses.replace(sized.pairs, block=7))
-    _assert_same(lt.track_batch(tparams(), dets, config, blocked, latents, train.RawFeatures()), dense)
+def test_pair_plan_block_must_be_positive():
     with pytest.raises(ValueError, match="block"):
         pl.PairPlan(budget=64, block=0)
 

@@ -404,3 +404,14 @@ def test_live_track_bound_holds_on_random_scenes(max_age):
         frames = ref.track_scene(host, scene, max(bound, 1))
         assert max(len(fr.tracks) for fr in frames) <= bound
         assert sum(fr.overflow for fr in frames) == 0
+
+
+@pytest.mark.parametrize("num,chunk", [(7, 3), (6, 3), (4, None), (4, 9), (5, 1)])
+def test_map_chunks_groups_consecutive_items(num, chunk):
+    # fn depends on its whole group (the group's sum), so the grouping itself is checked: consecutive
+    # groups of `chunk` items, the last one smaller, against a NumPy loop over the groups.
+    x = np.arange(num * 2, dtype=np.float32).reshape(num, 2) ** 1.5
+    out = jax.jit(lambda v: tracker.map_chunks(lambda g: g * 2.0 + g.sum(0), v, chunk))(x)
+    size = num if chunk is None else chunk
+    want = np.concatenate([g * 2.0 + g.sum(0) for g in np.split(x, range(size, num, size))])
+    np.testing.assert_allclose(np.asarray(out), want, rtol=1e-6)

@@ -73,7 +73,8 @@ def pair_request(s: Settings, max_age: int | None = None,
 def sized_for_data(model: lt.LearnedModel, request: PairRequest | None, ds: datasets.Dataset,
                    config: TrackerConfig) -> lt.LearnedModel:
     """``model`` sized for tracking ``ds`` (unchanged without a request): the valid detections
-    encoded before each scene's scan (:meth:`~mmot_jax.nn.learned_tracker.LearnedModel.sized_encoder`)
+    encoded before the scans, a chunk of scenes together
+    (:meth:`~mmot_jax.nn.learned_tracker.LearnedModel.sized_encoder`)
     and G2 / G3 on the candidate-pair list of ``request`` (the dense form with ``pair_list`` off or
     without the distance combination)."""
     if request is None:

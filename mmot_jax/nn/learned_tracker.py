@@ -264,6 +264,14 @@ def track_scene(
         _, outs = jax.lax.scan(body, state, (dets, latents))
         return outs
     encodings = _encode_valid(encode, latents, dets.score, dets.valid, encode_rows)
+    return _track_encoded(params, dets, config, cfg, model_params, encodings, plan)
+
+
+def _track_encoded(params: TrackerParams, dets: Detections, config: TrackerConfig, cfg: mod.ModelConfig,
+                   model_params: dict, encodings: mod.DetectionEncoding, plan: pl.PairPlan) -> TrackOutputs:
+    """The scan of one scene over encodings made before it: dets [T, N, ...], encodings [T, N]."""
+    hooks = make_hooks(cfg, plan)
+    state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]), hooks)
 
     def step(state, xs):
         frame, enc = xs
@@ -271,6 +279,40 @@ def track_scene(
 
     _, outs = jax.lax.scan(step, state, (dets, encodings))
     return outs
+
+
+def track_chunk(
+    params: TrackerParams,
+    dets: Detections,
+    config: TrackerConfig,
+    cfg: mod.ModelConfig,
+    model_params: dict,
+    latents: Any,
+    feature_fn: Callable,
+    feature_params: Any = None,
+    plan: pl.PairPlan = pl.DENSE,
+    encode_rows: int | None = None,
+) -> TrackOutputs:
+    """:func:`track_scene` over a chunk of C scenes vectorised together, with the chunk's valid
+    detections encoded jointly before the scans (``encode_rows`` set): outside the vmap the encoder's
+    loop runs exactly the blocks the chunk's detections fill, where scene by scene every scene ran
+    the blocks of the chunk's fullest one. Same outputs as ``jax.vmap(track_scene)``.
+
+    Shapes: dets [C, T, N, ...], latents leaves [C, T, N, ...] -> TrackOutputs [C, T, M, ...].
+    ``encode_rows`` is per scene (:meth:`LearnedModel.sized_encoder`): the chunk's buffer holds C times
+    as many rows, so any C scenes fit.
+    """
+    if encode_rows is None:
+        one = functools.partial(track_scene, config=config, cfg=cfg, feature_fn=feature_fn,
+                                feature_params=feature_params, plan=plan)
+        return jax.vmap(lambda d, la: one(params, d, model_params=model_params, latents=la))(dets, latents)
+    encode = functools.partial(_encode_rows, model_params, cfg, feature_fn, feature_params)
+    num = dets.valid.shape[0]
+    encodings = _encode_valid(encode, latents, dets.score, dets.valid, num * encode_rows)
+    def scene(d, e):
+        return _track_encoded(params, d, config, cfg, model_params, e, plan)
+
+    return jax.vmap(scene)(dets, encodings)
 
 
 # Rows encoded together before the scan: it bounds the expanded features in memory, and a scene pays
@@ -286,24 +328,25 @@ def _encode_rows(model_params, cfg, feature_fn, feature_params, rows, score) -> 
 
 def _encode_valid(encode: Callable, latents: Any, score: jax.Array, valid: jax.Array,
                   rows: int, block: int = ENCODE_BLOCK) -> mod.DetectionEncoding:
-    """Encodings [T, N] of a scene's valid detections (zero in the other slots, which no step reads:
-    a pair or a birth needs an active detection), ``rows`` static >= their count.
+    """Encodings [..., T, N] of the valid detections of one scene (or of a chunk of scenes, leading
+    axes [...]): zero in the other slots, which no step reads (a pair or a birth needs an active
+    detection). ``rows`` static >= their count.
 
-    Shapes: latents leaves [T, N, ...], score / valid [T, N]. ``block``: static rows per trip of the
-    encoder (:func:`mmot_jax.nn.pair_lists.map_prefix`).
+    Shapes: latents leaves [..., T, N, ...], score / valid [..., T, N]. ``block``: static rows per trip
+    of the encoder (:func:`mmot_jax.nn.pair_lists.map_prefix`).
     """
-    t, n = valid.shape
+    lead, size = valid.shape, valid.size
     index = jnp.nonzero(valid.reshape(-1), size=rows, fill_value=0)[0]  # [R] valid slots first
     count = jnp.sum(valid, dtype=jnp.int32)
     listed = jnp.arange(rows) < count
-    gather = lambda x: x.reshape(t * n, *x.shape[2:])[index]  # noqa: E731
-    # blocks past the scene's valid count are not encoded (they stay zero and are never scattered)
+    gather = lambda x: x.reshape(size, *x.shape[len(lead):])[index]  # noqa: E731
+    # blocks past the valid count are not encoded (they stay zero and are never scattered)
     enc = pl.map_prefix(lambda xs: encode(*xs), (jax.tree.map(gather, latents), gather(score)), count, block)
-    target = jnp.where(listed, index, t * n)  # the unlisted tail: dropped by the scatter
+    target = jnp.where(listed, index, size)  # the unlisted tail: dropped by the scatter
 
     def scatter(flat):
-        out = jnp.zeros((t * n, *flat.shape[1:]), flat.dtype).at[target].set(flat, mode="drop")
-        return out.reshape(t, n, *flat.shape[1:])
+        out = jnp.zeros((size, *flat.shape[1:]), flat.dtype).at[target].set(flat, mode="drop")
+        return out.reshape(*lead, *flat.shape[1:])
 
     return jax.tree.map(scatter, enc)
 
@@ -312,10 +355,10 @@ def _encode_valid(encode: Callable, latents: Any, score: jax.Array, valid: jax.A
                                              "encode_rows"))
 def _track_batch(params, dets, config, cfg, model_params, latents, feature_fn, feature_params, scene_chunk,
                  plan, encode_rows):
-    fn = functools.partial(track_scene, config=config, cfg=cfg, feature_fn=feature_fn,
+    fn = functools.partial(track_chunk, config=config, cfg=cfg, feature_fn=feature_fn,
                            feature_params=feature_params, plan=plan, encode_rows=encode_rows)
-    one = lambda xs: fn(params, xs[0], model_params=model_params, latents=xs[1])
-    return tracker.map_scenes(one, (dets, latents), scene_chunk)
+    chunk = lambda xs: fn(params, xs[0], model_params=model_params, latents=xs[1])  # noqa: E731
+    return tracker.map_chunks(chunk, (dets, latents), scene_chunk)
 
 
 def track_batch(
