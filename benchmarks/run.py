@@ -474,8 +474,9 @@ def _candidate_pairs(dets, out, min_score: float):
 
 
 def _chunk_max_blocks(counts, block: int, size: int, chunk: int):
-    """Rows computed by ``pair_lists.map_prefix`` over lists of ``size`` rows for ``counts`` [S, T] used
-    rows, ``chunk`` scenes vectorised together (the chunk runs its largest count's trips): [chunks, T]."""
+    """Rows computed by ``pair_lists.map_prefix`` over per-scene lists of ``size`` rows for ``counts``
+    [S, T] used rows, ``chunk`` scenes vectorised together (the chunk runs its largest count's trips):
+    [chunks, T]."""
     import numpy as np
 
     block = min(block, size)
@@ -581,9 +582,10 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
                   else _chunk_max_blocks(candidates, plan.block, plan.budget, chunk).mean())
         if model.encode_rows is None:
             rows = s.n
-        else:
-            valid_s = np.asarray(dets.valid).reshape(s_n, 1, -1).sum(-1)
-            rows = _chunk_max_blocks(valid_s, lt.ENCODE_BLOCK, model.encode_rows, chunk).mean() / frames
+        else:  # a chunk's valid detections are encoded together (learned_tracker.track_chunk)
+            valid_s = np.asarray(dets.valid).reshape(s_n, -1).sum(-1)
+            totals = np.array([valid_s[i:i + chunk].sum() for i in range(0, s_n, chunk)])
+            rows = (-(-totals // lt.ENCODE_BLOCK) * lt.ENCODE_BLOCK).sum() / (s_n * frames)
         est = (learned_flops_listed(paper, rows, listed) if folded
                else learned_flops_per_frame(paper, s.n, s.m))
         yield common.record(
