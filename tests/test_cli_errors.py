@@ -395,9 +395,25 @@ def test_track_empty_detection_file_is_reported(kitti_dir, tmp_path):
 DEFER_CHILD = textwrap.dedent(
     """
     import faulthandler, os, signal, sys, threading, time, traceback
-    # A stuck child prints every thread's stack and exits instead of running into the parent's timeout
-    # (seen twice in full local runs beside a long study, never alone; this shows where it stops).
-    faulthandler.dump_traceback_later(150, exit=True)
+    # A stuck child prints every thread's stack and the interrupt machinery's state, and exits,
+    # instead of running into the parent's timeout (seen in full local runs beside other work, never
+    # alone: the interrupt was not raised after the compile; this shows what was left of it).
+    def watchdog():
+        handler_ = globals().get("handler")
+        state = {"inherited SIGINT": inherited, "requested": getattr(handler_, "requested", None),
+                 "itimer": signal.getitimer(signal.ITIMER_REAL), "pending": sorted(signal.sigpending()),
+                 "blocked": sorted(signal.pthread_sigmask(signal.SIG_BLOCK, [])),
+                 "SIGINT": signal.getsignal(signal.SIGINT), "SIGALRM": signal.getsignal(signal.SIGALRM)}
+        print("stuck:", state, file=sys.stderr, flush=True)
+        faulthandler.dump_traceback()
+        os._exit(1)
+
+    threading.Timer(150, watchdog).start()
+    # A child started with Ctrl-C ignored keeps it ignored (errors._DeferredInterrupt.install: a
+    # background job), and would never see the signal below: start from Python's default handler, as
+    # a command started in a terminal does, whatever the test runner's workers inherited.
+    inherited = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     import jax, jax.numpy as jnp
     from mmot_jax import errors
 
@@ -421,7 +437,7 @@ DEFER_CHILD = textwrap.dedent(
         handler.acknowledge()
         last = traceback.extract_tb(sys.exc_info()[2])[-2]  # the frame the handler interrupted
         print("compiled" if compiled_at else "not compiled", last.filename.startswith(jax_dir), flush=True)
-        faulthandler.cancel_dump_traceback_later()
+        os._exit(0)  # the watchdog thread would keep the process alive
     """
 )
 
