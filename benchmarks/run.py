@@ -350,7 +350,7 @@ def suite_stages(ctx: Ctx) -> Iterator[dict]:
         active = fr.valid & (fr.score >= prm.min_score)
         gate = distances.gate_for(cfg.distance, prm.threshold, prm.centre_gate, st.label)
         adm = distances.admissible_pairs(cost, gate, fr.label, active, st.label, st.valid)
-        return matching.match(cfg.matcher, distances.mask_costs(cost, adm), adm)
+        return matching.match(cfg.matcher, cost, adm)  # as tracker.step: no INF_COST mask
 
     def update(prm, st, fr, t2d, linv):
         obs = jnp.concatenate([fr.box, fr.vel], -1)
@@ -577,7 +577,7 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
         # frame's candidate pairs fill (the largest count of the vectorised chunk decides); the N slots
         # encoded in the scan, or the blocks of a scene's valid detections before it
         candidates = _candidate_pairs(dets, out, float(params.min_score))
-        chunk = lt.DEFAULT_SCENE_CHUNK
+        chunk = runner.scene_chunk(inputs, RunSettings())  # the chunk the timed program ran
         listed = (s.n * s.m if plan.budget is None
                   else _chunk_max_blocks(candidates, plan.block, plan.budget, chunk).mean())
         if model.encode_rows is None:
@@ -591,7 +591,7 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
         yield common.record(
             name, fps, t["compile_s"], reference="3D path, same detections (same run)",
             ratio=fps / base_fps, baseline_frames_per_s=base_fps, steady_s=t["steady_s"], S=s_n, T=frames,
-            scene_chunk=lt.DEFAULT_SCENE_CHUNK, real_frames=n_frames, N=s.n, M=s.m, variant=what,
+            scene_chunk=chunk, real_frames=n_frames, N=s.n, M=s.m, variant=what,
             pair_budget=plan.budget, pair_gate_scale=plan.gate_scale, fold_s=fold_s if folded else None,
             encode_rows=model.encode_rows, valid_detections=int(np.asarray(dets.valid).sum()),
             pair_overflow=pl.overflow_total(out), lost_admissible_pairs=(

@@ -3,7 +3,9 @@ and the 3D centre distance (AB3DMOT's ``dist_3d``).
 
 Every cost is "smaller is better" and a pair is admissible iff ``cost < gate`` (Mahalanobis / IoU /
 GIoU / dist3d: ``TrackerParams.threshold``; centre: ``TrackerParams.centre_gate[label]``), both sides
-are valid and the detection's class equals the track's. Non-admissible entries carry :data:`INF_COST`.
+are valid and the detection's class equals the track's. The matchers take the admissibility mask with
+the raw cost (they read admissible pairs only); :func:`mask_costs` folds the mask into the cost
+(:data:`INF_COST` off it) for callers that want one matrix.
 
 Functions are written for ONE scene: N detections, M track slots.
 """

@@ -97,19 +97,18 @@ def learned_inputs(model: LearnedModel, feats: Any, config: TrackerConfig) -> Tr
 
     cfg, feature_fn, plan, rows = model.cfg, feats.feature_fn, model.pairs, model.encode_rows
 
-    def scene_fn(params, dets, latents, shared):
-        model_params, feature_params = shared
-        return lt.track_scene(params, dets, config, cfg, model_params, latents, feature_fn, feature_params,
-                              plan, rows)
+    def with_model(track):  # lt.track_scene (one scene) or lt.track_chunk (a chunk of scenes)
+        def fn(params, dets, latents, shared):
+            model_params, feature_params = shared
+            return track(params, dets, config, cfg, model_params, latents, feature_fn, feature_params, plan,
+                         rows)
 
-    def chunk_fn(params, dets, latents, shared):
-        model_params, feature_params = shared
-        return lt.track_chunk(params, dets, config, cfg, model_params, latents, feature_fn, feature_params,
-                              plan, rows)
+        return fn
 
     latents = jax.tree.map(jnp.asarray, feats.latents)
     shared = (model.tracking_params, feats.feature_params)  # the folded encoder, formed once
-    return TrackerInputs(scene_fn, latents, shared, lt.DEFAULT_SCENE_CHUNK, chunk_fn=chunk_fn)
+    return TrackerInputs(with_model(lt.track_scene), latents, shared, lt.DEFAULT_SCENE_CHUNK,
+                         chunk_fn=with_model(lt.track_chunk))
 
 
 def scene_chunk(inputs: TrackerInputs, run: RunSettings) -> int | None:

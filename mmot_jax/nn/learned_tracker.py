@@ -253,10 +253,11 @@ def track_scene(
     Returns:
       TrackOutputs [T, M, ...] (pair_overflow [T] with a pair budget).
     """
-    hooks = make_hooks(cfg, plan)
-    state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]), hooks)
     encode = functools.partial(_encode_rows, model_params, cfg, feature_fn, feature_params)
     if encode_rows is None:
+        hooks = make_hooks(cfg, plan)
+        state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]), hooks)
+
         def body(state, xs):
             frame, lat = xs
             return tracker.step(params, state, frame, config, hooks, encode(lat, frame.score), model_params)
@@ -309,6 +310,7 @@ def track_chunk(
     encode = functools.partial(_encode_rows, model_params, cfg, feature_fn, feature_params)
     num = dets.valid.shape[0]
     encodings = _encode_valid(encode, latents, dets.score, dets.valid, num * encode_rows)
+
     def scene(d, e):
         return _track_encoded(params, d, config, cfg, model_params, e, plan)
 

@@ -53,7 +53,6 @@ class PairPlan:
     audit: bool = False
     block: int = PAIR_BLOCK
 
-
     def __post_init__(self) -> None:
         if self.budget is not None and self.budget < 1:
             raise ValueError(f"PairPlan.budget must be a positive pair count or None, got {self.budget}")
