@@ -9,7 +9,7 @@ before / after pair runs the same script in one window:
     JAX_PLATFORMS=cpu .venv/bin/python benchmarks/bench_compile.py
     JAX_PLATFORMS=cpu .venv/bin/python benchmarks/bench_compile.py --repo /path/to/old/checkout
 
-Programs: ``kitti_lanes`` (track.py's KITTI Car val program, ``runner.batched`` over packed lanes: 4 lanes
+Programs: ``kitti_lanes`` (track.py's KITTI Car val program over packed lanes, time-major: 4 lanes
 x 1,059 frames, N = 24, M = 64, one class, lane resets), ``nuscenes_batch`` (16 scenes x 40 frames,
 N = 128, M = 256, 7 classes) and ``step`` (one tracker step at the nuScenes size). One JSON line each.
 """
@@ -65,22 +65,32 @@ def _dets(lead: tuple[int, ...], n: int, classes: int) -> Detections:
                       frame_valid=jnp.ones(lead, bool))
 
 
+def _lane_program(config: TrackerConfig, params: TrackerParams, lanes: int, frames: int) -> tuple:
+    """track.py's program for packed lanes, (jitted function, args): the baseline's time-major lane
+    function (``runner.TrackerInputs.lanes``), or in a checkout from before it (``--repo``) the
+    lane-major ``runner.batched`` over the baseline's lane inputs."""
+    inputs = runner.baseline_inputs(config)
+    if not hasattr(tracker, "track_lanes"):  # a checkout before the time-major lanes: reset -> inputs
+        lane_inputs = inputs.lanes(jnp.zeros((lanes, frames), bool))
+        return (jax.jit(runner.batched(lane_inputs, RunSettings())),
+                (params, _dets((lanes, frames), 24, 1), lane_inputs.scene_aux, None))
+    reset = jnp.zeros((frames, lanes), bool)
+    return jax.jit(inputs.lanes), (params, _dets((frames, lanes), 24, 1), reset, None)
+
+
 def programs() -> dict:
     """name -> (jitted function, args, shape description). The tracker parameters are arguments (traced,
     as in the commands), never constants folded into the program."""
     kitti_p, kitti_c = _params(1, 7), TrackerConfig(capacity=64, num_classes=1)
     lanes, frames = 4, 1059
-    # track.py's program for packed lanes: runner.batched over the baseline's lane inputs
-    lane_inputs = runner.baseline_inputs(kitti_c).lanes(jnp.zeros((lanes, frames), bool))
-    kitti = jax.jit(runner.batched(lane_inputs, RunSettings()))
+    kitti, kitti_args = _lane_program(kitti_c, kitti_p, lanes, frames)
     nus_p, nus_c = _params(7, 9), TrackerConfig(capacity=256, num_classes=7)
     nus = jax.jit(lambda p, d: tracker.track_batch(p, d, nus_c))
     state = tracker.init_state(nus_p, nus_c)
     one = jax.tree.map(lambda x: x[0, 0], _dets((1, 1), 128, 7))
     step = jax.jit(lambda p, s, f: tracker.step(p, s, f, nus_c))
     return {
-        "kitti_lanes": (kitti, (kitti_p, _dets((lanes, frames), 24, 1), lane_inputs.scene_aux, None),
-                        {"S": lanes, "T": frames, "N": 24, "M": 64, "C": 1}),
+        "kitti_lanes": (kitti, kitti_args, {"S": lanes, "T": frames, "N": 24, "M": 64, "C": 1}),
         "nuscenes_batch": (nus, (nus_p, _dets((16, 40), 128, 7)),
                            {"S": 16, "T": 40, "N": 128, "M": 256, "C": 7}),
         "step": (step, (nus_p, state, one), {"S": 1, "T": 1, "N": 128, "M": 256, "C": 7}),

@@ -98,17 +98,15 @@ def _jax_tracker(cfg):
     return jax.jit(lambda p, d: tracker.track_batch(p, d, cfg))
 
 
-def _jax_lanes_tracker(cfg, reset):
-    """jit of ``track.py``'s program over packed lanes (``runner.batched`` of the baseline's lane
-    inputs): ``(params, lane dets, reset) -> TrackOutputs [K, T_lane, ...]``."""
+def _jax_lanes_tracker(cfg):
+    """jit of ``track.py``'s program over packed lanes (the baseline's time-major lane function):
+    ``(params, lane dets [T_lane, K, ...], reset [T_lane, K]) -> TrackOutputs [T_lane, K, ...]``."""
     import jax
 
     from mmot_jax import runner
-    from mmot_jax.settings import RunSettings
 
-    inputs = runner.baseline_inputs(cfg).lanes(reset)
-    fn = runner.batched(inputs, RunSettings())
-    return jax.jit(lambda p, d, r: fn(p, d, r, inputs.shared_aux))
+    fn = runner.baseline_inputs(cfg).lanes
+    return jax.jit(lambda p, d, r: fn(p, d, r, None))
 
 
 def _time_jax(cfg, params, dets, repeats, pack: bool = False):
@@ -126,7 +124,7 @@ def _time_jax(cfg, params, dets, repeats, pack: bool = False):
     if layout is not None and layout.saves_frames:
         lane_dets, reset = lanes.pack(dets, layout)
         reset = w.to_device(reset)
-        t = common.time_jitted(_jax_lanes_tracker(cfg, reset), (pj, w.to_device(lane_dets), reset),
+        t = common.time_jitted(_jax_lanes_tracker(cfg), (pj, w.to_device(lane_dets), reset),
                                repeats=repeats)
         t["out"] = lanes.unpack(jax.tree.map(np.asarray, t["out"]), layout)
         t["lanes"] = layout.num_lanes

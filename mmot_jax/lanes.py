@@ -7,6 +7,10 @@ instead of 11,649. A ``reset`` flag on a scene's first lane frame restarts the t
 table (new ids from 0, frame count 0), so every scene's outputs are those of the padded run
 (tests/test_lanes.py); :func:`unpack` puts them back in the [S, T, ...] layout, padding frames
 reporting nothing.
+
+Lanes are laid out time-major, [T_lane, K, ...]: the layout of the lane program's single scan
+(:func:`mmot_jax.tracker.track_lanes`), so the compiled program transposes nothing; the host writes
+and reads that layout directly with the same fancy indexing.
 """
 
 from __future__ import annotations
@@ -64,7 +68,8 @@ def _lane_index(p: LanePlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def pack(dets: Detections, p: LanePlan) -> tuple[Detections, np.ndarray]:
-    """(Detections [K, T_lane, ...] of the lanes, reset [K, T_lane] bool: a scene starts there).
+    """(Detections [T_lane, K, ...] of the lanes, time-major; reset [T_lane, K] bool: a scene starts
+    there).
 
     Lane frames after the last scene are padding (``frame_valid`` False, no valid detection)."""
     scene, frame, lane_frame = _lane_index(p)
@@ -72,12 +77,12 @@ def pack(dets: Detections, p: LanePlan) -> tuple[Detections, np.ndarray]:
 
     def lay(x):
         x = np.asarray(x)
-        out = np.zeros((p.num_lanes, p.lane_frames, *x.shape[2:]), x.dtype)
-        out[lane, lane_frame] = x[scene, frame]
+        out = np.zeros((p.lane_frames, p.num_lanes, *x.shape[2:]), x.dtype)
+        out[lane_frame, lane] = x[scene, frame]
         return out
 
-    reset = np.zeros((p.num_lanes, p.lane_frames), bool)
-    reset[p.lane, p.offset] = True
+    reset = np.zeros((p.lane_frames, p.num_lanes), bool)
+    reset[p.offset, p.lane] = True
     return Detections(*(lay(getattr(dets, f.name)) for f in dataclasses.fields(Detections))), reset
 
 
@@ -85,7 +90,8 @@ _PADDING = {"track_id": NO_ID, "det_index": NO_DET}  # every other field: 0 / Fa
 
 
 def unpack(out: TrackOutputs, p: LanePlan) -> TrackOutputs:
-    """Lane outputs [K, T_lane, ...] -> the padded layout [S, T, ...] (padding frames report nothing)."""
+    """Time-major lane outputs [T_lane, K, ...] -> the padded layout [S, T, ...] (padding frames report
+    nothing)."""
     scene, frame, lane_frame = _lane_index(p)
     lane = p.lane[scene]
 
@@ -94,7 +100,7 @@ def unpack(out: TrackOutputs, p: LanePlan) -> TrackOutputs:
             return None
         x = np.asarray(x)
         res = np.full((p.length.size, p.num_frames, *x.shape[2:]), _PADDING.get(name, 0), x.dtype)
-        res[scene, frame] = x[lane, lane_frame]
+        res[scene, frame] = x[lane_frame, lane]
         return res
 
     return TrackOutputs(*(unlay(f.name, getattr(out, f.name)) for f in dataclasses.fields(TrackOutputs)))

@@ -17,6 +17,7 @@ rows, the sweep's pointwise check and both grid layouts — goes through the pie
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -35,6 +36,9 @@ if TYPE_CHECKING:
 
 # (params, scene dets [T, ...], scene aux [T, ...] or None, shared aux) -> TrackOutputs [T, ...]
 SceneFn = Callable[[TrackerParams, Detections, Any, Any], TrackOutputs]
+# (params, lane dets [T_lane, K, ...] time-major, reset [T_lane, K], shared aux) -> TrackOutputs
+# [T_lane, K, ...]: every lane of a packed batch in one call (mmot_jax.lanes)
+LaneFn = Callable[[TrackerParams, Detections, Any, Any], TrackOutputs]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,8 +53,8 @@ class TrackerInputs:
         scene's: two [N, M, K] pairwise tensors and the G1 hidden layer per frame).
       key: a complete description of ``scene_fn``'s static behaviour, for the traced-program cache
         (:mod:`mmot_jax.program_cache`); None: never cached.
-      lanes: ``reset [K, T_lane] -> TrackerInputs`` of the same tracker over packed lanes
-        (:mod:`mmot_jax.lanes`; the resets are its scene aux); None: not packable.
+      lanes: the same tracker over packed lanes, time-major (:data:`LaneFn`,
+        :func:`mmot_jax.tracker.track_lanes`; ``key`` describes it too); None: not packable.
       chunk_fn: ``(params, dets [C, T, ...], scene aux [C, ...], shared aux) -> TrackOutputs [C, ...]``,
         the same tracker over a chunk of scenes at once, for work shared by the chunk (learned: its
         detections encoded together); None: ``scene_fn`` vmapped over the chunk.
@@ -61,20 +65,20 @@ class TrackerInputs:
     shared_aux: Any = None
     max_chunk: int | None = None
     key: str | None = None
-    lanes: Callable[[Any], TrackerInputs] | None = None
+    lanes: LaneFn | None = None
     chunk_fn: Callable | None = None
 
 
 def baseline_inputs(config: TrackerConfig) -> TrackerInputs:
     """The baseline tracker (no learned modules, no extra inputs)."""
     key = f"tracker.track_scene {config!r}"
-
-    def lanes(reset):
-        return TrackerInputs(lambda params, dets, restart, shared: tracker.track_scene(
-            params, dets, config, reset=restart), reset, key=f"{key} lanes")
-
     return TrackerInputs(lambda params, dets, scene_aux, shared: tracker.track_scene(params, dets, config),
-                         key=key, lanes=lanes)
+                         key=key, lanes=functools.partial(_baseline_lanes, config=config))
+
+
+def _baseline_lanes(params, dets, reset, shared, config):
+    """:data:`LaneFn` of the baseline tracker."""
+    return tracker.track_lanes(params, dets, config, reset)
 
 
 def learned_inputs(model: LearnedModel, feats: Any, config: TrackerConfig) -> TrackerInputs:
@@ -171,9 +175,9 @@ def track(
     tracker.validate_detections(dets, config)
     layout = lanes.plan(np.asarray(dets.frame_valid)) if run.pack_lanes and inputs.lanes else None
     if layout is not None and layout.saves_frames:
-        lane_dets, reset = lanes.pack(dets, layout)
-        out, timing = track(params, lane_dets, config, inputs.lanes(jnp.asarray(reset)),
-                            dataclasses.replace(run, pack_lanes=False))
+        lane_dets, reset = jax.tree.map(jnp.asarray, lanes.pack(dets, layout))
+        key = None if inputs.key is None else f"runner.lanes {inputs.key}"
+        out, timing = timed_call(inputs.lanes, params, lane_dets, reset, inputs.shared_aux, key=key)
         return lanes.unpack(out, layout), {**timing, "lanes": layout.num_lanes}
     dets = jax.tree.map(jnp.asarray, dets)
     key = None if inputs.key is None else f"runner.batched {inputs.key} chunk={scene_chunk(inputs, run)}"

@@ -61,6 +61,7 @@ __all__ = [
     "init_state",
     "step",
     "track_batch",
+    "track_lanes",
     "track_scene",
     "validate_detections",
 ]
@@ -279,11 +280,63 @@ def track_scene(
 
     def body(state, xs):
         frame, feat, restart = xs
-        if restart is not None:
-            state = jax.tree.map(lambda e, s: jnp.where(restart, e, s), empty, state)
+        state = _restart(state, empty, restart)
         return step(params, state, frame, config, hooks, feat, hook_params)
 
     _, outs = jax.lax.scan(body, empty, (dets, det_feat, reset))
+    return outs
+
+
+def _restart(state: TrackState, empty: TrackState, restart: jax.Array | None) -> TrackState:
+    """The empty table where ``restart`` [] is True (a new scene starts in the lane), else ``state``."""
+    if restart is None:
+        return state
+    return jax.tree.map(lambda e, s: jnp.where(restart, e, s), empty, state)
+
+
+def track_lanes(
+    params: TrackerParams,
+    dets: Detections,
+    config: TrackerConfig,
+    reset: jax.Array,
+    hooks: Hooks = NO_HOOKS,
+    det_feat: Any = None,
+    hook_params: Any = None,
+) -> TrackOutputs:
+    """Track K lanes laid out time-major (:mod:`mmot_jax.lanes`): ONE ``lax.scan`` over the T frames whose
+    body is :func:`step` vmapped over the lanes. Outputs equal ``vmap(track_scene)`` on the lane-major
+    layout, bit for bit.
+
+    Why not ``vmap(track_scene)``: batching a scan moves the lane axis of every scanned input behind
+    the time axis and every stacked output back in front, one transpose (a copy kernel) per leaf, 15
+    of the ~175 kernels of the KITTI program. Taking and returning the time-major layout, which the
+    host packs and unpacks directly (:func:`mmot_jax.lanes.pack` / :func:`mmot_jax.lanes.unpack`),
+    leaves the scan nothing to transpose.
+
+    Args:
+      params: tracker parameters shared by the lanes.
+      dets: Detections [T, K, N, ...] (box [T, K, N, 7], ..., frame_valid [T, K]).
+      config: static tracker config.
+      reset: [T, K] bool: the lane's table restarts empty before these frames.
+      hooks: static learned-module hooks.
+      det_feat: optional pytree of [T, K, N, ...] detection features.
+      hook_params: optional traced weights for the hooks.
+    Returns:
+      TrackOutputs [T, K, M, ...] (overflow [T, K]).
+    """
+    template = None if det_feat is None else jax.tree.map(lambda x: x[0, 0], det_feat)
+    empty = init_state(params, config, template, hooks)
+    num_lanes = reset.shape[1]
+
+    def lane_step(state, frame, feat, restart):
+        state = _restart(state, empty, restart)
+        return step(params, state, frame, config, hooks, feat, hook_params)
+
+    def body(states, xs):
+        return jax.vmap(lane_step)(states, *xs)
+
+    init = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_lanes,) + x.shape), empty)
+    _, outs = jax.lax.scan(body, init, (dets, det_feat, reset))
     return outs
 
 
