@@ -100,7 +100,7 @@ def _jax_tracker(cfg):
 
 def _jax_lanes_tracker(cfg):
     """jit of ``track.py``'s program over packed lanes (the baseline's time-major lane function):
-    ``(params, lane dets [T_lane, K, ...], reset [T_lane, K]) -> TrackOutputs [T_lane, K, ...]``."""
+    ``(params, lane dets [T_lane, K, ...], reset [T_lane, K]) -> PackedOutputs [T_lane, K, ...]``."""
     import jax
 
     from mmot_jax import runner
@@ -117,7 +117,7 @@ def _time_jax(cfg, params, dets, repeats, pack: bool = False):
     import numpy as np
     import workloads as w
 
-    from mmot_jax import lanes
+    from mmot_jax import lanes, tracker
 
     pj = w.to_device(params)
     layout = lanes.plan(np.asarray(dets.frame_valid)) if pack else None
@@ -126,7 +126,7 @@ def _time_jax(cfg, params, dets, repeats, pack: bool = False):
         reset = w.to_device(reset)
         t = common.time_jitted(_jax_lanes_tracker(cfg), (pj, w.to_device(lane_dets), reset),
                                repeats=repeats)
-        t["out"] = lanes.unpack(jax.tree.map(np.asarray, t["out"]), layout)
+        t["out"] = lanes.unpack(tracker.unpack_outputs(jax.tree.map(np.asarray, t["out"])), layout)
         t["lanes"] = layout.num_lanes
     else:
         t = common.time_jitted(_jax_tracker(cfg), (pj, w.to_device(dets)), repeats=repeats)

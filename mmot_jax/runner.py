@@ -37,8 +37,9 @@ if TYPE_CHECKING:
 # (params, scene dets [T, ...], scene aux [T, ...] or None, shared aux) -> TrackOutputs [T, ...]
 SceneFn = Callable[[TrackerParams, Detections, Any, Any], TrackOutputs]
 # (params, lane dets [T_lane, K, ...] time-major, reset [T_lane, K], shared aux) -> TrackOutputs
-# [T_lane, K, ...]: every lane of a packed batch in one call (mmot_jax.lanes)
-LaneFn = Callable[[TrackerParams, Detections, Any, Any], TrackOutputs]
+# [T_lane, K, ...] or their tracker.PackedOutputs: every lane of a packed batch in one call
+# (mmot_jax.lanes; tracker.unpack_outputs on the host)
+LaneFn = Callable[[TrackerParams, Detections, Any, Any], Any]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,7 +79,7 @@ def baseline_inputs(config: TrackerConfig) -> TrackerInputs:
 
 def _baseline_lanes(params, dets, reset, shared, config):
     """:data:`LaneFn` of the baseline tracker."""
-    return tracker.track_lanes(params, dets, config, reset)
+    return tracker.track_lanes(params, dets, config, reset, packed=True)
 
 
 def learned_inputs(model: LearnedModel, feats: Any, config: TrackerConfig) -> TrackerInputs:
@@ -178,7 +179,7 @@ def track(
         lane_dets, reset = jax.tree.map(jnp.asarray, lanes.pack(dets, layout))
         key = None if inputs.key is None else f"runner.lanes {inputs.key}"
         out, timing = timed_call(inputs.lanes, params, lane_dets, reset, inputs.shared_aux, key=key)
-        return lanes.unpack(out, layout), {**timing, "lanes": layout.num_lanes}
+        return lanes.unpack(tracker.unpack_outputs(out), layout), {**timing, "lanes": layout.num_lanes}
     dets = jax.tree.map(jnp.asarray, dets)
     key = None if inputs.key is None else f"runner.batched {inputs.key} chunk={scene_chunk(inputs, run)}"
     return timed_call(batched(inputs, run), params, dets, inputs.scene_aux, inputs.shared_aux, key=key)

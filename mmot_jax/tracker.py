@@ -57,12 +57,15 @@ __all__ = [
     "CostContext",
     "Hooks",
     "NO_HOOKS",
+    "PackedOutputs",
     "TrackState",
     "init_state",
+    "pack_outputs",
     "step",
     "track_batch",
     "track_lanes",
     "track_scene",
+    "unpack_outputs",
     "validate_detections",
 ]
 
@@ -302,7 +305,8 @@ def track_lanes(
     hooks: Hooks = NO_HOOKS,
     det_feat: Any = None,
     hook_params: Any = None,
-) -> TrackOutputs:
+    packed: bool = False,
+) -> TrackOutputs | PackedOutputs:
     """Track K lanes laid out time-major (:mod:`mmot_jax.lanes`): ONE ``lax.scan`` over the T frames whose
     body is :func:`step` vmapped over the lanes. Outputs equal ``vmap(track_scene)`` on the lane-major
     layout, bit for bit.
@@ -321,8 +325,11 @@ def track_lanes(
       hooks: static learned-module hooks.
       det_feat: optional pytree of [T, K, N, ...] detection features.
       hook_params: optional traced weights for the hooks.
+      packed: static; return the outputs as :class:`PackedOutputs` (:func:`unpack_outputs` on the
+        host gives the TrackOutputs back): the per-slot fields of one dtype are scanned out as one
+        array, one output buffer and one in-place write per frame instead of one per field.
     Returns:
-      TrackOutputs [T, K, M, ...] (overflow [T, K]).
+      TrackOutputs [T, K, M, ...] (overflow [T, K]), or their PackedOutputs.
     """
     template = None if det_feat is None else jax.tree.map(lambda x: x[0, 0], det_feat)
     empty = init_state(params, config, template, hooks)
@@ -330,7 +337,8 @@ def track_lanes(
 
     def lane_step(state, frame, feat, restart):
         state = _restart(state, empty, restart)
-        return step(params, state, frame, config, hooks, feat, hook_params)
+        state, out = step(params, state, frame, config, hooks, feat, hook_params)
+        return state, pack_outputs(out) if packed else out
 
     def body(states, xs):
         return jax.vmap(lane_step)(states, *xs)
@@ -338,6 +346,69 @@ def track_lanes(
     init = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_lanes,) + x.shape), empty)
     _, outs = jax.lax.scan(body, init, (dets, det_feat, reset))
     return outs
+
+
+@pytree.dataclass
+class PackedOutputs:
+    """TrackOutputs with the per-slot fields of one dtype side by side: ``slots[g]`` [..., M, W_g]
+    holds group g's fields (bool ones as int32), ``rest`` the other fields as they are (overflow).
+
+    ``layout`` (static) tells where each field went: (name, group, first column, trailing shape,
+    dtype name); group -1 is an index into ``rest``, -2 a field that is None.
+    """
+
+    slots: tuple
+    rest: tuple
+    layout: tuple = pytree.field(static=True)
+
+
+def _slot_group(dtype) -> str:
+    """The packed dtype of a per-slot field: its own, int32 for bool (an exact round trip)."""
+    return "int32" if dtype == np.bool_ else np.dtype(dtype).name
+
+
+def pack_outputs(out: TrackOutputs) -> PackedOutputs:
+    """One frame's TrackOutputs (slot fields [M, ...], overflow []) -> PackedOutputs (slots [M, W])."""
+    capacity = out.track_id.shape[-1]
+    groups: dict[str, list[jax.Array]] = {}
+    widths: dict[str, int] = {}
+    rest: list[jax.Array] = []
+    layout = []
+    for f in dataclasses.fields(TrackOutputs):
+        x = getattr(out, f.name)
+        if x is None:
+            layout.append((f.name, -2, 0, (), ""))
+        elif x.ndim >= 1 and x.shape[0] == capacity:
+            key = _slot_group(x.dtype)
+            cols = x.reshape(capacity, -1).astype(key)
+            layout.append((f.name, key, widths.get(key, 0), tuple(x.shape[1:]), np.dtype(x.dtype).name))
+            groups.setdefault(key, []).append(cols)
+            widths[key] = widths.get(key, 0) + cols.shape[1]
+        else:
+            layout.append((f.name, -1, len(rest), (), np.dtype(x.dtype).name))
+            rest.append(x)
+    keys = list(groups)
+    layout = tuple((n, keys.index(g) if isinstance(g, str) else g, c, t, d) for n, g, c, t, d in layout)
+    slots = tuple(jnp.concatenate(groups[k], axis=-1) for k in keys)
+    return PackedOutputs(slots=slots, rest=tuple(rest), layout=layout)
+
+
+def unpack_outputs(packed: PackedOutputs | TrackOutputs) -> TrackOutputs:
+    """PackedOutputs with NumPy (or jax) leaves [..., M, W] -> TrackOutputs of NumPy arrays [..., M, ...]
+    (host side; TrackOutputs pass through)."""
+    if isinstance(packed, TrackOutputs):
+        return packed
+    fields = {}
+    for name, group, col, trailing, dtype in packed.layout:
+        if group == -2:
+            fields[name] = None
+        elif group == -1:
+            fields[name] = np.asarray(packed.rest[col])
+        else:
+            x = np.asarray(packed.slots[group])
+            width = int(np.prod(trailing, dtype=np.int64))
+            fields[name] = x[..., col : col + width].reshape(x.shape[:-1] + trailing).astype(dtype)
+    return TrackOutputs(**fields)
 
 
 DEFAULT_SCENE_CHUNK = 16  # scenes vectorised together by track_batch (lax.map over the chunks)
