@@ -27,7 +27,7 @@ import numpy as np
 
 from mmot_jax import kalman, pytree
 from mmot_jax.geometry import wrap_angle
-from mmot_jax.matching import UNMATCHED
+from mmot_jax.matching import UNMATCHED, count_before, pack_bits
 from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, OBS_DIM, STATE_DIM
 
 VEL_OBS = slice(BOX_DIM, OBS_DIM)  # dx, dy in the observation vector
@@ -180,14 +180,23 @@ def delete_dead(state: TrackState, max_age: jax.Array) -> TrackState:
 
 
 def prefix_count(mask: jax.Array) -> jax.Array:
-    """Inclusive running count of a bool vector: [L] -> [L] int32.
+    """Inclusive running count of a bool vector: [L] -> [L] int32 (any leading axes).
 
-    ``jnp.cumsum``: on this jax it runs as fast as a log-depth ``lax.associative_scan`` on [S, 64] to
-    [S, 256] tables and compiles to one kernel instead of a dozen of slices and pads (0.16 s against
-    0.4-0.7 s of compile per call site). XLA's CPU sort (the first stable argsort of the free slots) was
-    35x slower.
+    Bit-packed (:func:`mmot_jax.matching.pack_bits`): the count at entry j of word w is the set bits
+    of w up to bit j plus those of the words before w, all exact integers. ``jnp.cumsum`` gave the
+    same numbers in about five kernels per call (XLA's CPU backend splits a running sum into blocks,
+    their totals and a second running sum); this is two or three, on [S, 24] to [S, 256] masks.
     """
-    return jnp.cumsum(mask.astype(jnp.int32), axis=-1, dtype=jnp.int32)
+    length = mask.shape[-1]
+    words = pack_bits(mask)  # [..., W]
+    within = jax.lax.population_count(words[..., None] & _BITS_UP_TO).astype(jnp.int32)  # [..., W, 32]
+    before = count_before(jax.lax.population_count(words).astype(jnp.int32))  # [..., W]
+    count = within + before[..., None]
+    return count.reshape(mask.shape[:-1] + (count.shape[-2] * 32,))[..., :length]
+
+
+# bits 0..j set, for j = 0..31 (NumPy: a literal of the program)
+_BITS_UP_TO = np.right_shift(np.uint32(0xFFFFFFFF), np.uint32(31) - np.arange(32, dtype=np.uint32))
 
 
 def allocate_slots(free: jax.Array, want: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

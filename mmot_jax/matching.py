@@ -24,6 +24,29 @@ def _free_pairs(admissible: jax.Array, det_to_trk: jax.Array, trk_to_det: jax.Ar
     return admissible & (det_to_trk[:, None] == UNMATCHED) & (trk_to_det[None, :] == UNMATCHED)
 
 
+# bit j of a 32-bit word (NumPy, so a literal of the program rather than a kernel computing it)
+BIT_WEIGHTS = np.left_shift(np.uint32(1), np.arange(32, dtype=np.uint32))
+
+
+def pack_bits(mask: jax.Array) -> jax.Array:
+    """A bool mask [..., L] as 32-bit words [..., W] (W = ceil(L / 32); bit j of word w = entry 32 w + j)."""
+    length = mask.shape[-1]
+    w = -(-length // 32)
+    pad = [(0, 0)] * (mask.ndim - 1) + [(0, 32 * w - length)]
+    bits = jnp.pad(mask.astype(bool), pad).reshape(mask.shape[:-1] + (w, 32))
+    return jnp.sum(jnp.where(bits, BIT_WEIGHTS, np.uint32(0)), axis=-1, dtype=jnp.uint32)
+
+
+def count_before(count: jax.Array) -> jax.Array:
+    """Exclusive running sum over the last axis of a few words' counts: [..., W] -> [..., W] int32.
+
+    Summed over a NumPy [W, W] triangle (W is 1 to 8 words here): a cumsum is a reduce-window kernel
+    of its own on CPU, the triangle fuses into its consumer."""
+    w = count.shape[-1]
+    earlier = np.arange(w)[None, :] < np.arange(w)[:, None]  # [W, W]: word v before word u
+    return jnp.sum(jnp.where(earlier, count[..., None, :], 0), axis=-1, dtype=jnp.int32)
+
+
 def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The first k admissible track indices of every row, in index order, from a bit-packed mask.
 
@@ -37,22 +60,19 @@ def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax
     Returns:
       (trk [N, k] int32 column indices, valid [N, k] bool, more [N] bool: the row has > k pairs).
     """
-    n, m = admissible.shape
-    w = -(-m // 32)
-    bits = jnp.pad(admissible, ((0, 0), (0, 32 * w - m))).reshape(n, w, 32)
-    weights = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
-    words = jnp.sum(jnp.where(bits, weights, jnp.uint32(0)), axis=-1, dtype=jnp.uint32)  # [N, W]
+    words = pack_bits(admissible)  # [N, W]
+    w = words.shape[1]
     pos, has, rest = [], [], words
     for _ in range(k):
         low = rest & (~rest + jnp.uint32(1))  # lowest set bit
         pos.append(31 - jax.lax.clz(low).astype(jnp.int32))
         has.append(rest != 0)
         rest = rest ^ low
-    column = jnp.stack(pos, -1) + 32 * jnp.arange(w, dtype=jnp.int32)[:, None]  # [N, W, k]
+    column = jnp.stack(pos, -1) + 32 * np.arange(w, dtype=np.int32)[:, None]  # [N, W, k]
     count = jax.lax.population_count(words).astype(jnp.int32)  # [N, W]
-    before = jnp.cumsum(count, axis=1) - count  # pairs in the earlier words
-    rank = jnp.where(jnp.stack(has, -1), before[..., None] + jnp.arange(k, dtype=jnp.int32), k)
-    slot = rank[:, None] == jnp.arange(k, dtype=jnp.int32)[None, :, None, None]  # [N, k, W, k]
+    before = count_before(count)  # pairs in the earlier words
+    rank = jnp.where(jnp.stack(has, -1), before[..., None] + np.arange(k, dtype=np.int32), k)
+    slot = rank[:, None] == np.arange(k, dtype=np.int32)[None, :, None, None]  # [N, k, W, k]
     trk = jnp.sum(jnp.where(slot, column[:, None], 0), axis=(2, 3), dtype=jnp.int32)
     return trk, jnp.any(slot, axis=(2, 3)), jnp.sum(count, axis=1) > k
 
