@@ -27,8 +27,9 @@ OBS_STATE_INDEX = (0, 1, 2, 3, 4, 5, 6, 7, 8)  # state index observed by each ob
 PI = jnp.pi
 
 
-def _cholesky_columns(sym: jax.Array) -> list[jax.Array]:
-    """Lower Cholesky factor of table-layout matrices, column by column: [d, d, ...] -> d columns.
+def _cholesky_columns(sym: jax.Array) -> tuple[list[jax.Array], list[jax.Array]]:
+    """Lower Cholesky factor of table-layout matrices, column by column: [d, d, ...] -> (d columns,
+    the d reciprocals 1 / L[j, j] [...]).
 
     Column j is ``L[j:, j]`` [d - j, ...], computed as one vector over its rows from the earlier
     columns (Cholesky-Crout), so every entry is a contiguous batch row and XLA vectorises over the
@@ -39,6 +40,7 @@ def _cholesky_columns(sym: jax.Array) -> list[jax.Array]:
     """
     d = sym.shape[0]
     cols: list[jax.Array] = []
+    recips: list[jax.Array] = []
     for j in range(d):
         t = sym[j:, j]
         if j:
@@ -52,11 +54,15 @@ def _cholesky_columns(sym: jax.Array) -> list[jax.Array]:
         col = diag[None]
         if j + 1 < d:
             col = jnp.concatenate([col, t[1:] / jnp.stack([diag] * (d - j - 1))])
-        cols.append(jax.lax.optimization_barrier(col))
-    return cols
+        # 1 / L[j, j] (the forward substitution's) rides in the column's kernel as one more entry:
+        # computed alone, each of the d reciprocals was a kernel of its own
+        with_recip = jax.lax.optimization_barrier(jnp.concatenate([col, (1.0 / diag)[None]]))
+        cols.append(with_recip[:-1])
+        recips.append(with_recip[-1])
+    return cols, recips
 
 
-def _inverse_lower_rows(cols: list[jax.Array]) -> list[jax.Array]:
+def _inverse_lower_rows(cols: list[jax.Array], recips: list[jax.Array]) -> list[jax.Array]:
     """L^-1 row by row from the columns of L (:func:`_cholesky_columns`): row i is ``L^-1[i, :]``
     [d, ...], zero right of the diagonal.
 
@@ -69,7 +75,7 @@ def _inverse_lower_rows(cols: list[jax.Array]) -> list[jax.Array]:
     d = len(cols)
     rows: list[jax.Array] = []
     for i in range(d):
-        rdiag = 1.0 / cols[i][0]
+        rdiag = recips[i]  # 1.0 / cols[i][0]
         if i == 0:
             head = rdiag[None]
         else:
@@ -174,7 +180,7 @@ def inverse_cholesky_table(s: jax.Array) -> jax.Array:
     Column-wise Cholesky then row-wise forward substitution (:func:`_cholesky_columns`,
     :func:`_inverse_lower_rows`), each entry a contiguous batch row.
     """
-    return jnp.stack(_inverse_lower_rows(_cholesky_columns(symmetrise_table(s))))
+    return jnp.stack(_inverse_lower_rows(*_cholesky_columns(symmetrise_table(s))))
 
 
 def update_table(
