@@ -75,7 +75,8 @@ def _lane_program(config: TrackerConfig, params: TrackerParams, lanes: int, fram
         return (jax.jit(runner.batched(lane_inputs, RunSettings())),
                 (params, _dets((lanes, frames), 24, 1), lane_inputs.scene_aux, None))
     reset = jnp.zeros((frames, lanes), bool)
-    return jax.jit(inputs.lanes), (params, _dets((frames, lanes), 24, 1), reset, None)
+    options = getattr(runner, "LANE_COMPILER_OPTIONS", None)  # absent in a checkout from before them
+    return jax.jit(inputs.lanes, compiler_options=options), (params, _dets((frames, lanes), 24, 1), reset, None)
 
 
 def programs() -> dict:

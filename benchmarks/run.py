@@ -106,7 +106,7 @@ def _jax_lanes_tracker(cfg):
     from mmot_jax import runner
 
     fn = runner.baseline_inputs(cfg).lanes
-    return jax.jit(lambda p, d, r: fn(p, d, r, None))
+    return jax.jit(lambda p, d, r: fn(p, d, r, None), compiler_options=runner.LANE_COMPILER_OPTIONS)
 
 
 def _time_jax(cfg, params, dets, repeats, pack: bool = False):

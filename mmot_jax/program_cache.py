@@ -70,8 +70,12 @@ def program_key(key: str, args: tuple) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
 
 
-def compile_program(fn: Callable, key: str | None, *args: Any) -> tuple[Any, dict]:
+def compile_program(fn: Callable, key: str | None, *args: Any,
+                    compiler_options: dict | None = None) -> tuple[Any, dict]:
     """``jax.jit(fn)`` compiled for ``args``, through the program cache when ``key`` is given.
+
+    ``compiler_options``: XLA options of this one compile (e.g. :data:`mmot_jax.runner.LANE_COMPILER_OPTIONS`);
+    the compilation cache keys on them, the traced program does not depend on them.
 
     Returns:
       (compiled callable, {"compile_s": seconds to trace / load, lower and compile,
@@ -80,7 +84,7 @@ def compile_program(fn: Callable, key: str | None, *args: Any) -> tuple[Any, dic
     t0 = time.perf_counter()
     folder = program_dir()
     if key is None or folder is None:
-        compiled = jax.jit(fn).lower(*args).compile()
+        compiled = jax.jit(fn).lower(*args).compile(compiler_options)
         return compiled, {"compile_s": time.perf_counter() - t0, "program_cache": "off"}
     path = folder / f"{program_key(key, args)}{SUFFIX}"
     status = "miss"
@@ -95,12 +99,12 @@ def compile_program(fn: Callable, key: str | None, *args: Any) -> tuple[Any, dic
         try:
             exported = jax.export.export(jax.jit(fn))(*args)
         except Exception:  # noqa: BLE001 - e.g. a host callback: not exportable, compiled directly
-            compiled = jax.jit(fn).lower(*args).compile()
+            compiled = jax.jit(fn).lower(*args).compile(compiler_options)
             return compiled, {"compile_s": time.perf_counter() - t0, "program_cache": "unsupported"}
         try:
             atomic_write_bytes(path, bytes(exported.serialize()))
         except OSError as err:  # a read-only or full cache folder: this run is not kept, and says so
             warnings.warn(f"program cache: could not write {path} ({err}); the next run traces again",
                           stacklevel=2)
-    compiled = jax.jit(exported.call).lower(*args).compile()
+    compiled = jax.jit(exported.call).lower(*args).compile(compiler_options)
     return compiled, {"compile_s": time.perf_counter() - t0, "program_cache": status}

@@ -34,6 +34,14 @@ from mmot_jax.types import Detections, TrackerConfig, TrackerParams, TrackOutput
 if TYPE_CHECKING:
     from mmot_jax.nn.learned_tracker import LearnedModel
 
+# XLA options of the packed-lane program (track.py on KITTI). LLVM at optimisation level 1 instead of
+# XLA's default 3: on the 2-core machine the KITTI Car val lane program (4 x 1,059 frames, N 24, M 64)
+# compiled in 2.09-2.13 s instead of 2.53-2.66 s, its steady state 7 % slower (0.31 vs 0.29 s) and its
+# outputs bit-identical (2026-12-22, benchmarks/RESULTS.md): a cold run gains 0.45 s, a warm one loses
+# 0.02 s. Not for the nuScenes-sized batch, where it saved 0.1-0.3 s of compile and cost 5 % of the
+# steady state.
+LANE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+
 # (params, scene dets [T, ...], scene aux [T, ...] or None, shared aux) -> TrackOutputs [T, ...]
 SceneFn = Callable[[TrackerParams, Detections, Any, Any], TrackOutputs]
 # (params, lane dets [T_lane, K, ...] time-major, reset [T_lane, K], shared aux) -> TrackOutputs
@@ -147,11 +155,12 @@ def compile_timed(fn: Callable, *args: Any) -> tuple[Any, float]:
     return compiled, info["compile_s"]
 
 
-def timed_call(fn: Callable, *args: Any, key: str | None = None) -> tuple[Any, dict]:
+def timed_call(fn: Callable, *args: Any, key: str | None = None,
+               compiler_options: dict | None = None) -> tuple[Any, dict]:
     """Compile ``fn`` for ``args`` (through the traced-program cache when ``key`` describes ``fn``,
-    :func:`mmot_jax.program_cache.compile_program`) and run it once: (outputs as NumPy,
-    {"compile_s", "run_s", "program_cache"})."""
-    compiled, timing = program_cache.compile_program(fn, key, *args)
+    :func:`mmot_jax.program_cache.compile_program`, with XLA's ``compiler_options``) and run it once:
+    (outputs as NumPy, {"compile_s", "run_s", "program_cache"})."""
+    compiled, timing = program_cache.compile_program(fn, key, *args, compiler_options=compiler_options)
     t0 = time.perf_counter()
     out = jax.block_until_ready(compiled(*args))
     timing["run_s"] = time.perf_counter() - t0
@@ -178,7 +187,8 @@ def track(
     if layout is not None and layout.saves_frames:
         lane_dets, reset = jax.tree.map(jnp.asarray, lanes.pack(dets, layout))
         key = None if inputs.key is None else f"runner.lanes {inputs.key}"
-        out, timing = timed_call(inputs.lanes, params, lane_dets, reset, inputs.shared_aux, key=key)
+        out, timing = timed_call(inputs.lanes, params, lane_dets, reset, inputs.shared_aux, key=key,
+                                 compiler_options=LANE_COMPILER_OPTIONS)
         return lanes.unpack(tracker.unpack_outputs(out), layout), {**timing, "lanes": layout.num_lanes}
     dets = jax.tree.map(jnp.asarray, dets)
     key = None if inputs.key is None else f"runner.batched {inputs.key} chunk={scene_chunk(inputs, run)}"
