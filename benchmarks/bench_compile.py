@@ -76,7 +76,8 @@ def _lane_program(config: TrackerConfig, params: TrackerParams, lanes: int, fram
                 (params, _dets((lanes, frames), 24, 1), lane_inputs.scene_aux, None))
     reset = jnp.zeros((frames, lanes), bool)
     options = getattr(runner, "LANE_COMPILER_OPTIONS", None)  # absent in a checkout from before them
-    return jax.jit(inputs.lanes, compiler_options=options), (params, _dets((frames, lanes), 24, 1), reset, None)
+    program = jax.jit(inputs.lanes, compiler_options=options)
+    return program, (params, _dets((frames, lanes), 24, 1), reset, None)
 
 
 def programs() -> dict:

@@ -471,16 +471,21 @@ def _candidate_pairs(dets, out, min_score: float):
     return counts
 
 
-def _chunk_max_blocks(counts, block: int, size: int, chunk: int):
-    """Rows computed by ``pair_lists.map_prefix`` over per-scene lists of ``size`` rows for ``counts``
-    [S, T] used rows, ``chunk`` scenes vectorised together (the chunk runs its largest count's trips):
-    [chunks, T]."""
+def _pooled_blocks(counts, block: int, size: int, chunk: int):
+    """Rows per scene computed by ``pair_lists.map_gathered_prefix`` for ``counts`` [S, T] used rows of
+    per-scene lists of ``size`` rows, ``chunk`` scenes vectorised together: each chunk pools its scenes'
+    prefixes and runs ceil(sum / block) blocks (``map_prefix`` over the pooled list). [chunks, T]."""
     import numpy as np
 
-    block = min(block, size)
-    trips = -(-np.asarray(counts) // block)
-    groups = [trips[i:i + chunk].max(axis=0) for i in range(0, len(trips), chunk)]
-    return np.minimum(np.stack(groups) * block, size)
+    counts = np.asarray(counts)
+    out = []
+    for i in range(0, len(counts), chunk):
+        group = counts[i:i + chunk]
+        pooled = group.shape[0] * size
+        b = min(block, pooled)
+        rows = np.minimum(-(-group.sum(axis=0) // b) * b, pooled)
+        out.append(rows / group.shape[0])
+    return np.stack(out)
 
 
 def suite_learned(ctx: Ctx) -> Iterator[dict]:
@@ -577,7 +582,7 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
         candidates = _candidate_pairs(dets, out, float(params.min_score))
         chunk = runner.scene_chunk(inputs, RunSettings())  # the chunk the timed program ran
         listed = (s.n * s.m if plan.budget is None
-                  else _chunk_max_blocks(candidates, plan.block, plan.budget, chunk).mean())
+                  else _pooled_blocks(candidates, plan.block, plan.budget, chunk or s_n).mean())
         if model.encode_rows is None:
             rows = s.n
         else:  # a chunk's valid detections are encoded together (learned_tracker.track_chunk)

@@ -74,8 +74,9 @@ def compile_program(fn: Callable, key: str | None, *args: Any,
                     compiler_options: dict | None = None) -> tuple[Any, dict]:
     """``jax.jit(fn)`` compiled for ``args``, through the program cache when ``key`` is given.
 
-    ``compiler_options``: XLA options of this one compile (e.g. :data:`mmot_jax.runner.LANE_COMPILER_OPTIONS`);
-    the compilation cache keys on them, the traced program does not depend on them.
+    ``compiler_options``: XLA options of this one compile (e.g.
+    :data:`mmot_jax.runner.LANE_COMPILER_OPTIONS`); the compilation cache keys on them, the traced
+    program does not depend on them.
 
     Returns:
       (compiled callable, {"compile_s": seconds to trace / load, lower and compile,

@@ -461,6 +461,39 @@ def test_map_prefix_computes_the_blocks_the_prefix_fills(size, block):
                                    rtol=1e-6)
 
 
+@pytest.mark.parametrize("block", [1, 4, 16])
+@pytest.mark.parametrize("batched_weights", [False, True])
+def test_gathered_prefix_pooled_over_a_batch_equals_each_scene_alone(block, batched_weights):
+    # NumPy reference per scene: fn on the rows gathered at the first count list entries. Under vmap
+    # the lists are pooled (or, with per-scene weights, vmapped); either way each scene's used rows
+    # must equal its own computation. Tables: det rows [N, 3], a [N, M] table indexed by (det, trk).
+    rng = np.random.default_rng(block + 10 * batched_weights)
+    s, n, m, p = 4, 5, 6, 12
+    det_tab = rng.normal(size=(s, n, 3)).astype(np.float32)
+    pair_tab = rng.normal(size=(s, n, m)).astype(np.float32)
+    det = rng.integers(0, n, (s, p)).astype(np.int32)
+    trk = rng.integers(0, m, (s, p)).astype(np.int32)
+    counts = np.array([0, 5, p, 1], np.int32)
+    w = rng.normal(size=(s, 3) if batched_weights else (3,)).astype(np.float32)
+
+    def fn(weights, g):
+        return g["det"] @ weights + g["pair"]
+
+    def one(wi, dt, pt, d, t, c):
+        return pl.map_gathered_prefix(fn, wi, {"det": dt, "pair": pt}, {"det": d, "pair": (d, t)}, c, block)
+
+    w_axis = 0 if batched_weights else None
+    out = np.asarray(jax.jit(jax.vmap(one, in_axes=(w_axis, 0, 0, 0, 0, 0)))(w, det_tab, pair_tab, det, trk,
+                                                                            counts))
+    alone = np.asarray(jax.jit(one)(w[1] if batched_weights else w, det_tab[1], pair_tab[1], det[1], trk[1],
+                                    counts[1]))
+    for i, c in enumerate(counts):
+        wi = w[i] if batched_weights else w
+        want = det_tab[i][det[i]] @ wi + pair_tab[i][det[i], trk[i]]
+        np.testing.assert_allclose(out[i, :c], want[:c], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(alone[:counts[1]], out[1, :counts[1]], rtol=1e-5, atol=1e-6)
+
+
 def test_pair_plan_block_must_be_positive():
     with pytest.raises(ValueError, match="block"):
         pl.PairPlan(budget=64, block=0)

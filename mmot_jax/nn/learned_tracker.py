@@ -61,18 +61,21 @@ class CombineCost:
         if self.plan.gate_scale is not None:
             listed = listed & (cost < self.plan.gate_scale * ctx.gate)
         pairs, dropped = pl.select_pairs(listed, self.plan.budget)
-        # the pairwise MLPs on the listed prefix only (a frame's pairs are a fraction of the budget)
-        def one_block(index):
-            return mod.combine_listed(ctx.hook_params, self.cfg, cost, det_feat, trk, *index)
-
-        values = pl.map_prefix(one_block, (pairs.det, pairs.trk), jnp.sum(pairs.valid, dtype=jnp.int32),
-                               self.plan.block)
+        # The pairwise MLPs on the listed prefix only (a frame's pairs are a fraction of the budget),
+        # pooled over the scenes of a vectorised chunk (pair_lists.map_gathered_prefix).
+        tables = {"det": det_feat, "trk": trk, "d_mah": cost}
+        rows = {"det": pairs.det, "trk": pairs.trk, "d_mah": (pairs.det, pairs.trk)}
+        values = pl.map_gathered_prefix(self._pair_costs, ctx.hook_params, tables, rows,
+                                        jnp.sum(pairs.valid, dtype=jnp.int32), self.plan.block)
         combined = pl.scatter_costs(values, pairs, cost.shape)
         if self.plan.audit:  # admissible pairs of the dense form that the list lost
             dense = mod.combine(ctx.hook_params, self.cfg, cost, det_feat, trk)
             lost = ctx.candidates & (dense < ctx.gate) & ~(combined < ctx.gate)
             dropped = jnp.sum(lost, dtype=jnp.int32)
         return combined, dropped
+
+    def _pair_costs(self, hook_params, rows):
+        return mod.combine_rows(hook_params, self.cfg, rows["d_mah"], rows["det"], rows["trk"])
 
 
 @dataclasses.dataclass(frozen=True)

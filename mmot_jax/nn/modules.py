@@ -381,19 +381,27 @@ def combine(
     return combined_distance(d_mah, d_feat, alpha, beta)
 
 
+def combine_rows(
+    params: dict, cfg: ModelConfig, d_mah: jax.Array, det: DetectionEncoding, trk: TrackEncoding
+) -> jax.Array:
+    """Combined distance [P] of a pair list given row by row: d_mah [P], ``det`` and ``trk`` with
+    leaves [P, ...] (the encodings of each pair's detection and track); the same per-pair arithmetic
+    as :func:`combine`."""
+    modules = build_modules(cfg)
+    logits = modules["g2"].apply({"params": params["g2"]}, det.g2_det, trk.g2, method="pair_logits")
+    alpha, beta = modules["g3"].apply({"params": params["g3"]}, det.g3_det, trk.g3,
+                                      method="pair_coefficients")
+    return combined_distance(d_mah, jax.nn.sigmoid(logits), alpha, beta)
+
+
 def combine_listed(
     params: dict, cfg: ModelConfig, d_mah: jax.Array, det: DetectionEncoding, trk: TrackEncoding,
     det_index: jax.Array, trk_index: jax.Array,
 ) -> jax.Array:
-    """Combined distance [P] of listed pairs only: the same per-pair arithmetic as :func:`combine` on
-    rows det_index [P] of ``det`` (leaves [N, ...]) and trk_index [P] of ``trk`` (leaves [M, ...]),
-    with d_mah [N, M]."""
-    modules = build_modules(cfg)
-    logits = modules["g2"].apply(
-        {"params": params["g2"]}, det.g2_det[det_index], trk.g2[trk_index], method="pair_logits")
-    alpha, beta = modules["g3"].apply(
-        {"params": params["g3"]}, det.g3_det[det_index], trk.g3[trk_index], method="pair_coefficients")
-    return combined_distance(d_mah[det_index, trk_index], jax.nn.sigmoid(logits), alpha, beta)
+    """Combined distance [P] of listed pairs only: :func:`combine_rows` on rows det_index [P] of ``det``
+    (leaves [N, ...]) and trk_index [P] of ``trk`` (leaves [M, ...]), with d_mah [N, M]."""
+    rows = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    return combine_rows(params, cfg, d_mah[det_index, trk_index], rows(det, det_index), rows(trk, trk_index))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,7 +5,8 @@ on admissible pairs: same class, an active detection and a live track (``tracker
 .candidates``). Per frame the cost hook lists those pairs, at most a static ``budget`` P of them
 (optionally only those with D_mah below a wide gate, ``gate_scale`` x the tracker's gate), evaluates
 the two pairwise MLPs on the used prefix of the [P, K] list, block by block (:func:`map_prefix`: the
-budget bounds the worst frame, a typical frame fills half of it), and scatters the result into an
+budget bounds the worst frame, a typical frame fills half of it; the scenes of a vectorised chunk
+pool their used prefixes into one list, :func:`map_gathered_prefix`), and scatters the result into an
 [N, M] cost whose other entries are +inf (never admissible). The dense form evaluates all N x M
 pairs, ~10x more at nuScenes density (7 classes, half the slots padding).
 
@@ -20,6 +21,7 @@ outside it cannot match, whatever G3 says; the benchmark counts the admissible p
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -127,6 +129,92 @@ def map_prefix(fn: Callable, rows: Any, count: jax.Array, block: int) -> Any:
 
     trips = (jnp.asarray(count, jnp.int32) + block - 1) // block
     return jax.lax.fori_loop(0, trips, body, out)
+
+
+def map_gathered_prefix(fn: Callable, params: Any, tables: dict, rows: dict, count: jax.Array,
+                        block: int) -> Any:
+    """:func:`map_prefix` of ``fn(params, {k: tables[k][rows[k]]})`` over a list of row indices; under
+    ``jax.vmap`` the batch's lists are pooled into one list of their used prefixes.
+
+    Each scene of a vectorised chunk lists its own pairs, and its used prefix varies (the benchmark's
+    scenes list 1,000-6,000 pairs a frame). Vectorised scene by scene, every scene runs as many blocks
+    as the fullest one; pooled, the chunk runs ceil(sum of counts / block) blocks, each ``block`` rows of
+    any scenes (the tables flattened over the batch, each scene's indices offset into them). ``fn`` is
+    row-wise, so every listed row gets the arithmetic it gets alone.
+
+    Args:
+      fn: ``(params, gathered) -> pytree of [B, ...]``: gathered = {k: leaves [B, ...]} for blocks of B rows.
+      params: pytree passed to ``fn`` whole (weights; a batched one is not pooled, plain vmap).
+      tables: {k: pytree of [R_k, ...] leaves} the rows are gathered from.
+      rows: {k: [P] int32} row indices into ``tables[k]`` (the same keys), or a tuple of [P] indices
+        into its leading axes (a [N, M] table by (det, trk): no flattening of the table, which cost
+        more than the gather); the first ``count`` are used.
+      count: [] int32 rows in use (a prefix).
+      block: static rows per trip.
+    Returns:
+      fn's values [P, ...] on the first ``count`` rows; the rows past them are zero or hold values of
+      unused entries (callers mask them).
+    """
+    return _pooled(fn, block)(params, tables, rows, count)
+
+
+def _gather_tables(tables: dict, index: dict) -> dict:
+    return {k: jax.tree.map(lambda t, i=index[k]: t[i], tables[k]) for k in tables}
+
+
+def _offset(idx, scene: jax.Array, local: jax.Array, span: int):
+    """Pooled row indices of list entries (scene, local): the first index shifted to the scene's rows of
+    the flattened table (``idx`` [B, P], or a tuple of them indexing leading axes jointly)."""
+    if isinstance(idx, tuple):
+        return (scene * span + idx[0][scene, local],) + tuple(i[scene, local] for i in idx[1:])
+    return scene * span + idx[scene, local]
+
+
+def _one_list(fn: Callable, block: int, params, tables, rows, count):
+    return map_prefix(lambda idx: fn(params, _gather_tables(tables, idx)), rows, count, block)
+
+
+def _pooled(fn: Callable, block: int) -> Callable:
+    """The list function of one scene, with a vmap rule that pools the batch's lists (custom_vmap: the
+    rule sees the whole batch, which a function vmapped scene by scene never does)."""
+    one = jax.custom_batching.custom_vmap(lambda p, t, r, c: _one_list(fn, block, p, t, r, c))
+
+    @one.def_vmap
+    def rule(axis_size, in_batched, params, tables, rows, count):
+        # The pooled list holds the scenes' used prefixes end to end: scene b's rows at
+        # [start_b, end_b). A block of pooled positions finds each row's scene by a search of the B
+        # ends, then its entry in that scene's list; rows past sum(count) are never computed.
+        if any(jax.tree.leaves(in_batched[0])):  # per-scene weights: no pooling
+            args = (params, tables, rows, count)
+            axes = jax.tree.map(lambda b: 0 if b else None, tuple(in_batched))
+            return jax.vmap(functools.partial(_one_list, fn, block), in_axes=axes)(*args), True
+        widen = lambda x, b: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))  # noqa: E731
+        tables, rows, count = (jax.tree.map(widen, x, b)
+                               for x, b in zip((tables, rows, count), in_batched[1:], strict=True))
+        size = jax.tree.leaves(rows)[0].shape[1]
+        count = jnp.asarray(count, jnp.int32)
+        end = jnp.cumsum(count)  # [B] end of each scene's prefix in the pooled list
+        start = end - count
+        flat = {k: jax.tree.map(lambda t: t.reshape(-1, *t.shape[2:]), v) for k, v in tables.items()}
+        span = {k: jax.tree.leaves(v)[0].shape[1] for k, v in tables.items()}
+
+        def block_fn(pos):  # pooled positions [B'] -> fn's values: scene and row found per block only
+            scene = jnp.minimum(jnp.searchsorted(end, pos, side="right"), axis_size - 1).astype(jnp.int32)
+            local = jnp.clip(pos - start[scene], 0, size - 1)
+            index = {k: _offset(idx, scene, local, span[k]) for k, idx in rows.items()}
+            return fn(params, _gather_tables(flat, index))
+
+        values = map_prefix(block_fn, jnp.arange(axis_size * size, dtype=jnp.int32), end[-1], block)
+        used = jnp.arange(size)[None, :] < count[:, None]  # [B, P]
+        back = jnp.clip(start[:, None] + jnp.arange(size)[None, :], 0, axis_size * size - 1)
+
+        def unpool(v):
+            out = v[back]  # [B, P, ...]
+            return jnp.where(used.reshape(used.shape + (1,) * (out.ndim - 2)), out, jnp.zeros((), v.dtype))
+
+        return jax.tree.map(unpool, values), True
+
+    return one
 
 
 def scatter_costs(values: jax.Array, pairs: PairList, shape: tuple[int, int]) -> jax.Array:
