@@ -134,11 +134,10 @@ def greedy_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax
     def body(carry):
         return _list_round(trk, c, carry[0], carry[1])
 
-    d2t, t2d = _empty(n, m)
-    d2t, t2d, _ = jax.lax.while_loop(lambda carry: carry[2], body, (d2t, t2d, jnp.asarray(True)))
+    # A frame with a longer row skips the list rounds: the matrix rounds below redo it from scratch.
     redo = jnp.any(more)
-    empty_d, empty_t = _empty(n, m)
-    d2t, t2d = jnp.where(redo, empty_d, d2t), jnp.where(redo, empty_t, t2d)
+    d2t, t2d = _empty(n, m)
+    d2t, t2d, _ = jax.lax.while_loop(lambda carry: carry[2], body, (d2t, t2d, ~redo))
 
     def full(carry):
         return _matrix_round(cost, admissible, carry[0], carry[1])
