@@ -140,8 +140,9 @@ def map_gathered_prefix(fn: Callable, params: Any, tables: dict, rows: dict, cou
     scenes list 1,000-6,000 pairs a frame). Vectorised scene by scene, every scene runs as many blocks
     as the fullest one; pooled, the chunk runs ceil(sum of counts / block) blocks, each ``block`` rows of
     any scenes (the tables flattened over the batch, each scene's indices offset into them). ``fn`` is
-    row-wise, so every listed row gets the arithmetic it gets alone. A tracking-time function: the
-    ``custom_vmap`` rule is not differentiable (training evaluates pairs with ``nn.pairs``).
+    row-wise, so every listed row gets the arithmetic it gets alone. A tracking-time function: like
+    :func:`map_prefix`'s loop of traced length it has no reverse-mode derivative (training evaluates
+    pairs with ``nn.pairs``).
 
     Args:
       fn: ``(params, gathered) -> pytree of [B, ...]``: gathered = {k: leaves [B, ...]} for blocks of B rows.
