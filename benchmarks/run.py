@@ -576,13 +576,13 @@ def suite_learned(ctx: Ctx) -> Iterator[dict]:
         same = None if reference is None else differing(outs[reference], out) == 0
         previous = outs["learned/dense_previous"]
         vs_previous = None if name == "learned/dense_previous" else differing(previous, out)
-        # the work the program really does per frame: every N x M pair, or the trips of pair blocks the
-        # frame's candidate pairs fill (the largest count of the vectorised chunk decides); the N slots
-        # encoded in the scan, or the blocks of a scene's valid detections before it
+        # the work the program really does per frame: every N x M pair, or the blocks of pairs that a
+        # vectorised chunk's pooled candidate pairs fill; the N slots encoded in the scan, or the blocks
+        # of a chunk's valid detections before it
         candidates = _candidate_pairs(dets, out, float(params.min_score))
-        chunk = runner.scene_chunk(inputs, RunSettings())  # the chunk the timed program ran
+        chunk = runner.scene_chunk(inputs, RunSettings()) or s_n  # the chunk the timed program ran
         listed = (s.n * s.m if plan.budget is None
-                  else _pooled_blocks(candidates, plan.block, plan.budget, chunk or s_n).mean())
+                  else _pooled_blocks(candidates, plan.block, plan.budget, chunk).mean())
         if model.encode_rows is None:
             rows = s.n
         else:  # a chunk's valid detections are encoded together (learned_tracker.track_chunk)

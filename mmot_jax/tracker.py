@@ -262,9 +262,9 @@ def track_scene(
     hooks: Hooks = NO_HOOKS,
     det_feat: Any = None,
     hook_params: Any = None,
-    reset: jax.Array | None = None,
 ) -> TrackOutputs:
-    """Track one padded scene: ``lax.scan`` of :func:`step` over its T frames.
+    """Track one padded scene: ``lax.scan`` of :func:`step` over its T frames (scenes laid end to end
+    in lanes: :func:`track_lanes`).
 
     Args:
       params: tracker parameters.
@@ -273,8 +273,6 @@ def track_scene(
       hooks: static learned-module hooks.
       det_feat: optional pytree of [T, N, ...] detection features.
       hook_params: optional traced weights for the hooks.
-      reset: optional [T] bool: the table restarts empty before these frames (a lane of scenes laid
-        end to end, :mod:`mmot_jax.lanes`).
     Returns:
       TrackOutputs [T, M, ...] (overflow [T]).
     """
@@ -282,18 +280,15 @@ def track_scene(
     empty = init_state(params, config, template, hooks)
 
     def body(state, xs):
-        frame, feat, restart = xs
-        state = _restart(state, empty, restart)
+        frame, feat = xs
         return step(params, state, frame, config, hooks, feat, hook_params)
 
-    _, outs = jax.lax.scan(body, empty, (dets, det_feat, reset))
+    _, outs = jax.lax.scan(body, empty, (dets, det_feat))
     return outs
 
 
-def _restart(state: TrackState, empty: TrackState, restart: jax.Array | None) -> TrackState:
+def _restart(state: TrackState, empty: TrackState, restart: jax.Array) -> TrackState:
     """The empty table where ``restart`` [] is True (a new scene starts in the lane), else ``state``."""
-    if restart is None:
-        return state
     return jax.tree.map(lambda e, s: jnp.where(restart, e, s), empty, state)
 
 
@@ -308,8 +303,8 @@ def track_lanes(
     packed: bool = False,
 ) -> TrackOutputs | PackedOutputs:
     """Track K lanes laid out time-major (:mod:`mmot_jax.lanes`): ONE ``lax.scan`` over the T frames whose
-    body is :func:`step` vmapped over the lanes. Outputs equal ``vmap(track_scene)`` on the lane-major
-    layout, bit for bit.
+    body is :func:`step` vmapped over the lanes, the lane's table emptied where a scene starts. Each
+    scene's outputs equal those of :func:`track_scene` on the scene alone (tests/test_lanes.py).
 
     Why not ``vmap(track_scene)``: batching a scan moves the lane axis of every scanned input behind
     the time axis and every stacked output back in front, one transpose (a copy kernel) per leaf, 15
@@ -416,16 +411,13 @@ DEFAULT_SCENE_CHUNK = 16  # scenes vectorised together by track_batch (lax.map o
 
 def map_scenes(fn: Callable, xs: Any, scene_chunk: int | None) -> Any:
     """``fn`` over the leading axis of the pytree ``xs`` (scenes, or grid points), ``scene_chunk`` items
-    vectorised together and the chunks one after the other (``lax.map`` with ``batch_size``): None
-    (or a chunk at least the batch) vmaps all; 1 is a plain ``lax.map`` without vmap
-    (``batch_size=1`` would still vmap a size-1 batch, a slower program). The result does not depend
+    vectorised together and the chunks one after the other (:func:`map_chunks` of ``vmap(fn)``, as
+    ``lax.map`` with ``batch_size``): None (or a chunk at least the batch) vmaps all; 1 is a plain
+    ``lax.map`` without vmap (a vmap of size-1 chunks would be a slower program). The result does not depend
     on the chunking; the peak memory is one chunk's."""
-    num = jax.tree.leaves(xs)[0].shape[0]
-    if scene_chunk is None or scene_chunk >= num:
-        return jax.vmap(fn)(xs)
-    if scene_chunk == 1:
+    if scene_chunk == 1 and jax.tree.leaves(xs)[0].shape[0] > 1:
         return jax.lax.map(fn, xs)
-    return jax.lax.map(fn, xs, batch_size=scene_chunk)
+    return map_chunks(jax.vmap(fn), xs, scene_chunk)
 
 
 def map_chunks(fn: Callable, xs: Any, chunk: int | None) -> Any:

@@ -258,31 +258,31 @@ def track_scene(
     """
     encode = functools.partial(_encode_rows, model_params, cfg, feature_fn, feature_params)
     if encode_rows is None:
-        hooks = make_hooks(cfg, plan)
-        state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]), hooks)
-
-        def body(state, xs):
-            frame, lat = xs
-            return tracker.step(params, state, frame, config, hooks, encode(lat, frame.score), model_params)
-
-        _, outs = jax.lax.scan(body, state, (dets, latents))
-        return outs
+        return _scan(params, dets, config, cfg, model_params, plan, latents,
+                     lambda frame, lat: encode(lat, frame.score))
     encodings = _encode_valid(encode, latents, dets.score, dets.valid, encode_rows)
-    return _track_encoded(params, dets, config, cfg, model_params, encodings, plan)
+    return _scan(params, dets, config, cfg, model_params, plan, encodings, _pre_encoded)
 
 
-def _track_encoded(params: TrackerParams, dets: Detections, config: TrackerConfig, cfg: mod.ModelConfig,
-                   model_params: dict, encodings: mod.DetectionEncoding, plan: pl.PairPlan) -> TrackOutputs:
-    """The scan of one scene over encodings made before it: dets [T, N, ...], encodings [T, N]."""
+def _scan(params: TrackerParams, dets: Detections, config: TrackerConfig, cfg: mod.ModelConfig,
+          model_params: dict, plan: pl.PairPlan, xs: Any, frame_encoding: Callable) -> TrackOutputs:
+    """The scan of one scene with the learned hooks: dets [T, N, ...] and per-frame inputs xs (leaves
+    [T, ...]); ``frame_encoding(frame, x)`` gives the frame's DetectionEncoding [N] (encoded in the
+    scan from latents, or made before it, :func:`_pre_encoded`)."""
     hooks = make_hooks(cfg, plan)
     state = tracker.init_state(params, config, _encoding_template(cfg, dets.valid.shape[-1]), hooks)
 
-    def step(state, xs):
-        frame, enc = xs
-        return tracker.step(params, state, frame, config, hooks, enc, model_params)
+    def body(state, inputs):
+        frame, x = inputs
+        return tracker.step(params, state, frame, config, hooks, frame_encoding(frame, x), model_params)
 
-    _, outs = jax.lax.scan(step, state, (dets, encodings))
+    _, outs = jax.lax.scan(body, state, (dets, xs))
     return outs
+
+
+def _pre_encoded(frame: Detections, encoding: mod.DetectionEncoding) -> mod.DetectionEncoding:
+    """The frame encoding of :func:`_scan` when the scene was encoded before the scan."""
+    return encoding
 
 
 def track_chunk(
@@ -315,7 +315,7 @@ def track_chunk(
     encodings = _encode_valid(encode, latents, dets.score, dets.valid, num * encode_rows)
 
     def scene(d, e):
-        return _track_encoded(params, d, config, cfg, model_params, e, plan)
+        return _scan(params, d, config, cfg, model_params, plan, e, _pre_encoded)
 
     return jax.vmap(scene)(dets, encodings)
 
