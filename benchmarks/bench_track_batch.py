@@ -91,7 +91,7 @@ def main(argv=None) -> None:
     val = datasets.load_data(s.data)
     cov, _ = covariance_source.resolve(s.covariance, s.data, val.classes)
     params = tracker_params(cov, s.tracker)
-    config = tracker_config(s.tracker, len(val.classes), val.dets)
+    config = tracker_config(s.tracker, len(val.classes), val.dets, cov=cov)
     report = {}
     batch = windows(val.dets, val.metas, args.frames, args.scenes, args.jitter, args.seed)
     report["batch"] = bench(params, batch, config, args.batch_mode, args.repeat)

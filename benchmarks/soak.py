@@ -43,7 +43,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mmot_jax import tracker  # noqa: E402
+from mmot_jax import lifecycle, tracker  # noqa: E402
 from mmot_jax.data.features import SyntheticFeatureSource  # noqa: E402
 from mmot_jax.nn import learned_tracker as lt  # noqa: E402
 from mmot_jax.nn import modules as mod  # noqa: E402
@@ -164,7 +164,8 @@ def stack(items: list[dict]) -> dict:
 def health(state, out) -> dict:
     """Per-frame health of the track table: min eigenvalue, max asymmetry, all finite, overflow."""
     live = state.valid
-    cov = jnp.moveaxis(state.cov, -1, 0)  # the table stores slots last: [11, 11, M] -> [M, 11, 11]
+    # the table stores slots last, [11, 11, M] (or the axis-block entries [15, M]) -> [M, 11, 11]
+    cov = jnp.moveaxis(lifecycle.full_cov(state), -1, 0)
     eig = jnp.linalg.eigvalsh(jnp.where(live[:, None, None], cov, jnp.eye(cov.shape[-1], dtype=cov.dtype)))
     asym = jnp.abs(cov - jnp.swapaxes(cov, -1, -2)).max(axis=(-1, -2))
     finite = jnp.all(jnp.isfinite(state.mean)) & jnp.all(jnp.isfinite(cov))

@@ -112,9 +112,11 @@ def kitti_params(dtype=np.float32) -> TrackerParams:
 
 
 def config_for(capacity: int, num_classes: int = len(NUSCENES_CLASSES), distance: str = "mahalanobis",
-               matcher: str = "greedy") -> TrackerConfig:
-    """TrackerConfig with the given track capacity M."""
-    return TrackerConfig(capacity=capacity, num_classes=num_classes, distance=distance, matcher=matcher)
+               matcher: str = "greedy", covariance: str = "axes") -> TrackerConfig:
+    """TrackerConfig with the given track capacity M, by default in the covariance form that
+    ``track.py`` picks for this module's (diagonal) parameters (``types.tracker_config``)."""
+    return TrackerConfig(capacity=capacity, num_classes=num_classes, distance=distance, matcher=matcher,
+                         covariance=covariance)
 
 
 def to_device(tree, dtype=None):
@@ -276,7 +278,7 @@ def track_command_inputs(overrides: list[str]) -> tuple[Detections, TrackerParam
     counts = dets.valid.sum(-1)[dets.frame_valid]
     info = {"scenes": len(ds.metas), "real_frames": int(dets.frame_valid.sum()),
             "dets_per_frame_mean": float(counts.mean()), "dets_per_frame_max": int(counts.max())}
-    return dets, params, tracker_config(s.tracker, len(ds.classes), ds.dets), info
+    return dets, params, tracker_config(s.tracker, len(ds.classes), ds.dets, cov=cov), info
 
 
 def scene_slice(dets: Detections, start: int, stop: int) -> Detections:

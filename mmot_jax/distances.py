@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mmot_jax import geometry
+from mmot_jax import geometry, kalman_axes
 from mmot_jax.kalman import YAW
 
 INF_COST = 1.0e10  # cost of a non-admissible pair: above any real cost, exact in float32
@@ -59,7 +59,9 @@ def mahalanobis_matrix_table(
     Args:
       det_obs: [N, 9] detection observations.
       o_hat: [9, M] predicted track observations.
-      linv: [9, 9, M] lower-triangular L^-1 of each track's innovation covariance.
+      linv: [9, 9, M] lower-triangular L^-1 of each track's innovation covariance, or its compact
+        axis-block form [11, M] (:mod:`mmot_jax.kalman_axes`: the same distances from the 15 nonzero
+        products per pair instead of 45).
       obs_mask: [9] 1 = observed, 0 = switched off.
     Returns:
       [N, M] distances (not gated).
@@ -71,6 +73,12 @@ def mahalanobis_matrix_table(
         det_j, trk_j = det_obs[:, None, j], o_hat[None, j]
         y_j = yaw_residual_mod_pi(det_j, trk_j) if j == YAW else det_j - trk_j
         resid.append(y_j * mask[j])  # [N, M]
+    if linv.ndim == 2:
+        z = kalman_axes.whitened(resid, linv)
+        sq = z[0] * z[0]
+        for z_i in z[1:]:
+            sq = sq + z_i * z_i
+        return jnp.sqrt(sq)
     sq = jnp.zeros(resid[0].shape, det_obs.dtype)
     for i in range(dim):
         z_i = linv[None, i, 0] * resid[0]

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmot_jax import kalman, pytree
+from mmot_jax import kalman, kalman_axes, pytree
 from mmot_jax.geometry import wrap_angle
 from mmot_jax.matching import UNMATCHED, count_before, pack_bits
 from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, OBS_DIM, STATE_DIM
@@ -42,7 +42,9 @@ class TrackState:
     """
 
     mean: jax.Array  # [11, M] state means, one column per slot
-    cov: jax.Array  # [11, 11, M] state covariances
+    # [11, 11, M] state covariances, or [15, M] their axis-block entries (mmot_jax.kalman_axes: a table
+    # made with axes=True; every function here follows the form of the table it is given)
+    cov: jax.Array
     label: jax.Array  # [M] int32 class index
     track_id: jax.Array  # [M] int32, NO_ID for empty slots
     hits: jax.Array  # [M] int32 number of detections assigned (birth counts as 1)
@@ -58,7 +60,8 @@ class TrackState:
     feature: Any  # pytree of [M, ...] per-track features for the learned hooks (None when unused)
 
 
-def empty_state(capacity: int, dtype, feature: Any = None, confirmable: bool = False) -> TrackState:
+def empty_state(capacity: int, dtype, feature: Any = None, confirmable: bool = False,
+                axes: bool = False) -> TrackState:
     """An empty track table.
 
     Args:
@@ -66,13 +69,15 @@ def empty_state(capacity: int, dtype, feature: Any = None, confirmable: bool = F
       dtype: float dtype of means, covariances and scores.
       feature: optional pytree of [M, ...] initial per-track features (zeros of the right shape).
       confirmable: static; whether births may be confirmed (the table then has ``confirmed`` [M]).
+      axes: static; store the covariances in the axis-block form (:mod:`mmot_jax.kalman_axes`, exact
+        for P0 / Q / R zero off the axis blocks), else as full matrices.
     Returns:
       TrackState with no live track.
     """
     zeros_i = jnp.zeros((capacity,), jnp.int32)
     return TrackState(
         mean=jnp.zeros((STATE_DIM, capacity), dtype),
-        cov=jnp.zeros((STATE_DIM, STATE_DIM, capacity), dtype),
+        cov=jnp.zeros(((kalman_axes.STATE_ROWS,) if axes else (STATE_DIM, STATE_DIM)) + (capacity,), dtype),
         label=zeros_i,
         track_id=jnp.full((capacity,), NO_ID, jnp.int32),
         hits=zeros_i,
@@ -85,6 +90,23 @@ def empty_state(capacity: int, dtype, feature: Any = None, confirmable: bool = F
         frame_index=jnp.zeros((), jnp.int32),
         feature=feature,
     )
+
+
+def _is_axes(state: TrackState) -> bool:
+    """Static: the table stores its covariances in the axis-block form ([15, M])?"""
+    return state.cov.ndim == 2
+
+
+def full_cov(state: TrackState) -> jax.Array:
+    """The state covariances as full matrices [11, 11, M], whichever form the table stores."""
+    return kalman_axes.full_state_cov(state.cov) if _is_axes(state) else state.cov
+
+
+def _initial_cov(state: TrackState, P0: jax.Array, label: jax.Array) -> jax.Array:
+    """P0 [C, 11, 11] of each slot's class label [M], in the form of the table."""
+    if _is_axes(state):
+        return kalman_axes.per_track(kalman_axes.compact_state(P0), label)
+    return kalman.per_track(P0, label)
 
 
 def _where_rows(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -111,7 +133,11 @@ def predict_tracks(state: TrackState, Q: jax.Array, advance: jax.Array | bool = 
     Returns:
       The predicted track table (empty slots unchanged).
     """
-    mean, cov = kalman.predict_table(state.mean, state.cov, kalman.per_track(Q, state.label))
+    if _is_axes(state):
+        q = kalman_axes.per_track(kalman_axes.compact_state(Q), state.label)
+        mean, cov = kalman_axes.predict(state.mean, state.cov, q)
+    else:
+        mean, cov = kalman.predict_table(state.mean, state.cov, kalman.per_track(Q, state.label))
     live = state.valid & advance
     step = live.astype(jnp.int32)
     return state.replace(
@@ -132,8 +158,13 @@ def innovation_factors(
       R: [C, 9, 9] per-class observation noise.
       obs_mask: [9] observation mask.
     Returns:
-      (o_hat [9, M], S [9, 9, M], L^-1 [9, 9, M]); L^-1 serves both the distance and the update.
+      (o_hat [9, M], S [9, 9, M], L^-1 [9, 9, M]), or S and L^-1 [11, M] in the axis-block form of
+      the table (:mod:`mmot_jax.kalman_axes`); L^-1 serves both the distance and the update.
     """
+    if _is_axes(state):
+        r = kalman_axes.per_track(kalman_axes.compact_obs(R), state.label)
+        o_hat, s = kalman_axes.innovation(state.mean, state.cov, r, obs_mask)
+        return o_hat, s, kalman_axes.inverse_cholesky(s)
     o_hat, s = kalman.innovation_table(state.mean, state.cov, kalman.per_track(R, state.label), obs_mask)
     return o_hat, s, kalman.inverse_cholesky_table(s)
 
@@ -153,7 +184,8 @@ def update_matched(
       trk_to_det: [M] int32 detection matched to each slot, UNMATCHED otherwise.
       det_obs: [N, 9] detection observations.
       det_score: [N] detection scores.
-      linv: [9, 9, M] L^-1 of the predicted innovation covariances (:func:`innovation_factors`).
+      linv: [9, 9, M] (or [11, M]) L^-1 of the predicted innovation covariances
+        (:func:`innovation_factors`).
       obs_mask: [9] observation mask.
     Returns:
       Track table with matched rows updated (features are handled by the caller).
@@ -163,7 +195,8 @@ def update_matched(
     m = trk_to_det.shape[0]
     obs = det_obs[safe].T if det_obs.shape[0] else jnp.zeros((OBS_DIM, m), det_obs.dtype)
     score = det_score[safe] if det_score.shape[0] else jnp.zeros(trk_to_det.shape, det_score.dtype)
-    mean, cov = kalman.update_table(state.mean, state.cov, obs, linv, obs_mask)
+    update = kalman_axes.update if _is_axes(state) else kalman.update_table
+    mean, cov = update(state.mean, state.cov, obs, linv, obs_mask)
     return state.replace(
         mean=_where_cols(matched, mean, state.mean),
         cov=_where_cols(matched, cov, state.cov),
@@ -274,7 +307,7 @@ def birth(
 
     state = state.replace(
         mean=_where_cols(new, mean, state.mean),
-        cov=_where_cols(new, kalman.per_track(P0, label).astype(dtype), state.cov),
+        cov=_where_cols(new, _initial_cov(state, P0, label).astype(dtype), state.cov),
         label=jnp.where(new, label, state.label),
         track_id=jnp.where(new, new_id, state.track_id),
         hits=jnp.where(new, 1, state.hits),

@@ -183,6 +183,7 @@ def track(
       "lanes": K when the scenes ran packed into K lanes (``run.pack_lanes``, :mod:`mmot_jax.lanes`)).
     """
     tracker.validate_detections(dets, config)
+    tracker.validate_params(params, config)
     layout = lanes.plan(np.asarray(dets.frame_valid)) if run.pack_lanes and inputs.lanes else None
     if layout is not None and layout.saves_frames:
         lane_dets, reset = jax.tree.map(jnp.asarray, lanes.pack(dets, layout))

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mmot_jax import distances, kalman, lifecycle, matching, pytree
+from mmot_jax import distances, kalman, kalman_axes, lifecycle, matching, pytree
 from mmot_jax.errors import InputError
 from mmot_jax.lifecycle import TrackState
 from mmot_jax.types import BOX_DIM, NO_DET, NO_ID, Detections, TrackerConfig, TrackerParams, TrackOutputs
@@ -67,6 +67,7 @@ __all__ = [
     "track_scene",
     "unpack_outputs",
     "validate_detections",
+    "validate_params",
 ]
 
 
@@ -130,7 +131,7 @@ def init_state(
     """
     return lifecycle.empty_state(
         config.capacity, params.P0.dtype, _feature_rows(feature_template, config.capacity),
-        hooks.birth_confirms,
+        hooks.birth_confirms, axes=config.covariance == "axes",
     )
 
 
@@ -207,9 +208,9 @@ def step(
         det_label=frame.label,
         det_active=det_active,
         trk_mean=state.mean.T,
-        trk_cov=jnp.moveaxis(state.cov, -1, 0),
+        trk_cov=jnp.moveaxis(lifecycle.full_cov(state), -1, 0),
         o_hat=o_hat.T,
-        innovation_cov=jnp.moveaxis(s, -1, 0),
+        innovation_cov=jnp.moveaxis(kalman_axes.full_obs_cov(s) if s.ndim == 2 else s, -1, 0),
         trk_label=state.label,
         trk_valid=state.valid,
         det_to_trk=jnp.full(frame.valid.shape, matching.UNMATCHED, jnp.int32),
@@ -476,7 +477,27 @@ def track_batch(
     """
     if not isinstance(dets.box, jax.core.Tracer):
         validate_detections(dets, config)
+    validate_params(params, config)
     return _track_batch(params, dets, config, hooks, det_feat, hook_params, scene_chunk)
+
+
+def validate_params(params: TrackerParams, config: TrackerConfig) -> None:
+    """Host-side check that concrete params suit the static config: the axis-block covariance form
+    (``config.covariance == "axes"``) is exact only for P0 / Q / R zero off the axis blocks
+    (:func:`mmot_jax.kalman_axes.axis_structured`). Traced params are not checked (the caller that made
+    the config from concrete ones vouches for them).
+
+    Raises:
+      InputError naming the setting.
+    """
+    traced = any(isinstance(x, jax.core.Tracer) for x in (params.P0, params.Q, params.R))
+    if config.covariance != "axes" or traced:
+        return
+    if not kalman_axes.axis_structured(params.P0, params.Q, params.R):
+        raise InputError(
+            "TrackerConfig.covariance='axes' needs symmetric P0, Q, R that are zero off the per-axis blocks "
+            "(x-dx, y-dy, z-dz, yaw-dyaw; l, w, h alone); these covariances are not: use covariance='full'"
+        )
 
 
 def validate_detections(dets: Detections, config: TrackerConfig, source: str = "detections") -> None:

@@ -78,6 +78,18 @@ class TrackerConfig:
     num_classes: int = 7  # C
     distance: str = "mahalanobis"  # mahalanobis | centre | iou | giou
     matcher: str = "greedy"  # greedy | hungarian
+    # full: [11, 11] state covariances; axes: their axis-block entries only (mmot_jax.kalman_axes), the
+    # same floats for P0 / Q / R zero off the axis blocks (every preset and estimate): tracker_config
+    # picks it for such covariances, and the tracker refuses concrete params that do not qualify
+    covariance: str = "full"
+
+    def __post_init__(self) -> None:
+        if self.covariance not in COVARIANCE_FORMS:
+            raise ValueError(
+                f"TrackerConfig.covariance must be one of {COVARIANCE_FORMS}, got {self.covariance!r}")
+
+
+COVARIANCE_FORMS = ("full", "axes")
 
 
 def class_table(table: dict | float | None, classes: tuple[str, ...], default: float) -> np.ndarray:
@@ -120,7 +132,7 @@ def tracker_params(cov, tracker) -> TrackerParams:
 
 
 def tracker_config(tracker, num_classes: int, dets: Detections | None = None, max_age: int | None = None,
-                   min_score: float | None = None) -> TrackerConfig:
+                   min_score: float | None = None, cov=None) -> TrackerConfig:
     """The static TrackerConfig of :class:`mmot_jax.settings.TrackerSettings` for C classes.
 
     ``tracker.capacity`` None sizes the track table from the detections it will track
@@ -134,6 +146,9 @@ def tracker_config(tracker, num_classes: int, dets: Detections | None = None, ma
         passes its grid's largest).
       min_score: the lowest score floor it is stepped with (default ``tracker.min_score``; None: every
         valid detection counts).
+      cov: the Covariances it is stepped with: zero off the axis blocks (every preset and estimate),
+        the table stores the axis-block form (``covariance="axes"``, :mod:`mmot_jax.kalman_axes`: the
+        same outputs, a fraction of the work); None or any other: full matrices.
     """
     capacity = tracker.capacity
     if capacity is None:
@@ -144,8 +159,11 @@ def tracker_config(tracker, num_classes: int, dets: Detections | None = None, ma
         floor = tracker.min_score if min_score is None else min_score
         capacity = lifecycle.sized_capacity(lifecycle.active_detections(dets, floor), dets.frame_valid,
                                             tracker.max_age if max_age is None else max_age)
+    from mmot_jax import kalman_axes  # kalman_axes imports this module
+
+    axes = cov is not None and kalman_axes.axis_structured(cov.P0, cov.Q, cov.R)
     return TrackerConfig(capacity=int(capacity), num_classes=int(num_classes), distance=tracker.distance,
-                         matcher=tracker.matcher)
+                         matcher=tracker.matcher, covariance="axes" if axes else "full")
 
 
 @pytree.dataclass

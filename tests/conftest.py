@@ -50,6 +50,7 @@ TEST_INDEX: dict[str, tuple[str, ...]] = {
     "mmot_jax.geometry": ("test_geometry.py",),
     "mmot_jax.io": ("test_faults.py",),
     "mmot_jax.kalman": ("test_kalman.py",),
+    "mmot_jax.kalman_axes": ("test_kalman_axes.py", "test_tracker.py"),
     "mmot_jax.lanes": ("test_lanes.py",),
     "mmot_jax.lifecycle": ("test_tracker.py", "test_properties.py"),
     "mmot_jax.matching": ("test_matching.py", "test_properties.py"),

@@ -117,7 +117,7 @@ def test_kitti_pairs_are_labelled_with_the_training_gt(monkeypatch):
     seen = []
     monkeypatch.setattr(learned, "_EXAMPLES_MEMO", {})
     tconfig = SimpleNamespace(distance="mahalanobis")
-    monkeypatch.setattr(learned, "tracker_config", lambda tracker, num_classes, dets=None: tconfig)
+    monkeypatch.setattr(learned, "tracker_config", lambda tracker, num_classes, dets=None, cov=None: tconfig)
     monkeypatch.setattr(covariance_source, "resolve", lambda cov, data, classes: (None, {}))
     monkeypatch.setattr(learned, "tracker_params", lambda cov, tracker: None)
     monkeypatch.setattr(inputs, "feature_inputs", lambda *args, **kwargs: None)

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mmot_jax import tracker
+from mmot_jax import kalman_axes, lifecycle, tracker
 from mmot_jax.errors import InputError
 from mmot_jax.types import NO_ID, Detections, TrackerConfig, TrackerParams
 from tests.reference import numpy_tracker as ref
@@ -25,10 +25,15 @@ from tests.reference import numpy_tracker as ref
 T, N, M, C = 14, 10, 8, 3
 
 
-def make_params(rng: np.random.Generator, masked: bool, dtype=np.float64):
+def make_params(rng: np.random.Generator, masked: bool, dtype=np.float64, axes: bool = False):
+    """Random per-class SPD P0, Q, R; ``axes``: zero off the axis blocks (kalman_axes), with random
+    position-rate cross terms (a principal block of a PSD matrix is PSD, so the masked sum stays SPD)."""
     def spd(diag, off):
         a = rng.normal(size=(len(diag), len(diag))) * off
-        return np.diag(diag) + a @ a.T
+        cross = a @ a.T
+        if axes:
+            cross = cross * (kalman_axes.STATE_PATTERN if len(diag) == 11 else kalman_axes.OBS_PATTERN)
+        return np.diag(diag) + cross
 
     P0 = np.stack([spd(np.r_[rng.uniform(0.05, 0.5, 7), rng.uniform(1, 20, 4)], 0.05) for _ in range(C)])
     Q = np.stack([spd(np.r_[rng.uniform(0.01, 0.2, 7), rng.uniform(0.01, 0.2, 4)], 0.02) for _ in range(C)])
@@ -134,7 +139,8 @@ def scan_with_states(params, dets, config, hooks=tracker.NO_HOOKS, det_feat=None
         frame, feat = xs
         state, out = tracker.step(params, state, frame, config, hooks, feat)
         # the table stores slots last ([11, M], [11, 11, M]); the oracle lists them first
-        return state, (out, state.mean.T, jnp.moveaxis(state.cov, -1, 0), state.valid, state.track_id)
+        cov = jnp.moveaxis(lifecycle.full_cov(state), -1, 0)
+        return state, (out, state.mean.T, cov, state.valid, state.track_id)
 
     return jax.lax.scan(body, state, (dets, det_feat))[1]
 
@@ -196,14 +202,16 @@ def run_scenes(params, scenes, config, dtype, hooks=tracker.NO_HOOKS):
     return jax.tree.map(lambda x: np.asarray(x)[: len(scenes)], got)
 
 
-def run_case(seed: int, n_scenes: int, masked: bool, distance="mahalanobis", matcher="greedy", jit=True):
+def run_case(seed: int, n_scenes: int, masked: bool, distance="mahalanobis", matcher="greedy", jit=True,
+             covariance="full"):
     rng = np.random.default_rng(seed)
-    host, params = make_params(rng, masked)
+    host, params = make_params(rng, masked, axes=covariance == "axes")
     if distance == "dist3d":  # metres: a gate the random scenes' pairs fall on both sides of
         host = dataclasses.replace(host, threshold=2.5)
         params = params.replace(threshold=jnp.asarray(2.5, params.threshold.dtype))
     scenes = [make_scene(rng) for _ in range(n_scenes)]
-    config = TrackerConfig(capacity=M, num_classes=C, distance=distance, matcher=matcher)
+    config = TrackerConfig(capacity=M, num_classes=C, distance=distance, matcher=matcher,
+                           covariance=covariance)
     if jit:
         got = run_scenes(params, scenes, config, jnp.float64)
     else:
@@ -231,6 +239,33 @@ def test_oracle_agreement_200_scenes(masked):
             out = tracker.track_batch(params, stack(scenes, jnp.float64), config, scene_chunk=chunk)
             for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(got[0]), strict=True):
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_oracle_agreement_axis_block_covariances(masked):
+    """The axis-block covariance form (kalman_axes) against the full-matrix float64 oracle: same ids,
+    reports, matches and states (covariances compared as full matrices), P0 / Q / R with random
+    position-rate cross terms; the full form on the same params is checked by the same oracle."""
+    with jax.enable_x64(True):
+        bad, overflow, scenes, params, config, got = run_case(300 + masked, 100, masked, covariance="axes")
+        assert kalman_axes.axis_structured(params.P0, params.Q, params.R)
+        assert not bad, bad
+        assert overflow > 0
+        full = dataclasses.replace(config, covariance="full")
+        out = tracker.track_batch(params, stack(scenes, jnp.float64), full)
+        np.testing.assert_array_equal(np.asarray(out.track_id), np.asarray(got[0].track_id))
+        np.testing.assert_array_equal(np.asarray(out.det_index), np.asarray(got[0].det_index))
+
+
+def test_axis_block_form_refuses_other_covariances():
+    """covariance='axes' with P0 / Q / R that have entries off the axis blocks: a clear error."""
+    rng = np.random.default_rng(4)
+    _, params = make_params(rng, False, np.float32)  # full random SPD
+    config = TrackerConfig(capacity=M, num_classes=C, covariance="axes")
+    with pytest.raises(InputError, match="off the per-axis blocks"):
+        tracker.track_batch(params, stack([make_scene(rng)], jnp.float32), config)
+    with pytest.raises(ValueError, match="covariance must be one of"):
+        TrackerConfig(covariance="diagonal")
 
 
 def test_oracle_agreement_without_jit():

@@ -253,7 +253,7 @@ def track_row(
     ``ablation.tune``: (dataset, TrackOutputs, info)."""
     ds = session.dataset(s.data)
     cov, cov_info = session.covariances(s, ds.classes)
-    config = tracker_config(s.tracker, len(ds.classes), ds.dets)
+    config = tracker_config(s.tracker, len(ds.classes), ds.dets, cov=cov)
     params = tracker_params(cov, s.tracker)
     info: dict = {"covariance": cov_info.get("source"), "tracker": as_dict(s.tracker)}
     model = None

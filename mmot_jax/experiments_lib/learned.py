@@ -116,10 +116,10 @@ def training_examples(s: Settings) -> tuple[tuple, tuple[float, float, float]]:
     ds = datasets.load_data(s.data, train=True)
     if ds is None or not ds.metas:
         raise InputError("data: no training split to train the learned modules on")
-    config = tracker_config(s.tracker, len(ds.classes), ds.dets)
-    if config.distance != "mahalanobis":
-        raise InputError(f"tracker.distance={config.distance!r}: training records Mahalanobis distances")
+    if s.tracker.distance != "mahalanobis":
+        raise InputError(f"tracker.distance={s.tracker.distance!r}: training records Mahalanobis distances")
     cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
+    config = tracker_config(s.tracker, len(ds.classes), ds.dets, cov=cov)
     params = tracker_params(cov, s.tracker)
     feats = inputs.feature_inputs(s.data, ds, ds.split, train=True)
     t1 = time.perf_counter()

@@ -86,7 +86,7 @@ def run_grid_command(
     cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
     grid = grid_lib.make_grid(sweep.axes)
     extremes = grid_lib.capacity_extremes(grid, s.tracker)
-    config = tracker_config(s.tracker, len(ds.classes), ds.dets, **extremes)
+    config = tracker_config(s.tracker, len(ds.classes), ds.dets, **extremes, cov=cov)
     base = tracker_params(cov, s.tracker)
     learned_info: dict = {}
     if sweep.learned:

@@ -57,7 +57,7 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
     inputs_report = report_inputs(ds.dets, ds.gts, ds.metas)  # per-scene counts; drops and empty files said
     cov, cov_info = covariance_source.resolve(s.covariance, s.data, ds.classes)
     load_s = time.perf_counter() - t_load
-    config = tracker_config(s.tracker, len(ds.classes), ds.dets)
+    config = tracker_config(s.tracker, len(ds.classes), ds.dets, cov=cov)
     params = tracker_params(cov, s.tracker)
     model, inputs = None, runner.baseline_inputs(config)
     if s.model is not None and s.model.checkpoint:
