@@ -14,6 +14,7 @@ import numpy as np
 UNMATCHED = -1  # index of the partner of an unmatched detection or track
 MATCHERS = ("greedy", "hungarian")
 ROW_LIST = 8  # admissible pairs listed per detection row by the greedy (more: exact fallback)
+PAIRS_PER_ROW = 2  # the greedy's pair list holds this many pairs per detection row (more: exact fallback)
 
 
 def _empty(n: int, m: int) -> tuple[jax.Array, jax.Array]:
@@ -77,32 +78,70 @@ def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax
     return trk, jnp.any(slot, axis=(2, 3)), jnp.sum(count, axis=1) > k
 
 
-def _list_round(trk, c, d2t, t2d):
+def _pair_list(listed: jax.Array, budget: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The listed pairs of every row laid end to end in row order: a static ``budget`` of entries.
+
+    Entry p belongs to the row whose segment [start, end) holds p, found by counting the segments that
+    end at or before p (a comparison against the N segment ends, no prefix sum over pairs and no
+    scatter).
+
+    Args:
+      listed: [N, K] bool, each row's valid entries first (:func:`_row_lists`).
+      budget: static P.
+    Returns:
+      (flat [P] int32 index n * K + k of each entry's row-list slot, row [P] int32 its row (N past the
+       last pair), over [] bool: the rows list more than P pairs).
+    """
+    n, k = listed.shape
+    count = jnp.sum(listed, axis=1, dtype=jnp.int32)  # [N]
+    end = jnp.cumsum(count)  # [N] exclusive end of each row's segment
+    start = end - count
+    p = np.arange(budget, dtype=np.int32)
+    row = jnp.sum(end[None, :] <= p[:, None], axis=1, dtype=jnp.int32)  # [P]
+    safe = jnp.minimum(row, n - 1)
+    flat = safe * k + jnp.clip(p - start[safe], 0, k - 1)
+    return flat, row, end[-1] > budget
+
+
+def _list_round(trk, c, pairs, d2t, t2d):
     """One round of mutual minima over per-row pair lists.
 
     Order the pairs by (cost, detection, track). A free pair that is first in that order within its row
     and within its column is accepted by the sorted-list greedy: every pair before it has an end that
     is already matched. All such pairs share no end, so a round accepts them together.
 
+    The rows' minima are reductions over their lists; the columns' need a segment minimum, which is
+    two scatters over the P entries of the pair list (the N K row-list slots, mostly empty, made the
+    scatters the costliest part of the tracker step); the tracks' partners then follow from the
+    column side by gathers.
+
     Args:
       trk: [N, K] int32 listed columns of each row (ascending); c: [N, K] their costs (+inf: none).
+      pairs: (flat [P], row [P]) the pair list (:func:`_pair_list`).
       d2t: [N] int32, t2d: [M] int32 the matches so far.
     Returns:
       (d2t, t2d, [] bool whether the round accepted a pair).
     """
     n, m = d2t.shape[0], t2d.shape[0]
-    det = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], trk.shape)
+    flat, row = pairs
     free = (c < jnp.inf) & (d2t[:, None] == UNMATCHED) & (t2d[trk] == UNMATCHED)
     cf = jnp.where(free, c, jnp.inf)
     row_min = jnp.min(cf, axis=1)
     row_first = jnp.min(jnp.where(free & (cf == row_min[:, None]), trk, m), axis=1)  # [N]
-    col_min = jnp.full((m,), jnp.inf, c.dtype).at[trk].min(cf)
-    at_col_min = free & (cf == col_min[trk])
-    col_first = jnp.full((m,), n, jnp.int32).at[trk].min(jnp.where(at_col_min, det, n))
+    listed = row < n
+    cf_p = jnp.where(listed, cf.reshape(-1)[flat], jnp.inf)  # [P]
+    trk_p = jnp.where(listed, trk.reshape(-1)[flat], m)
+    col_min = jnp.full((m,), jnp.inf, c.dtype).at[trk_p].min(cf_p, mode="drop")
+    at_col_min = (cf_p < jnp.inf) & (cf_p == col_min[jnp.minimum(trk_p, m - 1)])
+    col_first = jnp.full((m,), n, jnp.int32).at[trk_p].min(jnp.where(at_col_min, row, n), mode="drop")
     best = jnp.minimum(row_first, m - 1)
-    accept = (row_min < jnp.inf) & (col_first[best] == det[:, 0])
+    det = jnp.arange(n, dtype=jnp.int32)
+    accept = (row_min < jnp.inf) & (col_first[best] == det)
     d2t = jnp.where(accept, best, d2t)
-    t2d = t2d.at[jnp.where(accept, best, m)].set(det[:, 0], mode="drop")
+    # track m's partner is its column's first row, when that row took m
+    partner = jnp.minimum(col_first, n - 1)
+    took = (col_first < n) & accept[partner] & (best[partner] == np.arange(m, dtype=np.int32))
+    t2d = jnp.where(took, col_first, t2d)
     return d2t, t2d, jnp.any(accept)
 
 
@@ -114,9 +153,10 @@ def greedy_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax
     (:func:`_list_round`; the global minimum is always accepted, so rounds <= min(N, M), about 3 per
     frame on nuScenes-like scenes) over per-row lists of the admissible pairs: gated matrices are sparse
     (~80 admissible pairs of 128 x 256 per frame, at most 6 in a row), so a round costs a few [N, K]
-    operations instead of passes over [N, M]. A frame with a row of more than :data:`ROW_LIST` pairs
-    runs the same rounds on the whole matrix instead, inside a while loop that runs zero times when
-    no frame of the batch needs it, so the result is exact in every case.
+    and [P] operations instead of passes over [N, M]. A frame with a row of more than :data:`ROW_LIST`
+    pairs, or more than :data:`PAIRS_PER_ROW` N pairs in all, runs the same rounds on the whole matrix
+    instead, inside a while loop that runs zero times when no frame of the batch needs it, so the
+    result is exact in every case.
 
     Args:
       cost: [N, M] costs, smaller is better (values at non-admissible pairs are ignored).
@@ -130,12 +170,13 @@ def greedy_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax
     k = min(ROW_LIST, m)
     trk, listed, more = _row_lists(admissible, k)
     c = jnp.where(listed, jnp.take_along_axis(cost, trk, axis=1), jnp.inf)
+    flat, row, over = _pair_list(listed, min(n * k, PAIRS_PER_ROW * n))
 
     def body(carry):
-        return _list_round(trk, c, carry[0], carry[1])
+        return _list_round(trk, c, (flat, row), carry[0], carry[1])
 
     # A frame with a longer row skips the list rounds: the matrix rounds below redo it from scratch.
-    redo = jnp.any(more)
+    redo = jnp.any(more) | over
     d2t, t2d = _empty(n, m)
     d2t, t2d, _ = jax.lax.while_loop(lambda carry: carry[2], body, (d2t, t2d, ~redo))
 

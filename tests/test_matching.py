@@ -67,6 +67,26 @@ def test_greedy_dense_rows_take_the_whole_matrix_path():
         np.testing.assert_array_equal(np.asarray(t2d[b]), want_t)
 
 
+def test_greedy_pair_list_overflow_takes_the_whole_matrix_path():
+    """Every row within its list, but more pairs in all than the pair list holds (PAIRS_PER_ROW per row):
+    the whole-matrix rounds run for those scenes, the others stay on the lists; all equal the
+    sorted-list greedy, ties included."""
+    rng = np.random.default_rng(11)
+    n, m, b = 10, 40, 8
+    per_row = matching.PAIRS_PER_ROW + 1
+    assert per_row <= matching.ROW_LIST
+    adm = np.zeros((b, n, m), bool)
+    for s in range(b):
+        for d in range(n):
+            adm[s, d, rng.choice(m, per_row if s < b // 2 else 1, replace=False)] = True
+    costs = rng.integers(0, 3, (b, n, m)).astype(np.float32)
+    d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
+    for s in range(b):
+        want_d, want_t = np_greedy(costs[s], adm[s])
+        np.testing.assert_array_equal(np.asarray(d2t[s]), want_d)
+        np.testing.assert_array_equal(np.asarray(t2d[s]), want_t)
+
+
 @pytest.mark.parametrize("n,m", SIZES)
 @pytest.mark.parametrize("density", [0.3, 1.0])
 def test_hungarian_matches_scipy(n, m, density):
