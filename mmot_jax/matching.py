@@ -54,9 +54,11 @@ def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax
     One pass packs each row into 32-bit words (bit j of word w = column 32 w + j). Every word then
     gives up its k lowest set bits at once (k rounds of lowest-set-bit extraction, elementwise on the
     [N, W] words: one kernel), and the r-th bit of word w is the row's pair number (set bits in the
-    words before w) + r, which places it in the list. Prefix sums or top_k over [N, M] would be the
-    direct way, and both cost more than the whole rest of the tracker step on CPU; extracting across
-    words one pair at a time (a reduction over the words per pair) compiled to 26 kernels.
+    words before w) + r: list entry j is read from the word whose pairs end past j (a comparison with
+    the W word ends and a gather, where a one-hot sum over [N, k, W, k] took 4 % of the tracker step).
+    Prefix sums or top_k over [N, M] would be the direct way, and both cost more than the whole rest
+    of the tracker step on CPU; extracting across words one pair at a time (a reduction over the words
+    per pair) compiled to 26 kernels.
 
     Returns:
       (trk [N, k] int32 column indices, valid [N, k] bool, more [N] bool: the row has > k pairs).
@@ -72,10 +74,15 @@ def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax
     column = jnp.stack(pos, -1) + 32 * np.arange(w, dtype=np.int32)[:, None]  # [N, W, k]
     count = jax.lax.population_count(words).astype(jnp.int32)  # [N, W]
     before = count_before(count)  # pairs in the earlier words
-    rank = jnp.where(jnp.stack(has, -1), before[..., None] + np.arange(k, dtype=np.int32), k)
-    slot = rank[:, None] == np.arange(k, dtype=np.int32)[None, :, None, None]  # [N, k, W, k]
-    trk = jnp.sum(jnp.where(slot, column[:, None], 0), axis=(2, 3), dtype=jnp.int32)
-    return trk, jnp.any(slot, axis=(2, 3)), jnp.sum(count, axis=1) > k
+    j = np.arange(k, dtype=np.int32)
+    # entry j of a row's list is bit (j - before[w]) of the word w whose pairs end past j
+    word = jnp.sum((before + count)[:, None, :] <= j[None, :, None], axis=2, dtype=jnp.int32)  # [N, k]
+    total = jnp.sum(count, axis=1)
+    valid = j[None, :] < total[:, None]
+    safe = jnp.minimum(word, w - 1)
+    r = jnp.clip(j[None, :] - jnp.take_along_axis(before, safe, axis=1), 0, k - 1)
+    trk = jnp.take_along_axis(column.reshape(column.shape[0], -1), safe * k + r, axis=1)
+    return jnp.where(valid, trk, 0), valid, total > k
 
 
 def _pair_list(listed: jax.Array, budget: int) -> tuple[jax.Array, jax.Array, jax.Array]:
