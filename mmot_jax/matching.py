@@ -13,8 +13,7 @@ import numpy as np
 
 UNMATCHED = -1  # index of the partner of an unmatched detection or track
 MATCHERS = ("greedy", "hungarian")
-ROW_LIST = 8  # admissible pairs listed per detection row by the greedy (more: exact fallback)
-PAIRS_PER_ROW = 2  # the greedy's pair list holds this many pairs per detection row (more: exact fallback)
+PAIRS_PER_ROW = 2  # the greedy's pair list holds P = this many pairs per detection row (more: exact fallback)
 
 
 def _empty(n: int, m: int) -> tuple[jax.Array, jax.Array]:
@@ -60,108 +59,80 @@ def count_before(count: jax.Array) -> jax.Array:
     return jnp.sum(jnp.where(earlier, count[..., None, :], 0), axis=-1, dtype=jnp.int32)
 
 
-def _row_lists(admissible: jax.Array, k: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """k admissible track indices of every row (all of them when the row has <= k), from a bit-packed
-    mask. The list order is the packing's (word by word), not the index order: the matching rounds
-    break ties by the track index itself, so no order is needed.
+def _select_bit(word: jax.Array, r: jax.Array) -> jax.Array:
+    """Position of the r-th (0-based) set bit of each 32-bit word (r < popcount): a binary search on the
+    popcounts of the lower halves, five elementwise steps."""
+    pos = jnp.zeros(r.shape, jnp.int32)
+    for half in (16, 8, 4, 2, 1):
+        low = jax.lax.population_count(word & np.uint32((1 << half) - 1)).astype(jnp.int32)
+        up = r >= low
+        r = jnp.where(up, r - low, r)
+        word = jnp.where(up, word >> np.uint32(half), word)
+        pos = pos + jnp.where(up, half, 0)
+    return pos
 
-    One pass packs each row into 32-bit words (:func:`pack_bits_strided`: bit j of word w = column
-    j W + w, a packing vectorised over the words, 6 % faster tracker steps than 32 consecutive
-    columns per word). Every word then
-    gives up its k lowest set bits at once (k rounds of lowest-set-bit extraction, elementwise on the
-    [N, W] words: one kernel), and the r-th bit of word w is the row's pair number (set bits in the
-    words before w) + r: list entry j is read from the word whose pairs end past j (a comparison with
-    the W word ends and a gather, where a one-hot sum over [N, k, W, k] took 4 % of the tracker step).
-    Prefix sums or top_k over [N, M] would be the direct way, and both cost more than the whole rest
-    of the tracker step on CPU; extracting across words one pair at a time (a reduction over the words
-    per pair) compiled to 26 kernels.
+
+def _pairs_from_words(words: jax.Array, budget: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The admissible pairs of a packed mask (:func:`pack_bits_strided`) as one list of ``budget``
+    entries, row by row: entry p is in the row whose segment of the list holds p (a comparison with
+    the N row ends), in that row's word whose pairs end past p (with the W word ends), at that word's
+    r-th set bit (:func:`_select_bit`). Gathers and compares on [P] only: no [N, M] pass, no scatter.
 
     Returns:
-      (trk [N, k] int32 column indices, valid [N, k] bool, more [N] bool: the row has > k pairs).
+      (row [P] int32 (N past the last pair), trk [P] int32 (M past the last pair), over [] bool: more
+       than P pairs).
     """
-    words = pack_bits_strided(admissible)  # [N, W]
-    w = words.shape[1]
-    pos, has, rest = [], [], words
-    for _ in range(k):
-        low = rest & (~rest + jnp.uint32(1))  # lowest set bit
-        pos.append(31 - jax.lax.clz(low).astype(jnp.int32))
-        has.append(rest != 0)
-        rest = rest ^ low
-    column = jnp.stack(pos, -1) * w + np.arange(w, dtype=np.int32)[:, None]  # [N, W, k]
-    count = jax.lax.population_count(words).astype(jnp.int32)  # [N, W]
-    before = count_before(count)  # pairs in the earlier words
-    j = np.arange(k, dtype=np.int32)
-    # entry j of a row's list is bit (j - before[w]) of the word w whose pairs end past j
-    word = jnp.sum((before + count)[:, None, :] <= j[None, :, None], axis=2, dtype=jnp.int32)  # [N, k]
-    total = jnp.sum(count, axis=1)
-    valid = j[None, :] < total[:, None]
-    safe = jnp.minimum(word, w - 1)
-    r = jnp.clip(j[None, :] - jnp.take_along_axis(before, safe, axis=1), 0, k - 1)
-    trk = jnp.take_along_axis(column.reshape(column.shape[0], -1), safe * k + r, axis=1)
-    return jnp.where(valid, trk, 0), valid, total > k
-
-
-def _pair_list(listed: jax.Array, budget: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The listed pairs of every row laid end to end in row order: a static ``budget`` of entries.
-
-    Entry p belongs to the row whose segment [start, end) holds p, found by counting the segments that
-    end at or before p (a comparison against the N segment ends, no prefix sum over pairs and no
-    scatter).
-
-    Args:
-      listed: [N, K] bool, each row's valid entries first (:func:`_row_lists`).
-      budget: static P.
-    Returns:
-      (flat [P] int32 index n * K + k of each entry's row-list slot, row [P] int32 its row (N past the
-       last pair), over [] bool: the rows list more than P pairs).
-    """
-    n, k = listed.shape
-    count = jnp.sum(listed, axis=1, dtype=jnp.int32)  # [N]
+    n, w = words.shape
+    count_w = jax.lax.population_count(words).astype(jnp.int32)  # [N, W]
+    before_w = count_before(count_w)  # [N, W] pairs in the row's earlier words
+    count = jnp.sum(count_w, axis=1)  # [N]
     end = jnp.cumsum(count)  # [N] exclusive end of each row's segment
-    start = end - count
     p = np.arange(budget, dtype=np.int32)
     row = jnp.sum(end[None, :] <= p[:, None], axis=1, dtype=jnp.int32)  # [P]
     safe = jnp.minimum(row, n - 1)
-    flat = safe * k + jnp.clip(p - start[safe], 0, k - 1)
-    return flat, row, end[-1] > budget
+    within = p - (end - count)[safe]  # the entry's rank in its row
+    word = jnp.sum((before_w + count_w)[safe] <= within[:, None], axis=1, dtype=jnp.int32)  # [P]
+    word = jnp.minimum(word, w - 1)
+    r = within - before_w[safe, word]
+    bit = _select_bit(words[safe, word], jnp.clip(r, 0, 31))
+    m = 32 * w
+    listed = row < n
+    return jnp.where(listed, row, n), jnp.where(listed, bit * w + word, m), end[-1] > budget
 
 
-def _list_round(trk, c, pairs, d2t, t2d):
-    """One round of mutual minima over per-row pair lists.
+def _pair_round(row, trk, c, d2t, t2d):
+    """One round of mutual minima over the pair list (:func:`_pairs_from_words`).
 
     Order the pairs by (cost, detection, track). A free pair that is first in that order within its row
     and within its column is accepted by the sorted-list greedy: every pair before it has an end that
     is already matched. All such pairs share no end, so a round accepts them together.
 
-    The rows' minima are reductions over their lists; the columns' need a segment minimum, which is
-    two scatters over the P entries of the pair list (the N K row-list slots, mostly empty, made the
-    scatters the costliest part of the tracker step); the tracks' partners then follow from the
-    column side by gathers.
+    The rows' and the columns' minima are scatters over the P entries of the list (ties broken by the
+    index of the other end, so the list's order within a row does not matter); the tracks' partners
+    follow from the column side by gathers. Scatters over [N, K] per-row list slots, mostly empty,
+    had been the costliest part of the tracker step.
 
     Args:
-      trk: [N, K] int32 listed columns of each row; c: [N, K] their costs (+inf: none).
-      pairs: (flat [P], row [P]) the pair list (:func:`_pair_list`).
+      row, trk: [P] int32 the list's pairs (N, M past its end); c: [P] their costs (+inf past the end).
       d2t: [N] int32, t2d: [M] int32 the matches so far.
     Returns:
       (d2t, t2d, [] bool whether the round accepted a pair).
     """
     n, m = d2t.shape[0], t2d.shape[0]
-    flat, row = pairs
-    free = (c < jnp.inf) & (d2t[:, None] == UNMATCHED) & (t2d[trk] == UNMATCHED)
-    cf = jnp.where(free, c, jnp.inf)
-    row_min = jnp.min(cf, axis=1)
-    row_first = jnp.min(jnp.where(free & (cf == row_min[:, None]), trk, m), axis=1)  # [N]
     listed = row < n
-    cf_p = jnp.where(listed, cf.reshape(-1)[flat], jnp.inf)  # [P]
-    trk_p = jnp.where(listed, trk.reshape(-1)[flat], m)
-    col_min = jnp.full((m,), jnp.inf, c.dtype).at[trk_p].min(cf_p, mode="drop")
-    at_col_min = (cf_p < jnp.inf) & (cf_p == col_min[jnp.minimum(trk_p, m - 1)])
-    col_first = jnp.full((m,), n, jnp.int32).at[trk_p].min(jnp.where(at_col_min, row, n), mode="drop")
+    safe_r, safe_t = jnp.minimum(row, n - 1), jnp.minimum(trk, m - 1)
+    free = listed & (d2t[safe_r] == UNMATCHED) & (t2d[safe_t] == UNMATCHED)
+    cf = jnp.where(free, c, jnp.inf)
+    row_min = jnp.full((n,), jnp.inf, c.dtype).at[row].min(cf, mode="drop")
+    at_row = free & (cf == row_min[safe_r])
+    row_first = jnp.full((n,), m, jnp.int32).at[row].min(jnp.where(at_row, trk, m), mode="drop")
+    col_min = jnp.full((m,), jnp.inf, c.dtype).at[trk].min(cf, mode="drop")
+    at_col = free & (cf == col_min[safe_t])
+    col_first = jnp.full((m,), n, jnp.int32).at[trk].min(jnp.where(at_col, row, n), mode="drop")
     best = jnp.minimum(row_first, m - 1)
     det = jnp.arange(n, dtype=jnp.int32)
     accept = (row_min < jnp.inf) & (col_first[best] == det)
     d2t = jnp.where(accept, best, d2t)
-    # track m's partner is its column's first row, when that row took m
     partner = jnp.minimum(col_first, n - 1)
     took = (col_first < n) & accept[partner] & (best[partner] == np.arange(m, dtype=np.int32))
     t2d = jnp.where(took, col_first, t2d)
@@ -173,13 +144,12 @@ def greedy_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax
 
     Equivalent to: sort all admissible pairs by cost (ties by detection, then track index), walk the
     list and accept a pair iff neither end is matched yet. Implemented as rounds of mutual minima
-    (:func:`_list_round`; the global minimum is always accepted, so rounds <= min(N, M), about 3 per
-    frame on nuScenes-like scenes) over per-row lists of the admissible pairs: gated matrices are sparse
-    (~80 admissible pairs of 128 x 256 per frame, at most 6 in a row), so a round costs a few [N, K]
-    and [P] operations instead of passes over [N, M]. A frame with a row of more than :data:`ROW_LIST`
-    pairs, or more than :data:`PAIRS_PER_ROW` N pairs in all, runs the same rounds on the whole matrix
-    instead, inside a while loop that runs zero times when no frame of the batch needs it, so the
-    result is exact in every case.
+    (:func:`_pair_round`; the global minimum is always accepted, so rounds <= min(N, M), about 3.6 per
+    frame on nuScenes-like scenes) over a list of the admissible pairs (:func:`_pairs_from_words`):
+    gated matrices are sparse (77 admissible pairs of 128 x 256 per frame on average, at most 131), so
+    a round costs a few [P] operations instead of passes over [N, M]. A frame with more than
+    :data:`PAIRS_PER_ROW` N pairs runs the same rounds on the whole matrix instead, inside a while loop
+    that runs zero times when no frame of the batch needs it, so the result is exact in every case.
 
     Args:
       cost: [N, M] costs, smaller is better (values at non-admissible pairs are ignored).
@@ -190,16 +160,13 @@ def greedy_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax
     n, m = cost.shape
     if n == 0 or m == 0:
         return _empty(n, m)
-    k = min(ROW_LIST, m)
-    trk, listed, more = _row_lists(admissible, k)
-    c = jnp.where(listed, jnp.take_along_axis(cost, trk, axis=1), jnp.inf)
-    flat, row, over = _pair_list(listed, min(n * k, PAIRS_PER_ROW * n))
+    # Pairs over the list's budget: the matrix rounds below run instead, from scratch.
+    row, trk, redo = _pairs_from_words(pack_bits_strided(admissible), PAIRS_PER_ROW * n)
+    c = jnp.where(row < n, cost[jnp.minimum(row, n - 1), jnp.minimum(trk, m - 1)], jnp.inf)
 
     def body(carry):
-        return _list_round(trk, c, (flat, row), carry[0], carry[1])
+        return _pair_round(row, trk, c, carry[0], carry[1])
 
-    # A frame with a longer row skips the list rounds: the matrix rounds below redo it from scratch.
-    redo = jnp.any(more) | over
     d2t, t2d = _empty(n, m)
     d2t, t2d, _ = jax.lax.while_loop(lambda carry: carry[2], body, (d2t, t2d, ~redo))
 

@@ -46,20 +46,20 @@ def test_greedy_matches_numpy(n, m, density):
 
 
 def test_greedy_dense_rows_take_the_whole_matrix_path():
-    """Rows with more admissible pairs than the per-row lists hold: the whole-matrix rounds run.
+    """Dense scenes (more admissible pairs than the pair list holds): the whole-matrix rounds run.
 
     The batch mixes such scenes with sparse ones (which stay on the list path), and the adversarial
     costs make every round accept a single pair: both paths must still equal the sorted-list greedy.
     """
     rng = np.random.default_rng(7)
     n, m = 30, 12
-    assert m > matching.ROW_LIST
+    assert m > matching.PAIRS_PER_ROW
     costs = rng.random((16, n, m), np.float32)
     # adversarial: the cheapest pairs all share one track, so one round accepts a single match
     costs[:, :, 0] -= 1.0
     adm = np.ones((16, n, m), bool)
-    adm[8:] = rng.random((8, n, m)) < 0.1  # sparse scenes: at most a few pairs per row
-    adm[8:, :, matching.ROW_LIST:] &= False
+    adm[8:] = rng.random((8, n, m)) < 0.1  # sparse scenes: ~1.2 pairs per row, within the list
+    assert (adm[8:].sum(axis=(1, 2)) <= matching.PAIRS_PER_ROW * n).all()
     d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
     for b in range(16):
         want_d, want_t = np_greedy(costs[b], adm[b])
@@ -68,18 +68,34 @@ def test_greedy_dense_rows_take_the_whole_matrix_path():
 
 
 def test_greedy_pair_list_overflow_takes_the_whole_matrix_path():
-    """Every row within its list, but more pairs in all than the pair list holds (PAIRS_PER_ROW per row):
-    the whole-matrix rounds run for those scenes, the others stay on the lists; all equal the
-    sorted-list greedy, ties included."""
+    """More pairs in all than the pair list holds (PAIRS_PER_ROW per row): the whole-matrix rounds run
+    for those scenes, the others stay on the list; all equal the sorted-list greedy, ties included."""
     rng = np.random.default_rng(11)
     n, m, b = 10, 40, 8
     per_row = matching.PAIRS_PER_ROW + 1
-    assert per_row <= matching.ROW_LIST
     adm = np.zeros((b, n, m), bool)
     for s in range(b):
         for d in range(n):
             adm[s, d, rng.choice(m, per_row if s < b // 2 else 1, replace=False)] = True
     costs = rng.integers(0, 3, (b, n, m)).astype(np.float32)
+    d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
+    for s in range(b):
+        want_d, want_t = np_greedy(costs[s], adm[s])
+        np.testing.assert_array_equal(np.asarray(d2t[s]), want_d)
+        np.testing.assert_array_equal(np.asarray(t2d[s]), want_t)
+
+
+def test_greedy_long_rows_within_the_budget_stay_on_the_list():
+    """A few rows with up to 40 pairs (across several packed words, bits in every position) and the
+    total within the list: equal to the sorted-list greedy, ties included."""
+    rng = np.random.default_rng(13)
+    n, m, b = 40, 70, 6
+    adm = np.zeros((b, n, m), bool)
+    for s in range(b):
+        for d in rng.choice(n, 2, replace=False):
+            adm[s, d, rng.choice(m, 40, replace=False)] = True
+    assert (adm.sum(axis=(1, 2)) <= matching.PAIRS_PER_ROW * n).all()
+    costs = rng.integers(0, 4, (b, n, m)).astype(np.float32)
     d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
     for s in range(b):
         want_d, want_t = np_greedy(costs[s], adm[s])
