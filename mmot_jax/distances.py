@@ -68,17 +68,17 @@ def mahalanobis_matrix_table(
     """
     mask = obs_mask.astype(det_obs.dtype)
     dim = det_obs.shape[-1]
-    resid = []
-    for j in range(dim):
-        det_j, trk_j = det_obs[:, None, j], o_hat[None, j]
-        y_j = yaw_residual_mod_pi(det_j, trk_j) if j == YAW else det_j - trk_j
-        resid.append(y_j * mask[j])  # [N, M]
     if linv.ndim == 2:
+        # the 0 / 1 mask scales the per-track factor instead of every pair's residual (the same
+        # products: multiplying by 1 or 0 is exact either way)
+        linv = linv * kalman_axes.obs_rows(mask)[:, None]
+        resid = [_residual(det_obs, o_hat, j) for j in range(dim)]
         z = kalman_axes.whitened(resid, linv)
         sq = z[0] * z[0]
         for z_i in z[1:]:
             sq = sq + z_i * z_i
         return jnp.sqrt(sq)
+    resid = [_residual(det_obs, o_hat, j) * mask[j] for j in range(dim)]  # [N, M] each
     sq = jnp.zeros(resid[0].shape, det_obs.dtype)
     for i in range(dim):
         z_i = linv[None, i, 0] * resid[0]
@@ -86,6 +86,12 @@ def mahalanobis_matrix_table(
             z_i = z_i + linv[None, i, j] * resid[j]
         sq = sq + z_i * z_i
     return jnp.sqrt(sq)
+
+
+def _residual(det_obs: jax.Array, o_hat: jax.Array, j: int) -> jax.Array:
+    """Residual channel j of every pair, [N, M] (the heading reduced modulo pi)."""
+    det_j, trk_j = det_obs[:, None, j], o_hat[None, j]
+    return yaw_residual_mod_pi(det_j, trk_j) if j == YAW else det_j - trk_j
 
 
 def centre_matrix(det_obs: jax.Array, prev_xy: jax.Array, obs_mask: jax.Array) -> jax.Array:

@@ -169,6 +169,11 @@ def inverse_cholesky(s: jax.Array) -> jax.Array:
     return jnp.concatenate([inv, cross])
 
 
+def obs_rows(obs_mask: jax.Array) -> jax.Array:
+    """The observation mask [9] per compact L^-1 row [11]: a cross term (i, j) multiplies residual j."""
+    return jnp.concatenate([obs_mask, jnp.stack([obs_mask[j] for _, j in OBS_CROSS])])
+
+
 def whitened(resid: list[jax.Array], linv: jax.Array) -> list[jax.Array]:
     """z = L^-1 y for residual rows y_0..y_8 (each [...]) and a compact L^-1 [11, ...] broadcast
     against them: 9 rows [...]."""
