@@ -422,21 +422,31 @@ def map_scenes(fn: Callable, xs: Any, scene_chunk: int | None) -> Any:
 
 
 def map_chunks(fn: Callable, xs: Any, chunk: int | None) -> Any:
-    """``fn`` over consecutive groups of ``chunk`` items of the leading axis of ``xs``, one group after
-    the other (``lax.map``; the last group smaller when ``chunk`` does not divide the batch): ``fn``
-    maps a pytree of [C, ...] leaves to [C, ...] leaves. None (or a chunk at least the batch): one
-    group. For a whole-chunk step (the learned path encodes a chunk's detections together); per-item
-    functions use :func:`map_scenes`."""
+    """``fn`` over consecutive groups of at most ``chunk`` items of the leading axis of ``xs``, one group
+    after the other (``lax.map``): ``fn`` maps a pytree of [C, ...] leaves to [C, ...] leaves. None
+    (or a chunk at least the batch): one group. For a whole-chunk step (the learned path encodes a
+    chunk's detections together); per-item functions use :func:`map_scenes`.
+
+    The groups are balanced: ceil(num / chunk) groups of C = ceil(num / groups) items, the last one
+    filled up with copies of the last item (whose outputs are dropped; fewer than ``groups`` of them),
+    so that ``fn`` is traced and compiled once. A smaller last group was a second copy of the whole
+    program: 150 nuScenes scenes in chunks of 16 (9 x 16 + 6) compiled in 5.9 s, in groups of 15 in
+    3 s, for the same work.
+    """
     num = jax.tree.leaves(xs)[0].shape[0]
     if chunk is None or chunk >= num:
         return fn(xs)
-    full = num // chunk * chunk
-    head = jax.tree.map(lambda x: x[:full].reshape(num // chunk, chunk, *x.shape[1:]), xs)
-    out = jax.tree.map(lambda x: x.reshape(full, *x.shape[2:]), jax.lax.map(fn, head))
-    if full == num:
-        return out
-    tail = fn(jax.tree.map(lambda x: x[full:], xs))
-    return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), out, tail)
+    groups = -(-num // chunk)
+    size = -(-num // groups)
+    pad = groups * size - num
+
+    def grouped(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.broadcast_to(x[-1:], (pad,) + x.shape[1:])])
+        return x.reshape(groups, size, *x.shape[1:])
+
+    out = jax.lax.map(fn, jax.tree.map(grouped, xs))
+    return jax.tree.map(lambda x: x.reshape(groups * size, *x.shape[2:])[:num], out)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "hooks", "scene_chunk"))

@@ -441,12 +441,15 @@ def test_live_track_bound_holds_on_random_scenes(max_age):
         assert sum(fr.overflow for fr in frames) == 0
 
 
-@pytest.mark.parametrize("num,chunk", [(7, 3), (6, 3), (4, None), (4, 9), (5, 1)])
+@pytest.mark.parametrize("num,chunk", [(7, 3), (6, 3), (4, None), (4, 9), (5, 1), (150, 16)])
 def test_map_chunks_groups_consecutive_items(num, chunk):
-    # fn depends on its whole group (the group's sum), so the grouping itself is checked: consecutive
-    # groups of `chunk` items, the last one smaller, against a NumPy loop over the groups.
+    # fn depends on its whole group (the group's sum), so the grouping itself is checked: balanced
+    # consecutive groups of at most `chunk` items (ceil(num / chunk) of them), the last one filled up
+    # with copies of the last item, against a NumPy loop over the groups.
     x = np.arange(num * 2, dtype=np.float32).reshape(num, 2) ** 1.5
     out = jax.jit(lambda v: tracker.map_chunks(lambda g: g * 2.0 + g.sum(0), v, chunk))(x)
-    size = num if chunk is None else chunk
-    want = np.concatenate([g * 2.0 + g.sum(0) for g in np.split(x, range(size, num, size))])
+    groups = 1 if chunk is None else -(-num // chunk)
+    size = -(-num // groups)
+    padded = np.concatenate([x, np.repeat(x[-1:], groups * size - num, axis=0)])
+    want = np.concatenate([g * 2.0 + g.sum(0) for g in np.split(padded, groups)])[:num]
     np.testing.assert_allclose(np.asarray(out), want, rtol=1e-6)
