@@ -73,6 +73,8 @@ def test_track_kitti_one_sequence(kitti_dir, tmp_path):
     assert summary["overflow"]["total"] == 0
     # estimated on the 10 train sequences only, never on the tracked one
     assert summary["covariance"]["source"] == "estimated on kitti train"
+    # the estimate is diagonal (as PT's), so the tracker runs the filter factored by axis
+    assert summary["tracker"]["covariance_form"] == "axes"
     assert tuple(summary["covariance"]["train_scenes"]) == KITTI_TRAIN
     assert summary["covariance"]["counts"]["Car"]["err"] > 1000
     assert (out / "covariance.yaml").is_file()

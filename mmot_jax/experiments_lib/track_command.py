@@ -115,6 +115,8 @@ def run_track(s: Settings, out_dir: str | Path) -> dict:
             "min_score": float(params.min_score),
             "capacity": config.capacity,
             "batch_mode": s.run.batch_mode,
+            # "axes": the filter factored by axis (the covariances are zero off the per-axis blocks)
+            "covariance_form": config.covariance,
         },
         "learned": None if model is None else {
             "checkpoint": str(s.model.checkpoint),
