@@ -13,7 +13,11 @@ import numpy as np
 
 UNMATCHED = -1  # index of the partner of an unmatched detection or track
 MATCHERS = ("greedy", "hungarian")
-PAIRS_PER_ROW = 2  # the greedy's pair list holds P = this many pairs per detection row (more: exact fallback)
+# The greedy's pair list holds P = this many pairs per detection row (more in a frame: the exact matrix
+# rounds). A round's work grows with P: on the nuScenes-density batch (75.8 admissible pairs per frame
+# on average, at most 145 for N = 128) the tracker ran 7 % faster with 1.5 than with 2 and 20 % slower
+# with 4 (in one process).
+PAIRS_PER_ROW = 1.5
 
 
 def _empty(n: int, m: int) -> tuple[jax.Array, jax.Array]:
@@ -161,7 +165,7 @@ def greedy_match(cost: jax.Array, admissible: jax.Array) -> tuple[jax.Array, jax
     if n == 0 or m == 0:
         return _empty(n, m)
     # Pairs over the list's budget: the matrix rounds below run instead, from scratch.
-    row, trk, redo = _pairs_from_words(pack_bits_strided(admissible), PAIRS_PER_ROW * n)
+    row, trk, redo = _pairs_from_words(pack_bits_strided(admissible), int(PAIRS_PER_ROW * n))
     c = jnp.where(row < n, cost[jnp.minimum(row, n - 1), jnp.minimum(trk, m - 1)], jnp.inf)
 
     def body(carry):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,7 +60,7 @@ def test_greedy_dense_rows_take_the_whole_matrix_path():
     # adversarial: the cheapest pairs all share one track, so one round accepts a single match
     costs[:, :, 0] -= 1.0
     adm = np.ones((16, n, m), bool)
-    adm[8:] = rng.random((8, n, m)) < 0.1  # sparse scenes: ~1.2 pairs per row, within the list
+    adm[8:] = rng.random((8, n, m)) < 0.06  # sparse scenes: ~0.7 pairs per row, within the list
     assert (adm[8:].sum(axis=(1, 2)) <= matching.PAIRS_PER_ROW * n).all()
     d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
     for b in range(16):
@@ -72,7 +74,7 @@ def test_greedy_pair_list_overflow_takes_the_whole_matrix_path():
     for those scenes, the others stay on the list; all equal the sorted-list greedy, ties included."""
     rng = np.random.default_rng(11)
     n, m, b = 10, 40, 8
-    per_row = matching.PAIRS_PER_ROW + 1
+    per_row = math.ceil(matching.PAIRS_PER_ROW) + 1
     adm = np.zeros((b, n, m), bool)
     for s in range(b):
         for d in range(n):
@@ -89,7 +91,7 @@ def test_greedy_long_rows_within_the_budget_stay_on_the_list():
     """A few rows with up to 40 pairs (across several packed words, bits in every position) and the
     total within the list: equal to the sorted-list greedy, ties included."""
     rng = np.random.default_rng(13)
-    n, m, b = 40, 70, 6
+    n, m, b = 60, 70, 6
     adm = np.zeros((b, n, m), bool)
     for s in range(b):
         for d in rng.choice(n, 2, replace=False):
