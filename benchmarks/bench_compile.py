@@ -17,6 +17,7 @@ N = 128, M = 256, 7 classes) and ``step`` (one tracker step at the nuScenes size
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -80,13 +81,21 @@ def _lane_program(config: TrackerConfig, params: TrackerParams, lanes: int, fram
     return program, (params, _dets((frames, lanes), 24, 1), reset, None)
 
 
+def _config(**fields) -> TrackerConfig:
+    """The config ``types.tracker_config`` makes for these (diagonal) params: the axis-block covariance
+    form, in a checkout that has it (``--repo`` may be older)."""
+    if "covariance" in {f.name for f in dataclasses.fields(TrackerConfig)}:
+        fields["covariance"] = "axes"
+    return TrackerConfig(**fields)
+
+
 def programs() -> dict:
     """name -> (jitted function, args, shape description). The tracker parameters are arguments (traced,
     as in the commands), never constants folded into the program."""
-    kitti_p, kitti_c = _params(1, 7), TrackerConfig(capacity=64, num_classes=1)
+    kitti_p, kitti_c = _params(1, 7), _config(capacity=64, num_classes=1)
     lanes, frames = 4, 1059
     kitti, kitti_args = _lane_program(kitti_c, kitti_p, lanes, frames)
-    nus_p, nus_c = _params(7, 9), TrackerConfig(capacity=256, num_classes=7)
+    nus_p, nus_c = _params(7, 9), _config(capacity=256, num_classes=7)
     nus = jax.jit(lambda p, d: tracker.track_batch(p, d, nus_c))
     state = tracker.init_state(nus_p, nus_c)
     one = jax.tree.map(lambda x: x[0, 0], _dets((1, 1), 128, 7))
