@@ -83,8 +83,8 @@ def _pairs_from_words(words: jax.Array, budget: int) -> tuple[jax.Array, jax.Arr
     r-th set bit (:func:`_select_bit`). Gathers and compares on [P] only: no [N, M] pass, no scatter.
 
     Returns:
-      (row [P] int32 (N past the last pair), trk [P] int32 (M past the last pair), over [] bool: more
-       than P pairs).
+      (row [P] int32 (N past the last pair), trk [P] int32 (32 W >= M past the last pair), over []
+       bool: more than P pairs).
     """
     n, w = words.shape
     count_w = jax.lax.population_count(words).astype(jnp.int32)  # [N, W]

@@ -25,6 +25,15 @@ def np_greedy(cost, adm):
     return d2t, t2d
 
 
+def assert_batch_equals_numpy_greedy(costs, adm):
+    """The vmapped greedy on a batch [B, N, M] equals the NumPy sorted-list greedy scene by scene."""
+    d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
+    for b in range(costs.shape[0]):
+        want_d, want_t = np_greedy(costs[b], adm[b])
+        np.testing.assert_array_equal(np.asarray(d2t[b]), want_d)
+        np.testing.assert_array_equal(np.asarray(t2d[b]), want_t)
+
+
 def check_consistent(d2t, t2d, adm):
     for d, t in enumerate(d2t):
         if t >= 0:
@@ -62,11 +71,7 @@ def test_greedy_dense_rows_take_the_whole_matrix_path():
     adm = np.ones((16, n, m), bool)
     adm[8:] = rng.random((8, n, m)) < 0.06  # sparse scenes: ~0.7 pairs per row, within the list
     assert (adm[8:].sum(axis=(1, 2)) <= matching.PAIRS_PER_ROW * n).all()
-    d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
-    for b in range(16):
-        want_d, want_t = np_greedy(costs[b], adm[b])
-        np.testing.assert_array_equal(np.asarray(d2t[b]), want_d)
-        np.testing.assert_array_equal(np.asarray(t2d[b]), want_t)
+    assert_batch_equals_numpy_greedy(costs, adm)
 
 
 def test_greedy_pair_list_overflow_takes_the_whole_matrix_path():
@@ -80,11 +85,7 @@ def test_greedy_pair_list_overflow_takes_the_whole_matrix_path():
         for d in range(n):
             adm[s, d, rng.choice(m, per_row if s < b // 2 else 1, replace=False)] = True
     costs = rng.integers(0, 3, (b, n, m)).astype(np.float32)
-    d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
-    for s in range(b):
-        want_d, want_t = np_greedy(costs[s], adm[s])
-        np.testing.assert_array_equal(np.asarray(d2t[s]), want_d)
-        np.testing.assert_array_equal(np.asarray(t2d[s]), want_t)
+    assert_batch_equals_numpy_greedy(costs, adm)
 
 
 def test_greedy_long_rows_within_the_budget_stay_on_the_list():
@@ -98,11 +99,7 @@ def test_greedy_long_rows_within_the_budget_stay_on_the_list():
             adm[s, d, rng.choice(m, 40, replace=False)] = True
     assert (adm.sum(axis=(1, 2)) <= matching.PAIRS_PER_ROW * n).all()
     costs = rng.integers(0, 4, (b, n, m)).astype(np.float32)
-    d2t, t2d = jax.jit(jax.vmap(matching.greedy_match))(jnp.asarray(costs), jnp.asarray(adm))
-    for s in range(b):
-        want_d, want_t = np_greedy(costs[s], adm[s])
-        np.testing.assert_array_equal(np.asarray(d2t[s]), want_d)
-        np.testing.assert_array_equal(np.asarray(t2d[s]), want_t)
+    assert_batch_equals_numpy_greedy(costs, adm)
 
 
 @pytest.mark.parametrize("n,m", SIZES)
