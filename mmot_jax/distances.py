@@ -60,8 +60,8 @@ def mahalanobis_matrix_table(
       det_obs: [N, 9] detection observations.
       o_hat: [9, M] predicted track observations.
       linv: [9, 9, M] lower-triangular L^-1 of each track's innovation covariance, or its compact
-        axis-block form [11, M] (:mod:`mmot_jax.kalman_axes`: the same distances from the 15 nonzero
-        products per pair instead of 45).
+        axis-block form [11, M] (:mod:`mmot_jax.kalman_axes`: the same distances from 11 products per
+        pair for L^-1 y instead of 45).
       obs_mask: [9] 1 = observed, 0 = switched off.
     Returns:
       [N, M] distances (not gated).

@@ -22,8 +22,8 @@ Each function here is the full-matrix one of :mod:`mmot_jax.kalman` (and
 added in the textbook order. The results equal the full form's up to float rounding: XLA reorders some
 of the full form's sums, so the two differ in the last bits (boxes by <= 3e-5 m in float32 on the
 nuScenes-sized benchmark, ids and matches equal); both are checked against the float64 oracle
-(tests/test_tracker.py, tests/test_kalman_axes.py). The distance stage does 15 products per pair
-instead of 45 and the per-track stages a tenth of the full form's work. :func:`axis_structured` tells
+(tests/test_tracker.py, tests/test_kalman_axes.py). Whitening a pair's residual takes 11 products instead of
+45, and the per-track stages do a tenth of the full form's work. :func:`axis_structured` tells
 on the host whether a set of P0 / Q / R qualifies; ``TrackerConfig.covariance = "axes"`` selects this
 form.
 """
