@@ -105,17 +105,8 @@ def full_state_cov(cov: jax.Array) -> jax.Array:
 
 
 def full_obs_cov(s: jax.Array) -> jax.Array:
-    """Compact S [11, M] -> [9, 9, M] (the lower factor L^-1 expands with :func:`full_lower`)."""
+    """Compact S [11, M] -> [9, 9, M]."""
     return _expand(s, OBS_DIM, OBS_CROSS)
-
-
-def full_lower(linv: jax.Array) -> jax.Array:
-    """Compact lower-triangular L^-1 [11, M] -> [9, 9, M] (zero above the diagonal)."""
-    full = jnp.zeros((OBS_DIM, OBS_DIM) + linv.shape[1:], linv.dtype)
-    full = full.at[jnp.arange(OBS_DIM), jnp.arange(OBS_DIM)].set(linv[:OBS_DIM])
-    for k, (i, j) in enumerate(OBS_CROSS):
-        full = full.at[i, j].set(linv[OBS_DIM + k])
-    return full
 
 
 def predict(mean: jax.Array, cov: jax.Array, q: jax.Array) -> tuple[jax.Array, jax.Array]:

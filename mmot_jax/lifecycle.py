@@ -102,6 +102,11 @@ def full_cov(state: TrackState) -> jax.Array:
     return kalman_axes.full_state_cov(state.cov) if _is_axes(state) else state.cov
 
 
+def full_innovation_cov(s: jax.Array) -> jax.Array:
+    """S of :func:`innovation_factors` as full matrices [9, 9, M], whichever form it came in."""
+    return kalman_axes.full_obs_cov(s) if s.ndim == 2 else s
+
+
 def _initial_cov(state: TrackState, P0: jax.Array, label: jax.Array) -> jax.Array:
     """P0 [C, 11, 11] of each slot's class label [M], in the form of the table."""
     if _is_axes(state):

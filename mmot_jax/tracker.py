@@ -210,7 +210,7 @@ def step(
         trk_mean=state.mean.T,
         trk_cov=jnp.moveaxis(lifecycle.full_cov(state), -1, 0),
         o_hat=o_hat.T,
-        innovation_cov=jnp.moveaxis(kalman_axes.full_obs_cov(s) if s.ndim == 2 else s, -1, 0),
+        innovation_cov=jnp.moveaxis(lifecycle.full_innovation_cov(s), -1, 0),
         trk_label=state.label,
         trk_valid=state.valid,
         det_to_trk=jnp.full(frame.valid.shape, matching.UNMATCHED, jnp.int32),

@@ -31,6 +31,16 @@ def compact(full: np.ndarray) -> jax.Array:
     return jnp.asarray(np.asarray(fn(jnp.asarray(full))).T)
 
 
+def expand_lower(linv) -> np.ndarray:
+    """Compact lower-triangular L^-1 [11, M] -> [M, 9, 9] (zero above the diagonal)."""
+    linv = np.asarray(linv)
+    full = np.zeros((linv.shape[1], 9, 9), linv.dtype)
+    full[:, np.arange(9), np.arange(9)] = linv[:9].T
+    for k, (i, j) in enumerate(ka.OBS_CROSS):
+        full[:, i, j] = linv[9 + k]
+    return full
+
+
 def expand_state(c) -> np.ndarray:
     return np.moveaxis(np.asarray(ka.full_state_cov(c)), -1, 0)
 
@@ -78,7 +88,7 @@ def test_innovation_and_inverse_factor_match_numpy(masked):
         o, s = jax.jit(ka.innovation)(jnp.asarray(x.T), compact(P), compact(R), jnp.asarray(mask))
         linv = jax.jit(ka.inverse_cholesky)(s)
         s_full = np.moveaxis(np.asarray(ka.full_obs_cov(s)), -1, 0)
-        l_full = np.moveaxis(np.asarray(ka.full_lower(linv)), -1, 0)
+        l_full = expand_lower(linv)
     H = np_H()
     want = H @ P @ H.T + R
     keep = mask.astype(bool)
