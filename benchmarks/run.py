@@ -209,9 +209,28 @@ def suite_tracker_3d(ctx: Ctx) -> Iterator[dict]:
 
     s = ctx.sizes
     dets, info = w.synthetic_nuscenes(s.scenes, s.frames, capacity=s.n, density=1.0 if s.n >= 64 else None)
-    yield from _side_by_side(ctx, "tracker_3d", w.nuscenes_params(), dets, w.config_for(s.m), info,
-                             min(s.numpy_scenes, s.scenes), min(s.per_track_scenes, s.scenes))
+    rows = list(_side_by_side(ctx, "tracker_3d", w.nuscenes_params(), dets, w.config_for(s.m), info,
+                              min(s.numpy_scenes, s.scenes), min(s.per_track_scenes, s.scenes)))
+    yield from rows
+    yield _full_covariance_row(ctx, dets, rows[0])
     yield _class_blocks(dets, w.nuscenes_params(), s.m)
+
+
+def _full_covariance_row(ctx: Ctx, dets, axes: dict) -> dict:
+    """The same JAX tracker with full 11 x 11 covariances (``covariance="full"``, the form of both
+    references) on the same batch: how much of the ratio the factored filter accounts for."""
+    import numpy as np
+    import workloads as w
+
+    cfg = w.config_for(ctx.sizes.m, covariance="full")
+    jx = _time_jax(cfg, w.nuscenes_params(), dets, ctx.sizes.repeats)
+    fps = w.valid_frames(dets) / jx["steady_s"]
+    return common.record(
+        "tracker_3d/jax_f32_full_cov", fps, jx["compile_s"], reference="jax_f32 (axis-block form, same run)",
+        ratio=fps / axes["frames_per_s"], steady_s=jx["steady_s"], device=common.device_name(),
+        dtype="float32", S=int(dets.box.shape[0]), M=cfg.capacity,
+        overflow=int(np.asarray(jx["out"].overflow).sum()),
+        note="full 11 x 11 covariances, as the per-track and vectorised NumPy references keep them")
 
 
 def _class_blocks(dets, params, m: int) -> dict:
