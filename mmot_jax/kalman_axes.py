@@ -71,18 +71,20 @@ def axis_structured(P0, Q, R) -> bool:
     return ok
 
 
+def _compact(table: jax.Array, cross) -> jax.Array:
+    """[..., d, d] -> the diagonal then the ``cross`` entries [..., d + len(cross)]."""
+    entries = jnp.stack([table[..., i, j] for i, j in cross], axis=-1)
+    return jnp.concatenate([jnp.diagonal(table, axis1=-2, axis2=-1), entries], axis=-1)
+
+
 def compact_state(table: jax.Array) -> jax.Array:
     """Per-class state covariances [C, 11, 11] -> their axis-block entries [C, 15]."""
-    diag = jnp.diagonal(table, axis1=-2, axis2=-1)
-    cross = jnp.stack([table[..., i, j] for i, j in STATE_CROSS], axis=-1)
-    return jnp.concatenate([diag, cross], axis=-1)
+    return _compact(table, STATE_CROSS)
 
 
 def compact_obs(table: jax.Array) -> jax.Array:
     """Per-class observation covariances [C, 9, 9] -> their axis-block entries [C, 11]."""
-    diag = jnp.diagonal(table, axis1=-2, axis2=-1)
-    cross = jnp.stack([table[..., i, j] for i, j in OBS_CROSS], axis=-1)
-    return jnp.concatenate([diag, cross], axis=-1)
+    return _compact(table, OBS_CROSS)
 
 
 def per_track(table: jax.Array, label: jax.Array) -> jax.Array:
